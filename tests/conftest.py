@@ -1,0 +1,23 @@
+"""Test-wide settings: quiet OpenMP on small machines, one torch thread, hypothesis profiles."""
+
+import os
+
+# Must happen before torch starts its OpenMP runtime: spinning threads on 2 busy cores make small ops
+# hundreds of times slower.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import pytest  # noqa: E402
+import torch  # noqa: E402
+from hypothesis import settings  # noqa: E402
+
+torch.set_num_threads(1)
+settings.register_profile("ci", max_examples=30, deadline=None)
+settings.load_profile("ci")
+
+
+@pytest.fixture(autouse=True)
+def _comat_home(tmp_path_factory: pytest.TempPathFactory, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Every test gets its own empty registry home, never the user's ~/.comat."""
+    monkeypatch.setenv("COMAT_HOME", str(tmp_path_factory.mktemp("comat_home")))
