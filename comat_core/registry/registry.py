@@ -1,0 +1,246 @@
+"""The model registry: publish artifacts as immutable numbered versions, resolve references, load models.
+
+Storage goes through an :class:`~comat_core.registry.backend.IndexStore` and a
+:class:`~comat_core.registry.backend.BlobStore`; :func:`open_registry` builds the local default (SQLite plus a
+blob directory under ``COMAT_HOME``). Weights are safetensors and metadata is JSON: nothing is unpickled.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import time
+from collections.abc import Callable, Iterable, Mapping
+from pathlib import Path
+from typing import Any
+
+from comat_core.errors import ArtifactError, InvalidRequest, ModelNotFound, RegistryError
+from comat_core.registry.backend import BlobsMissing, BlobStore, IndexStore, ModelSummary, ModelVersion, NewVersion
+from comat_core.registry.cache import ModelCache
+from comat_core.registry.local_blobs import LocalBlobStore, sha256_file
+from comat_core.registry.refs import DEFAULT_ALIAS, ModelRef, parse_ref, validate_name
+from comat_core.registry.sqlite_index import SQLiteIndex
+
+WEIGHTS_FILE = "model.safetensors"
+MANIFEST_FILE = "manifest.json"
+ARTIFACT_FORMAT = "comat.artifact/1"
+
+Loader = Callable[[dict[str, Any], bytes, str], Any]
+"""Builds a loaded model from a verified manifest, the weights' bytes and a device name."""
+
+
+def default_home() -> Path:
+    """``COMAT_HOME`` if set, else ``~/.comat``."""
+    env = os.environ.get("COMAT_HOME")
+    return Path(env).expanduser() if env else Path.home() / ".comat"
+
+
+def open_registry(home: str | Path | None = None, cache_size: int = 8) -> Registry:
+    """The local registry under ``home`` (default :func:`default_home`), created on first use.
+
+    The index is ``<home>/registry/index.sqlite`` and the blobs live in ``<home>/registry/blobs/<sha256>``.
+    """
+    root = (Path(home).expanduser() if home is not None else default_home()) / "registry"
+    return Registry(SQLiteIndex(root / "index.sqlite"), LocalBlobStore(root / "blobs"), cache_size=cache_size)
+
+
+def _artifact_loader(manifest: dict[str, Any], weights: bytes, device: str) -> Any:
+    from comat_core.artifact import load_model_from_bytes  # imported late: torch is only needed to load
+
+    return load_model_from_bytes(manifest, weights, device=device)
+
+
+def parse_manifest(data: bytes, source: str) -> dict[str, Any]:
+    """Decode and check the parts of a manifest the registry relies on; raise ``ArtifactError`` otherwise."""
+    try:
+        manifest = json.loads(data.decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ArtifactError(f"{source}: manifest is not valid JSON ({exc})") from None
+    if not isinstance(manifest, dict):
+        raise ArtifactError(f"{source}: manifest must be a JSON object, got {type(manifest).__name__}")
+    if manifest.get("format") != ARTIFACT_FORMAT:
+        raise ArtifactError(f"{source}: unknown artifact format {manifest.get('format')!r}, expected {ARTIFACT_FORMAT!r}")
+    sha = manifest.get("weights_sha256")
+    if not (isinstance(sha, str) and len(sha) == 64 and all(c in "0123456789abcdef" for c in sha)):
+        raise ArtifactError(f"{source}: manifest field 'weights_sha256' must be 64 lowercase hex digits, got {sha!r}")
+    return manifest
+
+
+def _check_metrics(metrics: Mapping[str, Any]) -> dict[str, float]:
+    out = {}
+    for key, value in metrics.items():
+        if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+            raise InvalidRequest(f"metric {key!r} must be a finite number, got {value!r}", field=f"metrics.{key}")
+        out[str(key)] = float(value)
+    return out
+
+
+def _check_tags(tags: Mapping[str, Any]) -> dict[str, str]:
+    for key, value in tags.items():
+        validate_name(key, "tag key")
+        if not isinstance(value, str):
+            raise InvalidRequest(f"tag {key!r} must be a string, got {value!r}", field=f"tags.{key}")
+    return dict(tags)
+
+
+class Registry:
+    """Versioned models by name, with aliases, tags, metrics and a loaded-model cache."""
+
+    def __init__(
+        self, index: IndexStore, blobs: BlobStore, loader: Loader | None = None, cache_size: int = 8
+    ) -> None:
+        self.index = index
+        self.blobs = blobs
+        self.loader: Loader = loader or _artifact_loader
+        self.cache: ModelCache[Any] = ModelCache(cache_size)
+
+    # -- publishing -------------------------------------------------------------------------------------------
+
+    def publish(
+        self,
+        artifact_dir: str | Path,
+        name: str,
+        aliases: Iterable[str] = (),
+        tags: Mapping[str, str] | None = None,
+        metrics: Mapping[str, float] | None = None,
+    ) -> ModelVersion:
+        """Publish an artifact directory as the next version of ``name``.
+
+        The blobs are written durably first, then the version and its ``aliases`` are recorded in one
+        transaction. Re-publishing content identical to an existing version of ``name`` returns that version
+        (with the given aliases, tags and metrics applied) instead of creating a new one. The version's
+        metrics start as the manifest's ``metrics`` and are overridden by ``metrics``.
+        """
+        validate_name(name)
+        alias_list = tuple(validate_name(a, "alias") for a in aliases)
+        weights_path, manifest_path = self._artifact_files(Path(artifact_dir))
+        manifest_bytes = manifest_path.read_bytes()
+        manifest = parse_manifest(manifest_bytes, str(manifest_path))
+        weights_sha, weights_size = sha256_file(weights_path)
+        if weights_sha != manifest["weights_sha256"]:
+            raise ArtifactError(
+                f"{weights_path}: the weights hash to {weights_sha} but the manifest says {manifest['weights_sha256']}"
+            )
+        manifest_metrics = {k: v for k, v in (manifest.get("metrics") or {}).items() if isinstance(v, int | float)}
+        new = NewVersion(
+            name=name, weights_sha256=weights_sha, manifest_sha256=hashlib.sha256(manifest_bytes).hexdigest(),
+            weights_size=weights_size, created_at=time.time(), aliases=alias_list,
+            tags=_check_tags(tags or {}), metrics=_check_metrics({**manifest_metrics, **(metrics or {})}),
+        )
+        return self._record(new, weights_path, manifest_bytes)
+
+    def _record(self, new: NewVersion, weights_path: Path, manifest_bytes: bytes) -> ModelVersion:
+        def present() -> bool:
+            return self.blobs.exists(new.weights_sha256) and self.blobs.exists(new.manifest_sha256)
+
+        for _ in range(3):  # a garbage collection may remove an orphaned identical blob between put and record
+            self.blobs.put_file(weights_path)
+            self.blobs.put_bytes(manifest_bytes)
+            try:
+                return self.index.record_version(new, present)[0]
+            except BlobsMissing:
+                continue
+        raise RegistryError(f"could not publish {new.name}: its blobs kept disappearing (concurrent gc?)")
+
+    @staticmethod
+    def _artifact_files(artifact_dir: Path) -> tuple[Path, Path]:
+        if not artifact_dir.is_dir():
+            raise ArtifactError(f"{artifact_dir}: not an artifact directory")
+        weights, manifest = artifact_dir / WEIGHTS_FILE, artifact_dir / MANIFEST_FILE
+        missing = [p.name for p in (weights, manifest) if not p.is_file()]
+        if missing:
+            raise ArtifactError(f"{artifact_dir}: missing {', '.join(missing)}")
+        return weights, manifest
+
+    # -- resolving --------------------------------------------------------------------------------------------
+
+    def resolve(self, ref: str | ModelRef) -> ModelVersion:
+        """The version a reference names; ``ModelNotFound`` names what is missing.
+
+        A bare name resolves through the alias ``default`` when it exists, else to the newest version.
+        """
+        parsed = parse_ref(ref)
+        for _ in range(3):  # an alias may move and its old target be deleted between the two reads
+            version = self._target(parsed)
+            found = self.index.get_version(parsed.name, version)
+            if found is not None:
+                return found
+            if parsed.version is not None:
+                break
+        raise ModelNotFound(self._missing_version(parsed.name, version))
+
+    def _target(self, ref: ModelRef) -> int:
+        if ref.version is not None:
+            return ref.version
+        if ref.alias is not None:
+            target = self.index.alias_target(ref.name, ref.alias)
+            if target is None:
+                known = self._summary(ref.name).aliases
+                hint = f" (aliases: {', '.join(sorted(known))})" if known else " (it has no aliases)"
+                raise ModelNotFound(f"model {ref.name!r} has no alias {ref.alias!r}{hint}")
+            return target
+        target = self.index.alias_target(ref.name, DEFAULT_ALIAS) or self.index.latest_version(ref.name)
+        if target is None:
+            raise ModelNotFound(f"no model named {ref.name!r}")
+        return target
+
+    def _summary(self, name: str) -> ModelSummary:
+        for summary in self.index.list_models():
+            if summary.name == name:
+                return summary
+        raise ModelNotFound(f"no model named {name!r}")
+
+    def _missing_version(self, name: str, version: int) -> str:
+        versions = [v.version for v in self.index.list_versions(name)]
+        if not versions:
+            return f"no model named {name!r}"
+        listed = ", ".join(map(str, versions[-10:]))
+        return f"model {name!r} has no version {version} (versions: {listed})"
+
+    def list_models(self) -> list[ModelSummary]:
+        """Every model with at least one version, by name."""
+        return self.index.list_models()
+
+    def versions(self, name: str) -> list[ModelVersion]:
+        """The versions of ``name``, oldest first; ``ModelNotFound`` when it has none."""
+        found = self.index.list_versions(validate_name(name))
+        if not found:
+            raise ModelNotFound(f"no model named {name!r}")
+        return found
+
+    # -- annotating -------------------------------------------------------------------------------------------
+
+    def set_alias(self, name: str, alias: str, version: int) -> ModelVersion:
+        """Point ``name@alias`` at ``version`` atomically (creating the alias if needed)."""
+        validate_name(name)
+        validate_name(alias, "alias")
+        if self.index.get_version(name, version) is None:
+            raise ModelNotFound(self._missing_version(name, version))
+        self.index.set_alias(name, alias, version)
+        return self.resolve(ModelRef(name, version=version))
+
+    def remove_alias(self, name: str, alias: str) -> int:
+        """Remove ``name@alias``; return the version it pointed to."""
+        return self.index.remove_alias(validate_name(name), validate_name(alias, "alias"))
+
+    def tag(self, ref: str | ModelRef, key: str, value: str) -> ModelVersion:
+        """Set tag ``key`` to ``value`` on the version ``ref`` names."""
+        found = self.resolve(ref)
+        return self.index.update_annotations(found.name, found.version, _check_tags({key: value}), {})
+
+    def add_metrics(self, ref: str | ModelRef, metrics: Mapping[str, float]) -> ModelVersion:
+        """Merge ``metrics`` (for example evaluation returns) into the version ``ref`` names."""
+        found = self.resolve(ref)
+        return self.index.update_annotations(found.name, found.version, {}, _check_metrics(metrics))
+
+    def delete(self, ref: str | ModelRef) -> None:
+        """Delete an exact version ``name:N``; refused while an alias points to it.
+
+        Blobs no other version uses are removed with it; the number is never reused.
+        """
+        parsed = parse_ref(ref)
+        if parsed.version is None:
+            raise RegistryError(f"delete needs an exact version NAME:VERSION, got {str(parsed)!r}")
+        self.index.delete_version(parsed.name, parsed.version, self.blobs.delete)
