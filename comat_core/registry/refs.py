@@ -48,7 +48,8 @@ def validate_name(value: str, what: str = "model name") -> str:
     """
     if not isinstance(value, str) or not _NAME_RE.match(value):
         raise InvalidRequest(
-            f"invalid {what} {value!r}: use letters, digits, '.', '_' and '-', starting with a letter or digit",
+            f"invalid {what} {value!r}: use letters, digits, '.', '_' and '-', "
+            "starting with a letter or digit",
             field=what.replace(" ", "_"),
         )
     return value

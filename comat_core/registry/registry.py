@@ -17,7 +17,14 @@ from pathlib import Path
 from typing import Any
 
 from comat_core.errors import ArtifactError, InvalidRequest, ModelNotFound, RegistryError
-from comat_core.registry.backend import BlobsMissing, BlobStore, IndexStore, ModelSummary, ModelVersion, NewVersion
+from comat_core.registry.backend import (
+    BlobsMissing,
+    BlobStore,
+    IndexStore,
+    ModelSummary,
+    ModelVersion,
+    NewVersion,
+)
 from comat_core.registry.cache import ModelCache
 from comat_core.registry.local_blobs import LocalBlobStore, sha256_file
 from comat_core.registry.refs import DEFAULT_ALIAS, ModelRef, parse_ref, validate_name
@@ -61,10 +68,14 @@ def parse_manifest(data: bytes, source: str) -> dict[str, Any]:
     if not isinstance(manifest, dict):
         raise ArtifactError(f"{source}: manifest must be a JSON object, got {type(manifest).__name__}")
     if manifest.get("format") != ARTIFACT_FORMAT:
-        raise ArtifactError(f"{source}: unknown artifact format {manifest.get('format')!r}, expected {ARTIFACT_FORMAT!r}")
+        raise ArtifactError(
+            f"{source}: unknown artifact format {manifest.get('format')!r}, expected {ARTIFACT_FORMAT!r}"
+        )
     sha = manifest.get("weights_sha256")
     if not (isinstance(sha, str) and len(sha) == 64 and all(c in "0123456789abcdef" for c in sha)):
-        raise ArtifactError(f"{source}: manifest field 'weights_sha256' must be 64 lowercase hex digits, got {sha!r}")
+        raise ArtifactError(
+            f"{source}: manifest field 'weights_sha256' must be 64 lowercase hex digits, got {sha!r}"
+        )
     return manifest
 
 
@@ -72,7 +83,9 @@ def _check_metrics(metrics: Mapping[str, Any]) -> dict[str, float]:
     out = {}
     for key, value in metrics.items():
         if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
-            raise InvalidRequest(f"metric {key!r} must be a finite number, got {value!r}", field=f"metrics.{key}")
+            raise InvalidRequest(
+                f"metric {key!r} must be a finite number, got {value!r}", field=f"metrics.{key}"
+            )
         out[str(key)] = float(value)
     return out
 
@@ -96,7 +109,7 @@ class Registry:
         self.loader: Loader = loader or _artifact_loader
         self.cache: ModelCache[Any] = ModelCache(cache_size)
 
-    # -- publishing -------------------------------------------------------------------------------------------
+    # -- publishing --
 
     def publish(
         self,
@@ -121,13 +134,21 @@ class Registry:
         weights_sha, weights_size = sha256_file(weights_path)
         if weights_sha != manifest["weights_sha256"]:
             raise ArtifactError(
-                f"{weights_path}: the weights hash to {weights_sha} but the manifest says {manifest['weights_sha256']}"
+                f"{weights_path}: the weights hash to {weights_sha} "
+                f"but the manifest says {manifest['weights_sha256']}"
             )
-        manifest_metrics = {k: v for k, v in (manifest.get("metrics") or {}).items() if isinstance(v, int | float)}
+        manifest_metrics = {
+            k: v for k, v in (manifest.get("metrics") or {}).items() if isinstance(v, int | float)
+        }
         new = NewVersion(
-            name=name, weights_sha256=weights_sha, manifest_sha256=hashlib.sha256(manifest_bytes).hexdigest(),
-            weights_size=weights_size, created_at=time.time(), aliases=alias_list,
-            tags=_check_tags(tags or {}), metrics=_check_metrics({**manifest_metrics, **(metrics or {})}),
+            name=name,
+            weights_sha256=weights_sha,
+            manifest_sha256=hashlib.sha256(manifest_bytes).hexdigest(),
+            weights_size=weights_size,
+            created_at=time.time(),
+            aliases=alias_list,
+            tags=_check_tags(tags or {}),
+            metrics=_check_metrics({**manifest_metrics, **(metrics or {})}),
         )
         return self._record(new, weights_path, manifest_bytes)
 
@@ -135,7 +156,9 @@ class Registry:
         def present() -> bool:
             return self.blobs.exists(new.weights_sha256) and self.blobs.exists(new.manifest_sha256)
 
-        for _ in range(3):  # a garbage collection may remove an orphaned identical blob between put and record
+        for _ in range(
+            3
+        ):  # a garbage collection may remove an orphaned identical blob between put and record
             self.blobs.put_file(weights_path)
             self.blobs.put_bytes(manifest_bytes)
             try:
@@ -154,7 +177,7 @@ class Registry:
             raise ArtifactError(f"{artifact_dir}: missing {', '.join(missing)}")
         return weights, manifest
 
-    # -- resolving --------------------------------------------------------------------------------------------
+    # -- resolving --
 
     def resolve(self, ref: str | ModelRef) -> ModelVersion:
         """The version a reference names; ``ModelNotFound`` names what is missing.
@@ -210,7 +233,7 @@ class Registry:
             raise ModelNotFound(f"no model named {name!r}")
         return found
 
-    # -- annotating -------------------------------------------------------------------------------------------
+    # -- annotating --
 
     def set_alias(self, name: str, alias: str, version: int) -> ModelVersion:
         """Point ``name@alias`` at ``version`` atomically (creating the alias if needed)."""
@@ -244,3 +267,120 @@ class Registry:
         if parsed.version is None:
             raise RegistryError(f"delete needs an exact version NAME:VERSION, got {str(parsed)!r}")
         self.index.delete_version(parsed.name, parsed.version, self.blobs.delete)
+
+    # -- reading and loading --
+
+    def _read_verified(self, key: str, what: str, owner: str) -> bytes:
+        data = self.blobs.read(key)
+        actual = hashlib.sha256(data).hexdigest()
+        if actual != key:
+            raise ArtifactError(
+                f"{owner}: the {what} blob {key} is corrupt (its bytes hash to {actual}); "
+                "restore it from a copy of the artifact or delete this version"
+            )
+        return data
+
+    def manifest(self, ref: str | ModelRef) -> dict[str, Any]:
+        """The verified JSON manifest of the version ``ref`` names."""
+        found = self.resolve(ref)
+        data = self._read_verified(found.manifest_sha256, "manifest", found.ref)
+        return parse_manifest(data, found.ref)
+
+    def read_artifact(self, ref: str | ModelRef) -> tuple[ModelVersion, dict[str, Any], bytes]:
+        """The version, its manifest and its weights' bytes, every hash verified."""
+        found = self.resolve(ref)
+        return (found, *self._read_version(found))
+
+    def _read_version(self, found: ModelVersion) -> tuple[dict[str, Any], bytes]:
+        manifest = parse_manifest(
+            self._read_verified(found.manifest_sha256, "manifest", found.ref), found.ref
+        )
+        weights = self._read_verified(found.weights_sha256, "weights", found.ref)
+        if manifest["weights_sha256"] != found.weights_sha256:
+            raise ArtifactError(
+                f"{found.ref}: manifest names weights {manifest['weights_sha256']}, "
+                f"the index {found.weights_sha256}"
+            )
+        return manifest, weights
+
+    def export(self, ref: str | ModelRef, dest: str | Path) -> Path:
+        """Write the version back out as an artifact directory ``dest`` (created; must not hold one)."""
+        found = self.resolve(ref)
+        _, weights = self._read_version(found)
+        out = Path(dest)
+        out.mkdir(parents=True, exist_ok=True)
+        if (out / WEIGHTS_FILE).exists() or (out / MANIFEST_FILE).exists():
+            raise RegistryError(f"{out} already holds an artifact")
+        (out / WEIGHTS_FILE).write_bytes(weights)
+        (out / MANIFEST_FILE).write_bytes(self._read_verified(found.manifest_sha256, "manifest", found.ref))
+        return out
+
+    def load(self, ref: str | ModelRef, device: str = "cpu") -> Any:
+        """The loaded model (``comat_core.artifact.LoadedModel``) for ``ref``, through the cache.
+
+        The first load of some content on a device reads and verifies both blobs; later loads of any version
+        with the same content are served from memory.
+        """
+        found = self.resolve(ref)
+
+        def build() -> Any:
+            manifest, weights = self._read_version(found)
+            return self.loader(manifest, weights, device)
+
+        return self.cache.get((found.content_key, device), build)
+
+    # -- maintenance --
+
+    def verify(self) -> list[str]:
+        """Re-hash every blob a version uses and check the index; return the problems (empty when healthy).
+
+        Leftovers of interrupted publishes (temporary files, unreferenced blobs) are not problems: they are
+        invisible to readers and :meth:`gc` removes them.
+        """
+        problems = self.index.check()
+        checked: dict[str, str | None] = {}
+        for mv in self.index.list_versions():
+            for key, what in ((mv.weights_sha256, "weights"), (mv.manifest_sha256, "manifest")):
+                if key not in checked:
+                    checked[key] = self._blob_problem(key, what)
+                if checked[key] is not None:
+                    problems.append(f"{mv.ref}: {checked[key]}")
+            if checked[mv.manifest_sha256] is None:
+                problems += self._manifest_problems(mv)
+        return problems
+
+    def _blob_problem(self, key: str, what: str) -> str | None:
+        if not self.blobs.exists(key):
+            return f"{what} blob {key} is missing"
+        actual = hashlib.sha256(self.blobs.read(key)).hexdigest()
+        return None if actual == key else f"{what} blob {key} is corrupt (its bytes hash to {actual})"
+
+    def _manifest_problems(self, mv: ModelVersion) -> list[str]:
+        try:
+            manifest = parse_manifest(self.blobs.read(mv.manifest_sha256), mv.ref)
+        except ArtifactError as exc:
+            return [str(exc)]
+        if manifest["weights_sha256"] != mv.weights_sha256:
+            return [
+                f"{mv.ref}: manifest names weights {manifest['weights_sha256']}, "
+                    f"the index {mv.weights_sha256}"
+            ]
+        return []
+
+    def gc(self, older_than_s: float = 3600.0) -> list[str]:
+        """Remove unreferenced blobs and partial writes older than ``older_than_s``; return their names.
+
+        The age limit keeps the blobs of a publish that is in flight (written, not yet recorded).
+        """
+        removed = self.blobs.sweep_partial(older_than_s)
+        cutoff = time.time() - older_than_s
+
+        def collect(referenced: set[str]) -> None:
+            stale = [
+                k for k, mtime in self.blobs.list_blobs().items() if k not in referenced and mtime <= cutoff
+            ]
+            self.blobs.delete(stale)
+            removed.extend(stale)
+
+        self.index.collect(collect)
+        return removed

@@ -66,7 +66,8 @@ class SQLiteIndex(IndexStore):
                 for statement in filter(str.strip, _SCHEMA.split(";")):
                     conn.execute(statement)
                 conn.execute(
-                    "INSERT OR IGNORE INTO meta (key, value) VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),)
+                    "INSERT OR IGNORE INTO meta (key, value) VALUES ('schema_version', ?)",
+                    (str(SCHEMA_VERSION),),
                 )
         finally:
             conn.close()
@@ -102,7 +103,7 @@ class SQLiteIndex(IndexStore):
         finally:
             conn.close()
 
-    # -- rows -------------------------------------------------------------------------------------------------
+    # -- rows --
 
     @staticmethod
     def _aliases_of(conn: sqlite3.Connection, name: str, version: int) -> tuple[str, ...]:
@@ -114,9 +115,15 @@ class SQLiteIndex(IndexStore):
     def _version_from_row(self, conn: sqlite3.Connection, row: tuple) -> ModelVersion:
         name, version, w_sha, m_sha, size, created, tags, metrics = row
         return ModelVersion(
-            name=name, version=version, weights_sha256=w_sha, manifest_sha256=m_sha, weights_size=size,
-            created_at=created, aliases=self._aliases_of(conn, name, version),
-            tags=json.loads(tags), metrics=json.loads(metrics),
+            name=name,
+            version=version,
+            weights_sha256=w_sha,
+            manifest_sha256=m_sha,
+            weights_size=size,
+            created_at=created,
+            aliases=self._aliases_of(conn, name, version),
+            tags=json.loads(tags),
+            metrics=json.loads(metrics),
         )
 
     def _get(self, conn: sqlite3.Connection, name: str, version: int) -> ModelVersion | None:
@@ -131,7 +138,7 @@ class SQLiteIndex(IndexStore):
             raise ModelNotFound(f"model {name!r} has no version {version}")
         return found
 
-    # -- writes -----------------------------------------------------------------------------------------------
+    # -- writes --
 
     def record_version(self, new: NewVersion, blobs_present: Callable[[], bool]) -> tuple[ModelVersion, bool]:
         """See :meth:`IndexStore.record_version`."""
@@ -167,7 +174,11 @@ class SQLiteIndex(IndexStore):
         return version
 
     def _annotate(
-        self, conn: sqlite3.Connection, name: str, version: int, tags: Mapping[str, str],
+        self,
+        conn: sqlite3.Connection,
+        name: str,
+        version: int,
+        tags: Mapping[str, str],
         metrics: Mapping[str, float],
     ) -> None:
         row = conn.execute(
@@ -179,18 +190,28 @@ class SQLiteIndex(IndexStore):
         merged_metrics = {**json.loads(row[1]), **metrics}
         conn.execute(
             "UPDATE versions SET tags = ?, metrics = ? WHERE name = ? AND version = ?",
-            (json.dumps(merged_tags, sort_keys=True), json.dumps(merged_metrics, sort_keys=True), name, version),
+            (
+                json.dumps(merged_tags, sort_keys=True),
+                json.dumps(merged_metrics, sort_keys=True),
+                name,
+                version,
+            ),
         )
 
     @staticmethod
     def _point(conn: sqlite3.Connection, name: str, alias: str, version: int, now: float) -> int | None:
-        exists = conn.execute("SELECT 1 FROM versions WHERE name = ? AND version = ?", (name, version)).fetchone()
+        exists = conn.execute(
+            "SELECT 1 FROM versions WHERE name = ? AND version = ?", (name, version)
+        ).fetchone()
         if exists is None:
             raise ModelNotFound(f"model {name!r} has no version {version}")
-        row = conn.execute("SELECT version FROM aliases WHERE name = ? AND alias = ?", (name, alias)).fetchone()
+        row = conn.execute(
+            "SELECT version FROM aliases WHERE name = ? AND alias = ?", (name, alias)
+        ).fetchone()
         conn.execute(
             "INSERT INTO aliases (name, alias, version, updated_at) VALUES (?, ?, ?, ?)"
-            " ON CONFLICT (name, alias) DO UPDATE SET version = excluded.version, updated_at = excluded.updated_at",
+            " ON CONFLICT (name, alias) DO UPDATE"
+            " SET version = excluded.version, updated_at = excluded.updated_at",
             (name, alias, version, now),
         )
         return None if row is None else int(row[0])
@@ -203,7 +224,9 @@ class SQLiteIndex(IndexStore):
     def remove_alias(self, name: str, alias: str) -> int:
         """See :meth:`IndexStore.remove_alias`."""
         with self._write() as conn:
-            row = conn.execute("SELECT version FROM aliases WHERE name = ? AND alias = ?", (name, alias)).fetchone()
+            row = conn.execute(
+                "SELECT version FROM aliases WHERE name = ? AND alias = ?", (name, alias)
+            ).fetchone()
             if row is None:
                 raise ModelNotFound(f"model {name!r} has no alias {alias!r}")
             conn.execute("DELETE FROM aliases WHERE name = ? AND alias = ?", (name, alias))
@@ -235,7 +258,7 @@ class SQLiteIndex(IndexStore):
         with self._write() as conn:
             collect_blobs(self._referenced(conn))
 
-    # -- reads ------------------------------------------------------------------------------------------------
+    # -- reads --
 
     @staticmethod
     def _referenced(conn: sqlite3.Connection) -> set[str]:
@@ -255,7 +278,9 @@ class SQLiteIndex(IndexStore):
     def alias_target(self, name: str, alias: str) -> int | None:
         """See :meth:`IndexStore.alias_target`."""
         with self._read() as conn:
-            row = conn.execute("SELECT version FROM aliases WHERE name = ? AND alias = ?", (name, alias)).fetchone()
+            row = conn.execute(
+                "SELECT version FROM aliases WHERE name = ? AND alias = ?", (name, alias)
+            ).fetchone()
             return None if row is None else int(row[0])
 
     def latest_version(self, name: str) -> int | None:
@@ -281,7 +306,9 @@ class SQLiteIndex(IndexStore):
         """See :meth:`IndexStore.list_versions`."""
         where, params = ("WHERE name = ?", (name,)) if name is not None else ("", ())
         with self._read() as conn:
-            rows = conn.execute(f"SELECT {_VERSION_COLS} FROM versions {where} ORDER BY name, version", params)
+            rows = conn.execute(
+                f"SELECT {_VERSION_COLS} FROM versions {where} ORDER BY name, version", params
+            )
             return [self._version_from_row(conn, row) for row in rows.fetchall()]
 
     def check(self) -> list[str]:
@@ -290,5 +317,7 @@ class SQLiteIndex(IndexStore):
             integrity = [r[0] for r in conn.execute("PRAGMA integrity_check").fetchall()]
             dangling = conn.execute("PRAGMA foreign_key_check").fetchall()
         problems = [f"index: {msg}" for msg in integrity if msg != "ok"]
-        problems += [f"index: table {row[0]} row {row[1]} refers to a missing {row[2]} row" for row in dangling]
+        problems += [
+            f"index: table {row[0]} row {row[1]} refers to a missing {row[2]} row" for row in dangling
+        ]
         return problems
