@@ -16,6 +16,7 @@ from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
+from comat_core.config import EnvSpec, ModelConfig
 from comat_core.errors import ArtifactError, InvalidRequest, ModelNotFound, RegistryError
 from comat_core.registry.backend import (
     BlobsMissing,
@@ -30,9 +31,12 @@ from comat_core.registry.local_blobs import LocalBlobStore, sha256_file
 from comat_core.registry.refs import DEFAULT_ALIAS, ModelRef, parse_ref, validate_name
 from comat_core.registry.sqlite_index import SQLiteIndex
 
+# These mirror comat_core.artifact, which is not imported here: it pulls in torch, which publishing,
+# resolving and verifying never need.
 WEIGHTS_FILE = "model.safetensors"
 MANIFEST_FILE = "manifest.json"
 ARTIFACT_FORMAT = "comat.artifact/1"
+REQUIRED_KEYS = ("format", "model_config", "tokenizer", "env_spec", "weights_sha256")
 
 Loader = Callable[[dict[str, Any], bytes, str], Any]
 """Builds a loaded model from a verified manifest, the weights' bytes and a device name."""
@@ -71,6 +75,14 @@ def parse_manifest(data: bytes, source: str) -> dict[str, Any]:
         raise ArtifactError(
             f"{source}: unknown artifact format {manifest.get('format')!r}, expected {ARTIFACT_FORMAT!r}"
         )
+    missing = [k for k in REQUIRED_KEYS if k not in manifest]
+    if missing:
+        raise ArtifactError(f"{source}: manifest is missing key(s) {missing}")
+    try:
+        ModelConfig.from_dict(manifest["model_config"])
+        EnvSpec.from_dict(manifest["env_spec"])
+    except (TypeError, ValueError) as exc:
+        raise ArtifactError(f"{source}: invalid model_config or env_spec ({exc})") from None
     sha = manifest.get("weights_sha256")
     if not (isinstance(sha, str) and len(sha) == 64 and all(c in "0123456789abcdef" for c in sha)):
         raise ArtifactError(
