@@ -25,7 +25,14 @@ def _console() -> Console:
 
 
 def _when(ts: float) -> str:
-    return datetime.fromtimestamp(ts, UTC).strftime("%Y-%m-%d %H:%M:%S UTC")
+    return datetime.fromtimestamp(ts, UTC).strftime("%Y-%m-%d %H:%M")
+
+
+def _size(n_bytes: int) -> str:
+    for unit, scale in (("GB", 1e9), ("MB", 1e6), ("kB", 1e3)):
+        if n_bytes >= scale:
+            return f"{n_bytes / scale:.1f} {unit}"
+    return f"{n_bytes} B"
 
 
 def _key_value(text: str) -> tuple[str, str]:
@@ -54,7 +61,7 @@ def cmd_list(args: argparse.Namespace) -> int:
         print("the registry is empty; publish an artifact with 'comat registry publish DIR --name NAME'")
         return 0
     table = Table(title="models")
-    for col in ("name", "versions", "latest", "aliases", "updated"):
+    for col in ("name", "versions", "latest", "aliases", "updated (UTC)"):
         table.add_column(col)
     for m in models:
         aliases = ", ".join(f"@{a}={v}" for a, v in sorted(m.aliases.items()))
@@ -65,16 +72,16 @@ def cmd_list(args: argparse.Namespace) -> int:
 
 def _versions_table(name: str, versions: list[ModelVersion]) -> Table:
     table = Table(title=f"versions of {name}")
-    for col in ("version", "aliases", "created", "size", "weights sha256", "tags", "metrics"):
-        table.add_column(col)
+    for col in ("version", "aliases", "created (UTC)", "size", "weights", "tags", "metrics"):
+        table.add_column(col, no_wrap=col in ("version", "created (UTC)", "size", "weights"))
     for v in versions:
         aliases = ", ".join(f"@{a}" for a in v.aliases)
         table.add_row(
             str(v.version),
             aliases,
             _when(v.created_at),
-            f"{v.weights_size / 1e6:.2f} MB",
-            v.weights_sha256[:12],
+            _size(v.weights_size),
+            v.weights_sha256[:10],
             _fmt_tags(v.tags),
             _fmt_metrics(v.metrics),
         )
@@ -90,7 +97,7 @@ def _detail_table(found: ModelVersion, manifest: dict[str, Any]) -> Table:
     dataset = manifest.get("dataset") or {}
     rows = [
         ("aliases", ", ".join(f"@{a}" for a in found.aliases) or "-"),
-        ("created", _when(found.created_at)),
+        ("created", f"{_when(found.created_at)} UTC"),
         (
             "env",
             f"{env.get('name')} ({env.get('n_agents')} agents, obs {env.get('obs_dim')}, "
@@ -102,7 +109,7 @@ def _detail_table(found: ModelVersion, manifest: dict[str, Any]) -> Table:
             f"context {cfg.get('context')}, T_p {cfg.get('context_len')}, T_h {cfg.get('horizon')}",
         ),
         ("dataset", f"{dataset.get('name', '-')} {str(dataset.get('sha256', ''))[:12]}"),
-        ("weights", f"{found.weights_sha256} ({found.weights_size} bytes)"),
+        ("weights", f"{found.weights_sha256} ({_size(found.weights_size)})"),
         ("manifest", found.manifest_sha256),
         ("tags", _fmt_tags(found.tags) or "-"),
         ("metrics", _fmt_metrics(found.metrics) or "-"),
