@@ -160,8 +160,11 @@ class BlobStore(abc.ABC):
     """Immutable content-addressed bytes, keyed by their sha256."""
 
     @abc.abstractmethod
-    def put_file(self, path: Path) -> tuple[str, int]:
-        """Store a file's bytes durably; return ``(sha256, size)``."""
+    def put_file(self, path: Path, sha256: str | None = None) -> tuple[str, int]:
+        """Store a file's bytes durably; return ``(sha256, size)``.
+
+        ``sha256``, when the caller already knows it, lets a store skip the copy if that blob is intact.
+        """
 
     @abc.abstractmethod
     def put_bytes(self, data: bytes) -> str:

@@ -66,8 +66,10 @@ class LocalBlobStore(BlobStore):
         os.replace(tmp, self.root / key)
         fsync_dir(self.root)
 
-    def put_file(self, path: Path) -> tuple[str, int]:
+    def put_file(self, path: Path, sha256: str | None = None) -> tuple[str, int]:
         """Copy a file in while hashing it; an intact blob already stored under the same hash is kept."""
+        if sha256 is not None and _is_key(sha256) and self._intact(sha256):
+            return sha256, path.stat().st_size
         fd, tmp_name = tempfile.mkstemp(prefix=_TMP_PREFIX, dir=self.root)
         tmp = Path(tmp_name)
         try:

@@ -171,7 +171,7 @@ class Registry:
         for _ in range(
             3
         ):  # a garbage collection may remove an orphaned identical blob between put and record
-            self.blobs.put_file(weights_path)
+            self.blobs.put_file(weights_path, new.weights_sha256)
             self.blobs.put_bytes(manifest_bytes)
             try:
                 return self.index.record_version(new, present)[0]
