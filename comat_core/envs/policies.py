@@ -126,7 +126,7 @@ class MLPPolicy:
 
     @classmethod
     def load(cls, stem: str | os.PathLike[str]) -> MLPPolicy:
-        """Read a policy from ``<stem>.safetensors`` + ``<stem>.json`` (raise ComatError naming what is wrong)."""
+        """Read ``<stem>.safetensors`` + ``<stem>.json``; raise ComatError naming what is wrong."""
         from safetensors import SafetensorError
         from safetensors.numpy import load_file
 
@@ -144,7 +144,8 @@ class MLPPolicy:
             raise ComatError(f"{meta_path}: expected format {FORMAT!r}")
         try:
             layers = [
-                (tensors[f"layers.{i}.weight"], tensors[f"layers.{i}.bias"]) for i in range(int(meta["n_layers"]))
+                (tensors[f"layers.{i}.weight"], tensors[f"layers.{i}.bias"])
+                for i in range(int(meta["n_layers"]))
             ]
             return cls(
                 layers=layers,

@@ -1,7 +1,7 @@
 """(Re)train the MuJoCo behaviour policies with stable-baselines3 PPO and export them as safetensors + JSON.
 
-One run trains a single-agent policy (for example ``HalfCheetah-v5``, the task 2-halfcheetah splits between its
-agents), and along the way:
+One run trains a single-agent policy (for example ``HalfCheetah-v5``, the robot 2-halfcheetah splits
+between its agents), and along the way:
 
 * evaluates it every ``eval_every`` steps with our own numpy forward (so the exported file is what is tested),
 * keeps ``n_snapshots`` policy snapshots and the raw transitions the learner saw until it first reaches
@@ -73,10 +73,8 @@ def parse_args(argv: list[str] | None = None) -> Args:
 def export_policy(model: Any, venv: Any, info: dict[str, Any]) -> MLPPolicy:
     """Turn an SB3 PPO MlpPolicy and its VecNormalize statistics into our :class:`MLPPolicy`."""
     sd = {k: v.detach().cpu().numpy().astype(np.float32) for k, v in model.policy.state_dict().items()}
-    linear = sorted(
-        {k.rsplit(".", 1)[0] for k in sd if k.startswith("mlp_extractor.policy_net.")},
-        key=lambda k: int(k.rsplit(".", 1)[1]),
-    ) + ["action_net"]
+    hidden = {k.rsplit(".", 1)[0] for k in sd if k.startswith("mlp_extractor.policy_net.")}
+    linear = [*sorted(hidden, key=lambda k: int(k.rsplit(".", 1)[1])), "action_net"]
     layers = [(sd[f"{k}.weight"], sd[f"{k}.bias"]) for k in linear]
     return MLPPolicy(
         layers=layers,
@@ -112,41 +110,47 @@ class Recorder:
     def __init__(self) -> None:
         self.on = True
         self.done_episodes: list[dict[str, np.ndarray]] = []
-        self._current: list[tuple[np.ndarray, np.ndarray, float, bool, bool]] = []
+        self._current: dict[int, list[tuple[np.ndarray, np.ndarray, float, bool, bool]]] = {}
 
     def wrap(self, env: Any) -> Any:
         import gymnasium as gym
 
-        recorder = self
+        recorder, slot = self, len(self._current)
+        self._current[slot] = []
 
-        class _Recording(gym.Wrapper):  # type: ignore[misc]
+        class _Recording(gym.Wrapper):
             def reset(self, **kwargs: Any) -> Any:
                 obs, info = self.env.reset(**kwargs)
-                recorder._current = []
+                recorder._current[slot] = []
                 self._last = obs
                 return obs, info
 
             def step(self, action: Any) -> Any:
                 obs, reward, terminated, truncated, info = self.env.step(action)
                 if recorder.on:
-                    recorder.add(self._last, action, float(reward), bool(terminated), bool(truncated))
+                    recorder.add(slot, self._last, action, float(reward), bool(terminated), bool(truncated))
                 self._last = obs
                 return obs, reward, terminated, truncated, info
 
         return _Recording(env)
 
-    def add(self, obs: np.ndarray, action: np.ndarray, reward: float, term: bool, trunc: bool) -> None:
-        self._current.append((np.asarray(obs, np.float32), np.asarray(action, np.float32), reward, term, trunc))
+    def add(
+        self, slot: int, obs: np.ndarray, action: np.ndarray, reward: float, term: bool, trunc: bool
+    ) -> None:
+        """Append one transition of environment ``slot``; a finished episode moves to ``done_episodes``."""
+        steps = self._current[slot]
+        steps.append((np.asarray(obs, np.float32), np.asarray(action, np.float32), reward, term, trunc))
         if term or trunc:
-            steps = self._current
-            self._current = []
-            self.done_episodes.append({
-                "observations": np.stack([s[0] for s in steps]),
-                "actions": np.stack([s[1] for s in steps]),
-                "rewards": np.asarray([s[2] for s in steps], np.float32),
-                "terminals": np.asarray([s[3] for s in steps], bool),
-                "truncations": np.asarray([s[4] for s in steps], bool),
-            })
+            self._current[slot] = []
+            self.done_episodes.append(
+                {
+                    "observations": np.stack([s[0] for s in steps]),
+                    "actions": np.stack([s[1] for s in steps]),
+                    "rewards": np.asarray([s[2] for s in steps], np.float32),
+                    "terminals": np.asarray([s[3] for s in steps], bool),
+                    "truncations": np.asarray([s[4] for s in steps], bool),
+                }
+            )
 
     def flush(self, folder: Path, index: int) -> int:
         """Write the finished episodes to ``folder/chunk_<index>.npz``; returns how many were written."""
@@ -156,7 +160,7 @@ class Recorder:
         eps = self.done_episodes
         self.done_episodes = []
         arrays = {k: np.concatenate([e[k] for e in eps]) for k in eps[0]}
-        np.savez_compressed(folder / f"chunk_{index:05d}.npz", **arrays)
+        np.savez_compressed(folder / f"chunk_{index:05d}.npz", allow_pickle=False, **arrays)
         return len(eps)
 
 
@@ -171,9 +175,12 @@ def save_checkpoint(run_dir: Path, model: Any, venv: Any, state: dict[str, Any])
             tensors[f"opt.{idx}.{key}"] = val.detach().cpu().reshape(-1).contiguous()
     save_file(tensors, str(run_dir / f"{CHECKPOINT}.safetensors.tmp"))
     stats = {
-        "obs_mean": venv.obs_rms.mean.tolist(), "obs_var": venv.obs_rms.var.tolist(),
-        "obs_count": float(venv.obs_rms.count), "ret_mean": float(venv.ret_rms.mean),
-        "ret_var": float(venv.ret_rms.var), "ret_count": float(venv.ret_rms.count),
+        "obs_mean": venv.obs_rms.mean.tolist(),
+        "obs_var": venv.obs_rms.var.tolist(),
+        "obs_count": float(venv.obs_rms.count),
+        "ret_mean": float(venv.ret_rms.mean),
+        "ret_var": float(venv.ret_rms.var),
+        "ret_count": float(venv.ret_rms.count),
     }
     payload = {"state": state, "vecnormalize": stats, "param_groups": opt["param_groups"]}
     (run_dir / f"{CHECKPOINT}.json.tmp").write_text(json.dumps(payload))
@@ -193,8 +200,8 @@ def load_checkpoint(run_dir: Path, model: Any, venv: Any) -> dict[str, Any] | No
     opt_state: dict[int, dict[str, Any]] = {}
     for key, val in tensors.items():
         if key.startswith("opt."):
-            _, idx, name = key.split(".", 2)
-            opt_state.setdefault(int(idx), {})[name] = val.reshape(()) if name == "step" else val
+            _, index, name = key.split(".", 2)
+            opt_state.setdefault(int(index), {})[name] = val.reshape(()) if name == "step" else val
     shapes = [p.shape for group in model.policy.optimizer.param_groups for p in group["params"]]
     for idx, st in opt_state.items():
         for name in ("exp_avg", "exp_avg_sq"):
@@ -217,18 +224,28 @@ def build(args: Args) -> tuple[Any, Any, Recorder]:
     from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
     recorder = Recorder()
-    venv = DummyVecEnv([lambda: recorder.wrap(gym.make(args.env_id)) for _ in range(args.n_envs)])
-    venv.seed(args.seed)
-    venv = VecNormalize(venv, norm_obs=True, norm_reward=True, clip_obs=10.0, gamma=args.gamma)
+    inner = DummyVecEnv([lambda: recorder.wrap(gym.make(args.env_id)) for _ in range(args.n_envs)])
+    inner.seed(args.seed)
+    venv = VecNormalize(inner, norm_obs=True, norm_reward=True, clip_obs=10.0, gamma=args.gamma)
     policy_kwargs = {
         "net_arch": {"pi": [args.hidden, args.hidden], "vf": [args.hidden, args.hidden]},
         "activation_fn": torch.nn.ReLU,
         "log_std_init": args.log_std_init,
     }
     model = PPO(
-        "MlpPolicy", venv, learning_rate=args.learning_rate, n_steps=args.n_steps, batch_size=args.batch_size,
-        n_epochs=args.n_epochs, gamma=args.gamma, gae_lambda=args.gae_lambda, clip_range=args.clip_range,
-        policy_kwargs=policy_kwargs, seed=args.seed, device="cpu", verbose=0,
+        "MlpPolicy",
+        venv,
+        learning_rate=args.learning_rate,
+        n_steps=args.n_steps,
+        batch_size=args.batch_size,
+        n_epochs=args.n_epochs,
+        gamma=args.gamma,
+        gae_lambda=args.gae_lambda,
+        clip_range=args.clip_range,
+        policy_kwargs=policy_kwargs,
+        seed=args.seed,
+        device="cpu",
+        verbose=0,
     )
     return model, venv, recorder
 
@@ -249,10 +266,20 @@ def run(args: Args) -> None:
     export = Path(args.export_dir) if args.export_dir else policies_dir()
     model, venv, recorder = build(args)
     state = load_checkpoint(run_dir, model, venv) or {
-        "timesteps": 0, "minutes": 0.0, "medium_at": None, "best_expert": -np.inf, "chunks": 0, "snapshots": [],
+        "timesteps": 0,
+        "minutes": 0.0,
+        "medium_at": None,
+        "best_expert": -np.inf,
+        "chunks": 0,
+        "snapshots": [],
     }
     recorder.on = state["medium_at"] is None
-    base_info = {"algo": "PPO", "env_id": args.env_id, "sb3": stable_baselines3.__version__, "args": asdict(args)}
+    base_info = {
+        "algo": "PPO",
+        "env_id": args.env_id,
+        "sb3": stable_baselines3.__version__,
+        "args": asdict(args),
+    }
     start = time.monotonic() - 60.0 * state["minutes"]
     while (time.monotonic() - start) / 60.0 < args.max_minutes:
         model.learn(args.eval_every, reset_num_timesteps=False, progress_bar=False)
@@ -263,7 +290,13 @@ def run(args: Args) -> None:
 
 
 def step_evaluation(
-    args: Args, model: Any, venv: Any, recorder: Recorder, state: dict[str, Any], export: Path, run_dir: Path,
+    args: Args,
+    model: Any,
+    venv: Any,
+    recorder: Recorder,
+    state: dict[str, Any],
+    export: Path,
+    run_dir: Path,
     base_info: dict[str, Any],
 ) -> None:
     """Evaluate, record, snapshot and export after one training chunk."""
@@ -284,7 +317,9 @@ def step_evaluation(
             policy.save(export / f"{args.name}-medium")
             state["medium_at"] = state["timesteps"]
             recorder.on = False
-            ship_snapshots(run_dir, state["snapshots"], export / f"{args.name}-medium-replay", args.n_snapshots)
+            ship_snapshots(
+                run_dir, state["snapshots"], export / f"{args.name}-medium-replay", args.n_snapshots
+            )
     elif sto > state["best_expert"]:
         state["best_expert"] = sto
         policy.save(export / f"{args.name}-expert")

@@ -1,0 +1,212 @@
+"""Rebuild offline datasets deterministically from the shipped behaviour policies.
+
+Quality levels (D4RL's for MuJoCo, OG-MARL's for the SMAC-style tasks):
+
+* ``random``: uniform random actions.
+* ``medium`` / ``expert``: episodes sampled from the shipped ``<env>-medium`` / ``<env>-expert`` policy.
+* ``medium-replay``: episodes sampled, in equal shares, from the policy snapshots saved along the medium
+  policy's training run (``<env>-medium-replay/``), oldest first: what the learner saw on its way to medium.
+* ``medium-expert``: the medium episodes followed by as many expert episodes.
+* ``good`` / ``medium`` / ``poor`` (SMAX): SMAX's heuristic policy taking a uniformly random legal action with
+  probability 0, 0.25 and 0.5 (see :data:`SMAX_RANDOM_PROB`).
+
+Episode ``i`` of a build with seed ``s`` resets the simulator with ``s * 1_000_003 + i`` and draws its actions
+from ``numpy.random.default_rng([s, i, part])``, so the same arguments give the same arrays and sha256.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from comat_core.config import EnvSpec
+from comat_core.data.dataset import MultiAgentDataset
+from comat_core.envs.base import MultiAgentEnv
+from comat_core.envs.mamujoco import MaMuJoCoEnv
+from comat_core.envs.policies import MLPPolicy, load_shipped_policy, policies_dir
+from comat_core.envs.registry import make_env, task_info
+from comat_core.envs.scores import has_references, normalized_score
+from comat_core.envs.smax import SMAXEnv
+from comat_core.errors import ComatError
+
+SMAX_RANDOM_PROB = {"good": 0.0, "medium": 0.25, "poor": 0.5}
+ActFn = Callable[[MultiAgentEnv, np.random.Generator], np.ndarray]
+
+
+@dataclass
+class Episode:
+    """One episode's arrays, time-major."""
+
+    observations: list[np.ndarray] = field(default_factory=list)
+    actions: list[np.ndarray] = field(default_factory=list)
+    rewards: list[float] = field(default_factory=list)
+    legals: list[np.ndarray] = field(default_factory=list)
+    states: list[np.ndarray] = field(default_factory=list)
+    terminated: bool = False
+    truncated: bool = False
+    won: bool = False
+
+
+def run_episode(env: MultiAgentEnv, act: ActFn, reset_seed: int, rng: np.random.Generator) -> Episode:
+    """Play one episode with ``act(env, rng)`` choosing each step's actions."""
+    ep = Episode()
+    obs = env.reset(seed=reset_seed)
+    while True:
+        legal, state = env.legal_actions(), env.state()
+        actions = act(env, rng)
+        step = env.step(actions)
+        ep.observations.append(obs)
+        ep.actions.append(np.asarray(actions))
+        ep.rewards.append(step.reward)
+        if legal is not None:
+            ep.legals.append(legal)
+        if state is not None:
+            ep.states.append(state)
+        obs = step.observations
+        if step.terminated or step.truncated:
+            ep.terminated, ep.truncated = step.terminated, step.truncated
+            ep.won = bool(step.info.get("won", False))
+            return ep
+
+
+def policy_actor(policy: MLPPolicy, stochastic: bool = True) -> ActFn:
+    """Drive a MaMuJoCo task with a single-agent policy through the exact global -> local action map."""
+
+    def act(env: MultiAgentEnv, rng: np.random.Generator) -> np.ndarray:
+        if not isinstance(env, MaMuJoCoEnv):
+            raise ComatError(f"a single-agent MuJoCo policy cannot drive {env.spec.name}")
+        global_action = policy.act(env.state(), rng if stochastic else None)
+        return env.global_to_local_action(global_action)
+
+    return act
+
+
+def random_actor(env: MultiAgentEnv, rng: np.random.Generator) -> np.ndarray:
+    """Uniform random continuous actions in the task's bounds."""
+    spec = env.spec
+    return rng.uniform(spec.action_low, spec.action_high, (spec.n_agents, spec.act_dim)).astype(np.float32)
+
+
+def smax_actor(random_prob: float) -> ActFn:
+    """SMAX's heuristic policy, each agent acting uniformly at random (legally) with ``random_prob``."""
+
+    def act(env: MultiAgentEnv, rng: np.random.Generator) -> np.ndarray:
+        if not isinstance(env, SMAXEnv):
+            raise ComatError(f"SMAX's heuristic policy cannot drive {env.spec.name}")
+        return env.heuristic_actions(rng, random_prob)
+
+    return act
+
+
+def _snapshot_actors(env_name: str) -> list[tuple[str, ActFn]]:
+    folder = policies_dir() / f"{env_name}-medium-replay"
+    stems = sorted(p.with_suffix("") for p in folder.glob("*.safetensors"))
+    if not stems:
+        raise ComatError(
+            f"no medium-replay snapshots shipped for {env_name} (expected them in {folder.name}/)"
+        )
+    return [(f"{env_name}-medium-replay/{s.name}", policy_actor(MLPPolicy.load(s))) for s in stems]
+
+
+def plan_episodes(env_name: str, quality: str, episodes: int) -> list[tuple[str, ActFn]]:
+    """The (behaviour name, actor) of every episode of a build, in order."""
+    family = task_info(env_name).family
+    if quality not in task_info(env_name).qualities + (("random",) if family == "mamujoco" else ()):
+        raise ComatError(
+            f"unknown quality {quality!r} for {env_name}; known: {list(task_info(env_name).qualities)}"
+        )
+    if family == "smax":
+        return [
+            (
+                f"smax-heuristic(random_prob={SMAX_RANDOM_PROB[quality]})",
+                smax_actor(SMAX_RANDOM_PROB[quality]),
+            )
+        ] * episodes
+    if quality == "random":
+        return [("uniform-random", random_actor)] * episodes
+    if quality in ("medium", "expert"):
+        name = f"{env_name}-{quality}"
+        return [(name, policy_actor(load_shipped_policy(name)))] * episodes
+    if quality == "medium-expert":
+        half = episodes // 2
+        return plan_episodes(env_name, "medium", episodes - half) + plan_episodes(env_name, "expert", half)
+    snaps = _snapshot_actors(env_name)
+    return [snaps[i * len(snaps) // episodes] for i in range(episodes)]
+
+
+def iter_episodes(
+    env: MultiAgentEnv, quality: str, episodes: int, seed: int
+) -> Iterator[tuple[str, Episode]]:
+    """Play the episodes of a build on ``env`` one by one, yielding (behaviour name, episode)."""
+    if episodes < 1:
+        raise ComatError(f"episodes must be >= 1, got {episodes}")
+    plan = plan_episodes(env.spec.name, quality, episodes)
+    for i, (name, act) in enumerate(plan):
+        rng = np.random.default_rng([seed, i])
+        yield name, run_episode(env, act, seed * 1_000_003 + i, rng)
+
+
+def build_dataset(
+    env_name: str, quality: str, episodes: int, seed: int = 0, progress: Callable[[int], None] | None = None
+) -> MultiAgentDataset:
+    """Build ``episodes`` episodes of ``env_name`` at ``quality``; calls ``progress(steps)`` per episode."""
+    plan_episodes(env_name, quality, 1)  # fail on a bad name before starting a simulator
+    start = time.monotonic()
+    played: list[Episode] = []
+    behaviours: dict[str, int] = {}
+    with make_env(env_name) as env:
+        for name, ep in iter_episodes(env, quality, episodes, seed):
+            played.append(ep)
+            behaviours[name] = behaviours.get(name, 0) + 1
+            if progress is not None:
+                progress(len(ep.rewards))
+        spec = env.spec
+    return assemble(spec, quality, played, seed, behaviours, time.monotonic() - start)
+
+
+def _last_step_flag(n: int, flag: bool) -> np.ndarray:
+    out = np.zeros(n, dtype=bool)
+    out[-1] = flag
+    return out
+
+
+def assemble(
+    spec: EnvSpec, quality: str, played: list[Episode], seed: int, behaviours: dict[str, int], seconds: float
+) -> MultiAgentDataset:
+    """Stack played episodes into a :class:`MultiAgentDataset` with its metadata."""
+    env_name = spec.name
+    cat = np.concatenate
+    term = cat([_last_step_flag(len(e.rewards), e.terminated) for e in played])
+    trunc = cat([_last_step_flag(len(e.rewards), e.truncated) for e in played])
+    act_dtype = np.int64 if spec.discrete else np.float32
+    ds = MultiAgentDataset(
+        observations=cat([np.stack(e.observations) for e in played]).astype(np.float32),
+        actions=cat([np.stack(e.actions) for e in played]).astype(act_dtype),
+        rewards=cat([np.asarray(e.rewards, dtype=np.float32) for e in played]),
+        terminals=term,
+        truncations=trunc,
+        legals=cat([np.stack(e.legals) for e in played]).astype(bool) if spec.discrete else None,
+        states=cat([np.stack(e.states) for e in played]).astype(np.float32) if played[0].states else None,
+    )
+    returns = ds.episode_returns()
+    meta: dict[str, Any] = {
+        "env": env_name,
+        "env_spec": spec.to_dict(),
+        "quality": quality,
+        "seed": seed,
+        "episodes": len(played),
+        "behaviour_policy": behaviours,
+        "return_mean": float(returns.mean()),
+        "return_std": float(returns.std()),
+        "build_seconds": round(seconds, 2),
+    }
+    if spec.discrete:
+        meta["win_rate"] = float(np.mean([e.won for e in played]))
+    if has_references(env_name):
+        meta["normalized_score"] = normalized_score(env_name, meta["return_mean"])
+    ds.metadata = meta
+    return ds
