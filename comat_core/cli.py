@@ -16,6 +16,7 @@ from comat_core.errors import ComatError
 SUBCOMMAND_MODULES = (
     "comat_core.train_cli",
     "comat_core.registry_cli",
+    "comat_core.data.cli",
 )
 
 
