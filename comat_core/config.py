@@ -178,7 +178,7 @@ class ModelConfig(_DictMixin):
 
     @classmethod
     def for_env(cls, spec: EnvSpec, **overrides: Any) -> ModelConfig:
-        base = dict(
+        base: dict[str, Any] = dict(
             n_agents=spec.n_agents,
             obs_dim=spec.obs_dim,
             act_dim=spec.act_dim,

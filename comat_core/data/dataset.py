@@ -34,18 +34,18 @@ FORMAT = "comat.multi_agent_dataset/1"
 
 
 def library_versions() -> dict[str, str]:
-    """Versions of the libraries whose behaviour a dataset or artifact depends on."""
+    """Versions of the libraries whose behaviour a dataset or artifact depends on (installed ones only)."""
     import platform
+    from importlib import metadata
 
     import comat_core
 
-    versions = {"comat": comat_core.__version__, "python": platform.python_version(), "numpy": np.__version__}
-    for name in ("torch", "h5py", "safetensors", "mujoco", "gymnasium", "gymnasium_robotics", "jax", "jaxmarl"):
+    versions = {"comat": comat_core.__version__, "python": platform.python_version()}
+    for dist in ("numpy", "torch", "h5py", "safetensors", "mujoco", "gymnasium", "gymnasium-robotics", "jax", "jaxmarl"):
         try:
-            module = __import__(name)
-        except ImportError:
+            versions[dist] = metadata.version(dist)
+        except metadata.PackageNotFoundError:
             continue
-        versions[name] = str(getattr(module, "__version__", "unknown"))
     return versions
 
 

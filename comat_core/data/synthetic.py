@@ -1,9 +1,10 @@
 """A tiny synthetic team whose agents are coupled, so that context is informative.
 
-Agent i copies part of its left neighbour's previous action (``a^i_t = 0.6 a^{i-1}_{t-1} + 0.4 u``, u fresh
-noise) and its next observation is driven by that neighbour's current action. Without its neighbour's history
-an agent cannot predict its own next action well; with it (COMAT's context) it can. The shared reward is
-highest when every observation stays near zero.
+Agent i mostly copies its left neighbour's previous action (``a^i_t = 0.9 a^{i-1}_{t-1} + 0.4 u``, u fresh
+uniform noise). Its next observation is driven by its own action and by the magnitude (not the sign) of that
+neighbour's current action, so its own history does not reveal what the neighbour just did. Without the
+neighbour's history an agent cannot predict its own next action well; with it (COMAT's context) it can. The
+shared reward is highest when every observation stays near zero.
 """
 
 from __future__ import annotations
@@ -36,7 +37,8 @@ def make_coupled_dataset(
     act_f = np.zeros((n, n_agents, a_dim), np.float32)
     act_i = np.zeros((n, n_agents), np.int64)
     legals = np.ones((n, n_agents, n_actions), bool)
-    coupling = rng.normal(0.0, 0.6, size=(a_dim, obs_dim)).astype(np.float32)
+    own = rng.normal(0.0, 0.6, size=(a_dim, obs_dim))
+    cross = rng.normal(0.0, 0.4, size=(a_dim, obs_dim))
     left = (np.arange(n_agents) - 1) % n_agents
     for ep in range(n_episodes):
         o = rng.normal(0.0, 0.5, size=(n_agents, obs_dim))
@@ -55,10 +57,10 @@ def make_coupled_dataset(
                 a_vec = (a_i[:, None] / max(n_actions - 1, 1) * 2.0 - 1.0).astype(np.float64)
                 prev_i = a_i
             else:
-                a_vec = np.clip(0.6 * prev_f[left] + 0.4 * rng.uniform(-1, 1, size=(n_agents, a_dim)), -1, 1)
+                a_vec = np.clip(0.9 * prev_f[left] + 0.4 * rng.uniform(-1, 1, size=(n_agents, a_dim)), -1, 1)
                 act_f[k] = a_vec
                 prev_f = a_vec
-            drive = a_vec[left] @ coupling
+            drive = a_vec @ own + (a_vec[left] ** 2) @ cross
             o = 0.7 * o + drive + rng.normal(0.0, 0.05, size=o.shape)
     rewards = -np.mean(obs**2, axis=(1, 2)).astype(np.float32)
     truncations = np.zeros(n, bool)

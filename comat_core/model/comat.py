@@ -10,6 +10,8 @@ reward-to-go (unknown at plan time) can never change a prediction.
 
 from __future__ import annotations
 
+from typing import cast
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -37,7 +39,7 @@ class COMAT(nn.Module):
         self.drop = nn.Dropout(config.dropout)
         self.blocks = nn.ModuleList(Block(config) for _ in range(config.n_layer))
         self.ln_f = nn.LayerNorm(d)
-        self.encoder: nn.Module | None = None
+        self.encoder: ContextEncoder | MLPContextEncoder | None = None
         self.aggregator: ContextAggregator | None = None
         if config.context == "attention":
             self.encoder = ContextEncoder(config)
@@ -50,10 +52,19 @@ class COMAT(nn.Module):
         self.head_w = nn.Parameter(torch.randn(c, d, v) * 0.02)  # (C, D, V): head c predicts column (c+1) % C
         self.head_b = nn.Parameter(torch.zeros(c, v))
         self.routing = Routing.from_neighbours(config.neighbours)
+        self.is_rtg: torch.Tensor
+        self.head_mask: torch.Tensor
+        self.loss_mask: torch.Tensor
         self.register_buffer("is_rtg", torch.arange(c) == c - 1, persistent=False)
         self.register_buffer("head_mask", self._head_mask(), persistent=False)
         self.register_buffer("loss_mask", loss_mask(config), persistent=False)
         self.apply(self._init_weights)
+        # The context path multiplies several projections; with GPT-style 0.02 init its signal starts ~1e-4 of
+        # the residual stream and is learned far more slowly than with PyTorch's default (fan-in) init.
+        for part in (self.encoder, self.aggregator):
+            for module in part.modules() if part is not None else ():
+                if isinstance(module, nn.Linear):
+                    module.reset_parameters()
 
     def _head_mask(self) -> torch.Tensor:
         """(C, V) bool: the values the token predicted by head c can take."""
@@ -187,7 +198,7 @@ class COMAT(nn.Module):
         x = self.embed(tokens, agent, 0)
         mask = attention_mask(self.key_ok(token_valid, 0), token_valid)
         for i, block in enumerate(self.blocks):
-            x = block.forward_cached(x, cache, i, mask)  # writes keys/values at positions 0..T0
+            x = cast(Block, block).forward_cached(x, cache, i, mask)  # writes keys/values at positions 0..T0
         cache.key_ok[:, :t0] = self.key_ok(token_valid, 0)
         cache.length = t0
         return self.ln_f(x), cache
@@ -203,6 +214,6 @@ class COMAT(nn.Module):
         causal = torch.ones(t, start + t, dtype=torch.bool, device=tokens.device).tril(diagonal=start)  # (t, L)
         mask = (cache.key_ok[:, None, : start + t] & causal[None])[:, None]  # (N, 1, t, L)
         for i, block in enumerate(self.blocks):
-            x = block.forward_cached(x, cache, i, mask)
+            x = cast(Block, block).forward_cached(x, cache, i, mask)
         cache.length = start + t
         return self.ln_f(x)
