@@ -1,0 +1,98 @@
+"""``comat train``: train a COMAT model on a MultiAgentDataset file and write an artifact."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+from pathlib import Path
+from typing import Any, get_args
+
+from comat_core.config import ModelConfig, TrainConfig
+
+MODEL_FLAGS: dict[str, str] = {
+    "n_embd": "embedding width d_e",
+    "n_layer": "transformer layers",
+    "n_head": "attention heads",
+    "n_bins": "quantile bins per dimension",
+    "context_len": "T_p, history steps",
+    "horizon": "T_h, future steps in a training window",
+    "dropout": "dropout probability",
+    "context": "attention (COMAT), mlp (COMAT-MLP) or none (MAT)",
+}
+TRAIN_HELP: dict[str, str] = {
+    "batch_size": "windows per optimizer step (each holds every agent)",
+    "learning_rate": "peak learning rate of AdamW",
+    "epochs": "passes over the training windows (fractions allowed)",
+    "max_steps": "stop after this many steps (0: decided by --epochs)",
+    "val_fraction": "fraction of episodes held out for validation",
+    "precision": "fp32 or bf16 (autocast, CPU and GPU)",
+    "device": "cpu, cuda or cuda:N",
+    "rtg_discount": "discount of the reward-to-go column (1.0 = the paper's plain sum)",
+}
+
+
+def _add_dataclass_flags(group: argparse._ArgumentGroup, cls: type[Any], helps: dict[str, str], only: list[str] | None) -> None:
+    defaults = cls(n_agents=1, obs_dim=1, act_dim=1) if cls is ModelConfig else cls()
+    for f in dataclasses.fields(cls):
+        if only is not None and f.name not in only:
+            continue
+        if f.name in ("neighbours", "betas", "n_agents", "obs_dim", "act_dim", "n_actions"):
+            continue
+        default = getattr(defaults, f.name)
+        kind = type(default)
+        choices = get_args(f.type) if "Literal" in str(f.type) else None
+        group.add_argument(
+            f"--{f.name.replace('_', '-')}",
+            type=kind,
+            default=default,
+            choices=choices or None,
+            help=f"{helps.get(f.name, f.name.replace('_', ' '))} (default: {default})",
+        )
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser(
+        "train",
+        help="train a COMAT model on a dataset file",
+        description="Train COMAT on a MultiAgentDataset (HDF5) and write DIR/model.safetensors + DIR/manifest.json. "
+        "Re-running with the same --out resumes from its last checkpoint. Runs unchanged under torchrun.",
+        epilog="example: comat train --dataset data/2-halfcheetah-medium.h5 --out runs/hc --max-steps 2000 "
+        "--precision bf16 --publish halfcheetah",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("--dataset", required=True, type=Path, help="dataset file (comat data build / import)")
+    p.add_argument("--out", required=True, type=Path, help="run directory: checkpoints, metrics.jsonl, artifact")
+    p.add_argument("--publish", metavar="NAME", help="publish the artifact to the registry under NAME when done")
+    p.add_argument("--alias", action="append", default=[], help="with --publish: alias(es) to point at the version")
+    p.add_argument("--no-resume", action="store_true", help="ignore an existing checkpoint in --out")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
+    _add_dataclass_flags(p.add_argument_group("model"), ModelConfig, MODEL_FLAGS, list(MODEL_FLAGS))
+    _add_dataclass_flags(p.add_argument_group("training"), TrainConfig, TRAIN_HELP, None)
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import torch
+
+    from comat_core.data.dataset import MultiAgentDataset
+    from comat_core.train import train
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    dataset = MultiAgentDataset.load(args.dataset)
+    model_cfg = ModelConfig.for_env(dataset.env_spec(), **{k: getattr(args, k) for k in MODEL_FLAGS})
+    train_fields = {f.name for f in dataclasses.fields(TrainConfig)} - {"betas"}
+    train_cfg = TrainConfig(**{k: getattr(args, k) for k in train_fields})
+    result = train(dataset, model_cfg, train_cfg, args.out, progress=not args.no_progress, resume=not args.no_resume)
+    if int(os.environ.get("RANK", "0")) != 0:
+        return 0
+    print(json.dumps({"artifact": str(result.artifact_dir), **result.metrics}, indent=1))
+    if args.publish:
+        from comat_core.registry import open_registry
+
+        version = open_registry().publish(result.artifact_dir, args.publish, aliases=tuple(args.alias))
+        print(f"published {version.ref}")
+    return 0
