@@ -53,6 +53,9 @@ class MLPPolicy:
             raise ComatError(f"policy activation must be one of {_ACTIVATIONS}, got {self.activation!r}")
         if not self.layers:
             raise ComatError("a policy needs at least one layer")
+        # float32 weights, as saved: the forward is then the same before and after a save/load round trip
+        self.layers = [(np.asarray(w, np.float32), np.asarray(b, np.float32)) for w, b in self.layers]
+        self.log_std = np.asarray(self.log_std, np.float32)
         for i, (w, b) in enumerate(self.layers):
             if w.ndim != 2 or b.shape != (w.shape[0],):
                 raise ComatError(f"policy layer {i}: weight {w.shape} and bias {b.shape} do not fit")
