@@ -59,6 +59,9 @@ class Args:
     clip_range: float = 0.1
     log_std_init: float = -2.0
     hidden: int = 256
+    export_replay: str = ""
+    """Instead of training: write the recorded medium-replay transitions of ``run_dir`` to this D4RL-layout
+    HDF5 file (convert it with ``comat data import d4rl``)."""
 
 
 def parse_args(argv: list[str] | None = None) -> Args:
@@ -336,5 +339,34 @@ def ship_snapshots(run_dir: Path, snaps: list[str], dest: Path, n: int) -> None:
             shutil.copy(run_dir / "snapshots" / f"{snaps[i]}{suffix}", dest / f"{snaps[i]}{suffix}")
 
 
+def export_replay(run_dir: Path, out: Path) -> int:
+    """Concatenate the recorded chunks into a D4RL-layout HDF5 file; returns the number of transitions."""
+    import h5py
+
+    chunks = sorted((run_dir / "replay").glob("chunk_*.npz"))
+    if not chunks:
+        raise SystemExit(f"no recorded transitions under {run_dir / 'replay'}")
+    parts = [dict(np.load(c, allow_pickle=False)) for c in chunks]
+    arrays = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with h5py.File(out, "w") as f:
+        f["observations"] = arrays["observations"]
+        f["actions"] = arrays["actions"]
+        f["rewards"] = arrays["rewards"]
+        f["terminals"] = arrays["terminals"]
+        f["timeouts"] = arrays["truncations"]
+    return int(arrays["rewards"].shape[0])
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Train (or, with ``--export-replay``, export the recorded replay) as the flags say."""
+    args = parse_args(argv)
+    if args.export_replay:
+        n = export_replay(Path(args.run_dir), Path(args.export_replay))
+        print(f"wrote {n} transitions to {args.export_replay}")
+    else:
+        run(args)
+
+
 if __name__ == "__main__":
-    run(parse_args())
+    main()
