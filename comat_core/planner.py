@@ -1,0 +1,257 @@
+"""COMAT's planner: the Trajectory Transformer's beam search, decentralized and batched over agents.
+
+Each agent searches only its own window, conditioned on the context its neighbours sent before the search (no
+exchange during the search), so every agent of every request is searched together in one batch. Per step of
+the ``horizon + 1`` planned steps: expand each beam ``n_expand`` times, sample the action tokens (cdf
+filtering), take the expected reward and reward-to-go, score each beam by its predicted rewards plus the
+reward-to-go of its last step, keep the best ``beam_width``, then take the next observation top-1. The agent
+acts with the first action of its best beam. ``mode="greedy"`` is COMAT-BC (argmax actions, no search).
+No printing, no I/O.
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+import torch
+
+from comat_core.artifact import LoadedModel
+from comat_core.config import _DictMixin
+from comat_core.model import COMAT, ContextKV
+from comat_core.request import AgentState, encode_rows
+from comat_core.sampling import expectation, filter_cdf, sample
+from comat_core.steppers import CachedStepper, NaiveStepper
+
+Mode = Literal["beam", "greedy", "naive"]
+
+
+@dataclass(frozen=True)
+class PlannerConfig(_DictMixin):
+    """Every knob of the search. Defaults are COMAT's (beam 64, horizon 3, n_expand 2, cdf 0.6)."""
+
+    beam_width: int = 64
+    horizon: int = 3
+    """T_h: future steps searched after the current one (at most the model's horizon)."""
+    n_expand: int = 2
+    cdf_act: float = 0.6
+    discount: float = 1.0
+    mode: Mode = "beam"
+    """'beam' (cached search), 'greedy' (COMAT-BC: argmax actions) or 'naive' (full recomputation, reference)."""
+    precision: Literal["fp32", "bf16"] = "fp32"
+    seed: int | None = None
+    """Fixed seed: reproducible plans; None: plans vary."""
+    return_trajectory: bool = False
+
+    def __post_init__(self) -> None:
+        if self.beam_width < 1 or self.n_expand < 1:
+            raise ValueError(f"beam_width and n_expand must be >= 1, got {self.beam_width}, {self.n_expand}")
+        if self.horizon < 0:
+            raise ValueError(f"horizon must be >= 0, got {self.horizon}")
+        if not 0.0 < self.cdf_act <= 1.0:
+            raise ValueError(f"cdf_act must be in (0, 1], got {self.cdf_act}")
+        if not 0.0 < self.discount <= 1.0:
+            raise ValueError(f"discount must be in (0, 1], got {self.discount}")
+        if self.mode not in ("beam", "greedy", "naive"):
+            raise ValueError(f"mode must be 'beam', 'greedy' or 'naive', got {self.mode!r}")
+        if self.precision not in ("fp32", "bf16"):
+            raise ValueError(f"precision must be 'fp32' or 'bf16', got {self.precision!r}")
+
+
+@dataclass
+class AgentPlan:
+    """One agent's answer: the action (continuous vector or discrete index) and its predicted return."""
+
+    action: np.ndarray | int
+    predicted_return: float
+    trajectory: dict[str, list[list[float]]] | None = None
+
+
+@dataclass
+class JointPlan:
+    agents: list[AgentPlan]
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+class Planner:
+    """Plans with one loaded model. Thread-compatible: one search at a time per instance."""
+
+    def __init__(self, loaded: LoadedModel, device: str | torch.device | None = None) -> None:
+        self.loaded = loaded
+        self.device = torch.device(device) if device is not None else next(loaded.model.parameters()).device
+        self.model = loaded.model.to(self.device).eval()
+        self._bf16: COMAT | None = None
+        cfg = self.model.config
+        centers = np.zeros((cfg.n_agents, cfg.transition_dim, cfg.vocab_size))
+        centers[:, :, : loaded.tokenizer.n_bins] = loaded.tokenizer.centers
+        self.centers = torch.as_tensor(centers, dtype=torch.float32, device=self.device)  # (A, C, V)
+
+    def _model(self, precision: str) -> COMAT:
+        if precision == "fp32":
+            return self.model
+        if self._bf16 is None:
+            self._bf16 = copy.deepcopy(self.model).to(torch.bfloat16).eval()
+        return self._bf16
+
+    @torch.inference_mode()
+    def plan(self, requests: list[list[AgentState]], config: PlannerConfig | None = None) -> list[JointPlan]:
+        """Plan the next action of every agent of every request (each request lists all agents in order)."""
+        config = config or PlannerConfig()
+        t0 = time.perf_counter()
+        rows = encode_rows(self.loaded, requests, config.horizon)
+        model = self._model(config.precision)
+        prefix = rows.prefix.to(self.device)
+        step_valid = rows.step_valid.to(self.device)
+        agent = rows.agent.to(self.device)
+        ctx = self._contexts(model, prefix, agent, step_valid, len(requests))
+        t1 = time.perf_counter()
+        gen = torch.Generator(device=self.device)
+        gen.manual_seed(config.seed if config.seed is not None else int(torch.randint(0, 2**62, (1,)).item()))
+        legal = rows.legal.to(self.device) if rows.legal is not None else None
+        search = _Search(model, self.centers, prefix, agent, step_valid, ctx, legal, config, gen)
+        actions, returns, traj = search.run()
+        t2 = time.perf_counter()
+        plans = self._package(rows.n_agents, actions, returns, traj, agent, config)
+        timings = {"prepare_s": t1 - t0, "search_s": t2 - t1, "total_s": time.perf_counter() - t0}
+        return [JointPlan(agents=p, timings=timings) for p in plans]
+
+    def _contexts(self, model: COMAT, prefix: torch.Tensor, agent: torch.Tensor, step_valid: torch.Tensor,
+                  n_requests: int) -> ContextKV | None:
+        """Every agent's outgoing context from its own history, delivered to its neighbours within its request."""
+        if model.aggregator is None:
+            return None
+        cfg = model.config
+        hist_len = cfg.context_len * cfg.transition_dim
+        emb = model.trunk(prefix[:, :hist_len], agent, model.token_valid(step_valid, hist_len))
+        msg, ok = model.send_context(emb, step_valid)
+        return model.receive_context(msg.view(n_requests, cfg.n_agents, *msg.shape[1:]), ok.view(n_requests, cfg.n_agents, -1))
+
+    def _package(self, n_agents: int, actions: torch.Tensor, returns: torch.Tensor, traj: torch.Tensor | None,
+                 agent: torch.Tensor, config: PlannerConfig) -> list[list[AgentPlan]]:
+        cfg = self.model.config
+        tok = self.loaded.tokenizer
+        act_tokens = actions.cpu().numpy()
+        out: list[list[AgentPlan]] = []
+        for g in range(act_tokens.shape[0]):
+            a = int(agent[g])
+            if tok.discrete:
+                action: Any = int(act_tokens[g, 0])
+            else:
+                cols = np.arange(cfg.obs_dim, cfg.obs_dim + cfg.act_dim)
+                action = tok.centers[a, cols, act_tokens[g]].astype(np.float32)
+            trajectory = self._decode_trajectory(a, traj[g]) if traj is not None else None
+            if a == 0:
+                out.append([])
+            out[-1].append(AgentPlan(action, float(returns[g]), trajectory))
+        return out
+
+    def _decode_trajectory(self, agent: int, tokens: torch.Tensor) -> dict[str, list[list[float]]]:
+        cfg, tok = self.model.config, self.loaded.tokenizer
+        steps = tokens.cpu().numpy().reshape(-1, cfg.transition_dim)
+        values = tok.decode(np.broadcast_to(steps[:, None], (steps.shape[0], cfg.n_agents, cfg.transition_dim)))[:, agent]
+        o, a = cfg.obs_dim, cfg.obs_dim + cfg.act_dim
+        return {"observations": values[:, :o].tolist(), "actions": values[:, o:a].tolist(),
+                "rewards": values[:, a].tolist(), "values": values[:, a + 1].tolist()}
+
+
+class _Search:
+    """One batched search over G groups (agent x request)."""
+
+    def __init__(self, model: COMAT, centers: torch.Tensor, prefix: torch.Tensor, agent: torch.Tensor,
+                 step_valid: torch.Tensor, ctx: ContextKV | None, legal: torch.Tensor | None,
+                 config: PlannerConfig, gen: torch.Generator) -> None:
+        self.model, self.centers, self.agent, self.ctx, self.legal = model, centers, agent, ctx, legal
+        self.config, self.gen = config, gen
+        self.cfg = model.config
+        self.groups, self.t0 = prefix.shape
+        greedy = config.mode == "greedy"
+        self.width = 1 if greedy else config.beam_width
+        self.expand_by = 1 if greedy else config.n_expand
+        self.n_steps = 1 if greedy else config.horizon + 1
+        max_new = self.n_steps * self.cfg.transition_dim - self.cfg.obs_dim
+        stepper = NaiveStepper if config.mode == "naive" else CachedStepper
+        self.stepper = stepper(model, prefix, agent, step_valid, ctx, self.width * self.expand_by, max_new,
+                               model.pos_emb.dtype)
+        self.pos = self.t0  # window position of the next token
+        self.current_obs = prefix[:, -self.cfg.obs_dim :]
+
+    def _rows_of(self, rows: int) -> torch.Tensor:
+        return torch.arange(self.groups, device=self.agent.device).repeat_interleave(rows)
+
+    def _ctx(self, rows: int) -> ContextKV | None:
+        return self.ctx.select(self._rows_of(rows)) if self.ctx is not None else None
+
+    def _centers(self, col: int, rows: int) -> torch.Tensor:
+        return self.centers[self.agent, col].repeat_interleave(rows, dim=0)  # (N, V)
+
+    def _append(self, tokens: torch.Tensor, rows: int, ctx: ContextKV | None) -> torch.Tensor:
+        logits = self.stepper.step(tokens, self.pos, ctx)
+        self.pos += 1
+        return logits
+
+    def _actions(self, logits: torch.Tensor, rows: int, ctx: ContextKV | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Sample (or argmax) the action tokens; returns (tokens (N, act_dim), logits after the last one)."""
+        picked = []
+        for k in range(self.cfg.act_dim):
+            if self.legal is not None:
+                logits = logits.masked_fill(~self.legal.repeat_interleave(rows, dim=0), float("-inf"))
+            if self.config.mode == "greedy":
+                token = logits.argmax(dim=-1)
+            else:
+                token = sample(logits, self.gen, self.config.cdf_act)
+            picked.append(token)
+            logits = self._append(token, rows, ctx)
+        return torch.stack(picked, dim=1), logits
+
+    def run(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        cfg, w, e = self.cfg, self.width, self.expand_by
+        rew_col, val_col = cfg.transition_dim - 2, cfg.transition_dim - 1
+        discounts = self.config.discount ** torch.arange(self.n_steps + 1, device=self.agent.device, dtype=torch.float32)
+        logits = self.stepper.first_logits().repeat_interleave(w * e, dim=0)  # (G*W*E, V)
+        rewards = torch.zeros(self.groups * w * e, self.n_steps + 1, device=logits.device)
+        history: list[torch.Tensor] = []  # generated tokens per row, reordered with the beams
+        first_actions = torch.zeros(self.groups * w * e, cfg.act_dim, dtype=torch.long, device=logits.device)
+        ctx_e, ctx_w = self._ctx(w * e), self._ctx(w)
+        scores = torch.zeros(self.groups, w, device=logits.device)
+        for t in range(self.n_steps):
+            acts, logits = self._actions(logits, w * e, ctx_e)
+            if t == 0:
+                first_actions = acts
+            rewards[:, t] = expectation(logits, self._centers(rew_col, w * e))
+            r_token = logits.argmax(dim=-1)
+            logits = self._append(r_token, w * e, ctx_e)
+            rewards[:, t + 1] = expectation(logits, self._centers(val_col, w * e))
+            logits = self._append(torch.zeros_like(r_token), w * e, ctx_e)  # reward-to-go placeholder
+            history.append(torch.cat([acts, r_token[:, None], torch.zeros_like(r_token)[:, None]], dim=1))
+            values = (rewards * discounts).sum(dim=-1).view(self.groups, w * e)
+            scores, keep = values.topk(w, dim=-1)  # (G, W), ties broken by index
+            flat = (keep + torch.arange(self.groups, device=keep.device)[:, None] * (w * e)).flatten()
+            rewards, first_actions, logits = rewards[flat], first_actions[flat], logits[flat]
+            history = [h[flat] for h in history]
+            if t == self.n_steps - 1:
+                break
+            self.stepper.expand(flat, w)
+            obs = []
+            for _ in range(cfg.obs_dim):
+                token = logits.argmax(dim=-1)  # observation tokens: top-1
+                obs.append(token)
+                logits = self._append(token, w, ctx_w)
+            history.append(torch.stack(obs, dim=1))
+            again = torch.arange(self.groups * w, device=logits.device).repeat_interleave(e)
+            rewards, first_actions, logits = rewards[again], first_actions[again], logits[again]
+            history = [h[again] for h in history]
+            self.stepper.expand(again, w * e)
+        best = scores.argmax(dim=-1)  # (G,)
+        rows = torch.arange(self.groups, device=best.device) * w + best
+        traj = None
+        if self.config.return_trajectory:
+            traj = self._trajectory(history, rows)
+        return first_actions[rows], scores.max(dim=-1).values, traj
+
+    def _trajectory(self, history: list[torch.Tensor], rows: torch.Tensor) -> torch.Tensor:
+        """Tokens of the best beams from the current observation on, (G, n_steps * transition_dim)."""
+        gen = torch.cat([h[rows] for h in history], dim=1)
+        return torch.cat([self.current_obs, gen], dim=1)

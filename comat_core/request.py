@@ -1,0 +1,132 @@
+"""What a plan request holds per agent, its validation, and its encoding into planner rows."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from comat_core.artifact import LoadedModel
+from comat_core.errors import InvalidRequest
+
+
+@dataclass
+class AgentState:
+    """One agent's view at plan time: its current observation and its own last h <= T_p steps."""
+
+    observation: np.ndarray
+    """(obs_dim,) float."""
+    history_observations: np.ndarray
+    """(h, obs_dim) float, oldest first."""
+    history_actions: np.ndarray
+    """(h, act_dim) float, or (h,) int for discrete actions."""
+    history_rewards: np.ndarray
+    """(h,) float, the team reward after each history step."""
+    legal: np.ndarray | None = None
+    """(n_actions,) bool for discrete actions: which actions may be taken now."""
+
+    @classmethod
+    def start(cls, observation: np.ndarray, legal: np.ndarray | None = None, discrete: bool = False,
+              act_dim: int = 1) -> AgentState:
+        """An episode's first step: no history yet."""
+        obs = np.asarray(observation, dtype=np.float32)
+        acts = np.zeros((0,), np.int64) if discrete else np.zeros((0, act_dim), np.float32)
+        return cls(obs, np.zeros((0, obs.shape[-1]), np.float32), acts, np.zeros((0,), np.float32), legal)
+
+
+@dataclass
+class Rows:
+    """Planner rows: one per (request, agent), requests in order, agents in order within each."""
+
+    prefix: torch.Tensor  # (G, T_p*C + obs_dim) int64
+    step_valid: torch.Tensor  # (G, window_steps) bool
+    agent: torch.Tensor  # (G,) int64
+    legal: torch.Tensor | None  # (G, V) bool
+    n_agents: int
+
+
+def _array(value: object, field: str, shape: tuple[int, ...], dtype: type = np.float32) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=dtype)
+    except (TypeError, ValueError) as exc:
+        raise InvalidRequest(f"{field}: not a numeric array ({exc})", field) from exc
+    if arr.shape != shape:
+        raise InvalidRequest(f"{field}: expected shape {list(shape)}, got {list(arr.shape)}", field)
+    if arr.dtype.kind == "f" and not np.isfinite(arr).all():
+        raise InvalidRequest(f"{field}: values must be finite (got NaN or infinity)", field)
+    return arr
+
+
+def validate_agents(loaded: LoadedModel, agents: list[AgentState]) -> list[AgentState]:
+    """Check every agent's arrays against the model's env spec; raise :class:`InvalidRequest` naming the field.
+
+    Returns the agents with their arrays converted to the right dtypes.
+    """
+    cfg, spec = loaded.config, loaded.env_spec
+    if len(agents) != cfg.n_agents:
+        raise InvalidRequest(f"agents: the model plans for {cfg.n_agents} agents, got {len(agents)}", "agents")
+    out = []
+    for i, st in enumerate(agents):
+        f = f"agents[{i}]"
+        obs = _array(st.observation, f"{f}.observation", (cfg.obs_dim,))
+        h = int(np.shape(st.history_observations)[0]) if np.ndim(st.history_observations) >= 1 else -1
+        if not 0 <= h <= cfg.context_len:
+            raise InvalidRequest(f"{f}.history: at most {cfg.context_len} steps (the model's context_len), got {h}",
+                                 f"{f}.history")
+        hobs = _array(st.history_observations, f"{f}.history.observations", (h, cfg.obs_dim))
+        hrew = _array(st.history_rewards, f"{f}.history.rewards", (h,))
+        if spec.discrete:
+            hact = _array(st.history_actions, f"{f}.history.actions", (h,), np.float64)
+            if h and (np.any(hact != np.rint(hact)) or hact.min() < 0 or hact.max() >= cfg.n_actions):
+                raise InvalidRequest(f"{f}.history.actions: discrete actions are integers in [0, {cfg.n_actions})",
+                                     f"{f}.history.actions")
+            hact = hact.astype(np.int64)
+        else:
+            hact = _array(st.history_actions, f"{f}.history.actions", (h, cfg.act_dim))
+        legal = None
+        if st.legal is not None:
+            if not spec.discrete:
+                raise InvalidRequest(f"{f}.legal: legal-action masks are for discrete actions only", f"{f}.legal")
+            legal = _array(st.legal, f"{f}.legal", (cfg.n_actions,), bool)
+            if not legal.any():
+                raise InvalidRequest(f"{f}.legal: every action is masked; at least one must be legal", f"{f}.legal")
+        out.append(AgentState(obs, hobs, hact, hrew, legal))
+    return out
+
+
+def encode_rows(loaded: LoadedModel, requests: list[list[AgentState]], horizon: int) -> Rows:
+    """Validate and tokenize requests into planner rows (history left-padded to T_p and masked)."""
+    cfg = loaded.config
+    if horizon > cfg.horizon:
+        raise InvalidRequest(f"planner.horizon: at most the model's horizon {cfg.horizon}, got {horizon}",
+                             "planner.horizon")
+    if not requests:
+        raise InvalidRequest("requests: nothing to plan", "requests")
+    tp, c, a = cfg.context_len, cfg.transition_dim, cfg.n_agents
+    cols = np.zeros((len(requests), tp + 1, a, c))  # (R, T_p+1, A, C): history steps, then the current step
+    valid = np.zeros((len(requests), a, cfg.window_steps), bool)
+    legal = np.ones((len(requests), a, cfg.vocab_size), bool) if loaded.env_spec.discrete else None
+    for r, agents in enumerate(requests):
+        for i, st in enumerate(validate_agents(loaded, agents)):
+            h = st.history_observations.shape[0]
+            acts = st.history_actions.reshape(h, cfg.act_dim)
+            cols[r, tp - h : tp, i] = np.concatenate([st.history_observations, acts, st.history_rewards[:, None],
+                                                      np.zeros((h, 1))], axis=1)
+            cols[r, tp, i, : cfg.obs_dim] = st.observation
+            valid[r, i, tp - h :] = True
+            if legal is not None:
+                legal[r, i, cfg.n_actions :] = False
+                if st.legal is not None:
+                    legal[r, i, : cfg.n_actions] = st.legal
+    tokens = loaded.tokenizer.encode(cols)  # (R, T_p+1, A, C)
+    hist = tokens[:, :tp].transpose(0, 2, 1, 3).reshape(len(requests) * a, tp * c)
+    current = tokens[:, tp, :, : cfg.obs_dim].reshape(len(requests) * a, cfg.obs_dim)
+    prefix = np.concatenate([hist, current], axis=1)
+    return Rows(
+        prefix=torch.as_tensor(prefix),
+        step_valid=torch.as_tensor(valid.reshape(len(requests) * a, -1)),
+        agent=torch.arange(a).repeat(len(requests)),
+        legal=torch.as_tensor(legal.reshape(len(requests) * a, -1)) if legal is not None else None,
+        n_agents=a,
+    )

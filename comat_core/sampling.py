@@ -1,0 +1,29 @@
+"""Small sampling helpers of the beam search (pure functions on logits)."""
+
+from __future__ import annotations
+
+import torch
+
+
+def filter_cdf(logits: torch.Tensor, threshold: float) -> torch.Tensor:
+    """Drop the least likely tokens whose total probability is below ``1 - threshold`` (the Trajectory
+    Transformer's cdf filtering); the kept tokens cover at least ``threshold`` of the mass. (N, V) -> (N, V)."""
+    probs = logits.float().softmax(dim=-1)
+    sorted_probs, order = probs.sort(dim=-1)  # ascending
+    drop_sorted = sorted_probs.cumsum(dim=-1) < (1.0 - threshold)
+    drop = torch.zeros_like(drop_sorted).scatter(-1, order, drop_sorted)
+    return logits.masked_fill(drop, float("-inf"))
+
+
+def sample(logits: torch.Tensor, generator: torch.Generator | None, cdf: float | None = None) -> torch.Tensor:
+    """One token per row from (N, V) logits, optionally cdf-filtered. Returns (N,) int64."""
+    if cdf is not None:
+        logits = filter_cdf(logits, cdf)
+    probs = logits.float().softmax(dim=-1)
+    return torch.multinomial(probs, 1, generator=generator)[:, 0]
+
+
+def expectation(logits: torch.Tensor, centers: torch.Tensor) -> torch.Tensor:
+    """Expected value of (N, V) logits over per-row bin centres (N, V). Returns (N,)."""
+    probs = logits.float().softmax(dim=-1)
+    return (probs * centers).sum(dim=-1)
