@@ -168,6 +168,19 @@ def build_dataset(
     return assemble(spec, quality, played, seed, behaviours, time.monotonic() - start)
 
 
+def policy_details(behaviours: dict[str, int]) -> dict[str, Any]:
+    """How each shipped policy among ``behaviours`` was trained and how it evaluated (from its JSON)."""
+    out: dict[str, Any] = {}
+    for name in behaviours:
+        stem = policies_dir() / name
+        if stem.with_suffix(".json").exists():
+            info = MLPPolicy.load(stem).info
+            out[name] = {
+                k: info[k] for k in ("algo", "env_id", "timesteps", "wall_minutes", "eval") if k in info
+            }
+    return out
+
+
 def _last_step_flag(n: int, flag: bool) -> np.ndarray:
     out = np.zeros(n, dtype=bool)
     out[-1] = flag
@@ -200,6 +213,7 @@ def assemble(
         "seed": seed,
         "episodes": len(played),
         "behaviour_policy": behaviours,
+        "behaviour_details": policy_details(behaviours),
         "return_mean": float(returns.mean()),
         "return_std": float(returns.std()),
         "build_seconds": round(seconds, 2),

@@ -290,6 +290,17 @@ def run(args: Args) -> None:
         state["minutes"] = (time.monotonic() - start) / 60.0
         step_evaluation(args, model, venv, recorder, state, export, run_dir, base_info)
         save_checkpoint(run_dir, model, venv, state)
+    if state["medium_at"] is None and (run_dir / "best_medium.json").exists():
+        export_unreached_medium(args, run_dir, export, state)
+
+
+def export_unreached_medium(args: Args, run_dir: Path, export: Path, state: dict[str, Any]) -> None:
+    """The budget ran out below ``medium_return``: ship the best policy seen as medium, saying so."""
+    best = MLPPolicy.load(run_dir / "best_medium")
+    best.info["medium_threshold_reached"] = False
+    best.save(export / f"{args.name}-medium")
+    snaps = [s for s in state["snapshots"] if int(s.split("_")[1]) <= int(best.info["timesteps"])]
+    ship_snapshots(run_dir, snaps, export / f"{args.name}-medium-replay", args.n_snapshots)
 
 
 def step_evaluation(
@@ -312,6 +323,9 @@ def step_evaluation(
     if state["medium_at"] is None:
         state["chunks"] += 1
         recorder.flush(run_dir / "replay", state["chunks"])
+        if sto > state.get("best_medium", -np.inf):
+            state["best_medium"] = sto
+            policy.save(run_dir / "best_medium")
         if state["timesteps"] % args.snapshot_every < args.eval_every or sto >= args.medium_return:
             snap = f"step_{state['timesteps']:08d}"
             policy.save(run_dir / "snapshots" / snap)
