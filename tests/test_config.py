@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from comat_core.config import EnvSpec, ModelConfig, TrainConfig, cyclic_neighbours, validate_neighbours
+from comat_core.config import ContextKind, EnvSpec, ModelConfig, TrainConfig, cyclic_neighbours, validate_neighbours
 
 
 @pytest.mark.parametrize(
@@ -131,7 +131,7 @@ def model_configs(draw: st.DrawFn) -> ModelConfig:
     n_agents = draw(st.integers(1, 6))
     n_head = draw(st.sampled_from([1, 2, 4]))
     n_actions = draw(st.sampled_from([0, 0, 3, 150]))
-    context = draw(st.sampled_from(["attention", "mlp", "none"]))
+    context: ContextKind = draw(st.sampled_from(["attention", "mlp", "none"]))
     edges = draw(st.lists(st.tuples(st.integers(0, 5), st.integers(0, 5)), max_size=8))
     neighbours = _symmetric_neighbours(n_agents, edges) if draw(st.booleans()) else ()
     return ModelConfig(

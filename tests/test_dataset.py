@@ -29,10 +29,13 @@ def _arrays(n: int = 6, a: int = 2, obs_dim: int = 3, act_dim: int = 2) -> dict[
 @pytest.mark.parametrize(
     ("name", "value", "expected"),
     [
-        ("observations", np.zeros((6, 2), np.float32), r"'observations' expected shape \(N, n_agents, obs_dim\), got shape \(6, 2\)"),
+        ("observations", np.zeros((6, 2), np.float32),
+         r"'observations' expected shape \(N, n_agents, obs_dim\), got shape \(6, 2\)"),
         ("observations", np.zeros((6, 2, 3), np.int32), r"'observations' expected a float array, got dtype int32"),
-        ("actions", np.zeros((6, 3, 2), np.float32), r"'actions' expected shape \(6, 2, act_dim\), got shape \(6, 3, 2\)"),
-        ("actions", np.zeros((5, 2), np.int64), r"'actions' expected shape \(6, 2\) for discrete actions, got shape \(5, 2\)"),
+        ("actions", np.zeros((6, 3, 2), np.float32),
+         r"'actions' expected shape \(6, 2, act_dim\), got shape \(6, 3, 2\)"),
+        ("actions", np.zeros((5, 2), np.int64),
+         r"'actions' expected shape \(6, 2\) for discrete actions, got shape \(5, 2\)"),
         ("actions", np.zeros((6, 2), np.float32), r"'actions' expected an integer array"),
         ("rewards", np.zeros((6, 1), np.float32), r"'rewards' expected shape \(6,\), got shape \(6, 1\)"),
         ("rewards", np.zeros(6, np.int64), r"'rewards' expected a float array, got dtype int64"),
@@ -106,7 +109,7 @@ def test_save_load_round_trip_keeps_arrays_and_sha256(tmp_path: Path, discrete: 
 
 def test_sha256_changes_with_any_value() -> None:
     ds = make_coupled_dataset(n_agents=2, n_episodes=2, episode_len=5)
-    arrays = ds.arrays()
+    arrays: dict[str, Any] = dict(ds.arrays())
     arrays["rewards"] = arrays["rewards"].copy()
     arrays["rewards"][0] += 1e-3
     assert MultiAgentDataset(**arrays).sha256() != ds.sha256()

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from helpers import all_valid, random_tokens, tiny_config, tiny_model
 
 from comat_core.artifact import (
     MANIFEST_FILE,
@@ -22,7 +23,6 @@ from comat_core.errors import ArtifactError
 from comat_core.model import COMAT
 from comat_core.tokenizer import Tokenizer
 from comat_core.windows import loss_mask
-from tests.helpers import all_valid, random_tokens, tiny_config, tiny_model
 
 CONTEXTS = ["attention", "mlp", "none"]
 
@@ -355,5 +355,5 @@ def test_weights_of_another_config_are_refused(tmp_path: Path) -> None:
     with pytest.raises(ArtifactError, match="do not fit"):
         load_model_from_bytes(manifest, (path / WEIGHTS_FILE).read_bytes())
     (path / WEIGHTS_FILE).unlink()
-    with pytest.raises(ArtifactError, match="missing model.safetensors"):
+    with pytest.raises(ArtifactError, match=r"missing model\.safetensors"):
         load_artifact(path)

@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
+from helpers import random_tokens, tiny_config, tiny_model
 
 from comat_core.config import ModelConfig
 from comat_core.data.dataset import MultiAgentDataset
 from comat_core.windows import WindowSampler, column_weights, loss_mask, window_starts
-from tests.helpers import random_tokens, tiny_config, tiny_model
 
 MASK_CONFIGS = [
     tiny_config(),
