@@ -137,7 +137,9 @@ def load_model_from_bytes(manifest: dict[str, Any], weights: bytes, device: str 
     validate_manifest(manifest)
     digest = hashlib.sha256(weights).hexdigest()
     if digest != manifest["weights_sha256"]:
-        raise ArtifactError(f"weights sha256 {digest[:12]}... does not match the manifest's {manifest['weights_sha256'][:12]}...")
+        raise ArtifactError(
+            f"weights sha256 {digest[:12]}... does not match the manifest's {manifest['weights_sha256'][:12]}..."
+        )
     config = ModelConfig.from_dict(manifest["model_config"])
     try:
         state = safetensors.torch.load(weights)

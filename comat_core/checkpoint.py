@@ -17,8 +17,14 @@ from comat_core.errors import ArtifactError
 _RESUMABLE_KEYS = ("batch_size", "seed", "rtg_discount", "val_fraction")
 
 
-def save_checkpoint(path: Path, model: torch.nn.Module, optimizer: torch.optim.Optimizer, step: int,
-                    history: list[dict[str, Any]], train_config: TrainConfig | None = None) -> None:
+def save_checkpoint(
+    path: Path,
+    model: torch.nn.Module,
+    optimizer: torch.optim.Optimizer,
+    step: int,
+    history: list[dict[str, Any]],
+    train_config: TrainConfig | None = None,
+) -> None:
     """Write model, optimizer and RNG state for ``step``; the JSON is written last and marks completeness."""
     path.mkdir(parents=True, exist_ok=True)
     opt = optimizer.state_dict()
@@ -30,22 +36,29 @@ def save_checkpoint(path: Path, model: torch.nn.Module, optimizer: torch.optim.O
                 tensors[f"opt.{idx}.{key}"] = value.detach().cpu().contiguous()
             else:
                 scalars.setdefault(str(idx), {})[key] = value
-    write_atomic(path / "model.safetensors", safetensors.torch.save(
-        {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}))
+    write_atomic(
+        path / "model.safetensors",
+        safetensors.torch.save({k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}),
+    )
     write_atomic(path / "optimizer.safetensors", safetensors.torch.save(tensors))
     meta = {
         "step": step,
         "history": history,
         "param_groups": opt["param_groups"],
         "scalars": scalars,
-        "model_config": getattr(model, "config").to_dict(),
+        "model_config": model_config_dict(model),
         "train_config": train_config.to_dict() if train_config else None,
     }
     write_atomic(path / "state.json", json.dumps(meta).encode())
 
 
-def load_checkpoint(path: Path, model: torch.nn.Module, optimizer: torch.optim.Optimizer,
-                    model_config: ModelConfig, train_config: TrainConfig) -> tuple[int, list[dict[str, Any]]]:
+def load_checkpoint(
+    path: Path,
+    model: torch.nn.Module,
+    optimizer: torch.optim.Optimizer,
+    model_config: ModelConfig,
+    train_config: TrainConfig,
+) -> tuple[int, list[dict[str, Any]]]:
     """Restore a checkpoint into ``model`` and ``optimizer``; returns ``(step, history)``."""
     state_file = path / "state.json"
     if not state_file.exists():
@@ -73,3 +86,8 @@ def load_checkpoint(path: Path, model: torch.nn.Module, optimizer: torch.optim.O
 
 def checkpoint_exists(path: str | os.PathLike[str]) -> bool:
     return (Path(path) / "state.json").exists()
+
+
+def model_config_dict(model: torch.nn.Module) -> dict[str, Any]:
+    config: ModelConfig = model.config  # type: ignore[assignment]
+    return config.to_dict()

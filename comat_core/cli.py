@@ -17,6 +17,7 @@ SUBCOMMAND_MODULES = (
     "comat_core.train_cli",
     "comat_core.registry_cli",
     "comat_core.data.cli",
+    "comat_core.demo",
 )
 
 

@@ -42,7 +42,9 @@ def validate_neighbours(neighbours: tuple[tuple[int, ...], ...], n_agents: int) 
             if j == i:
                 raise ValueError(f"neighbours[{i}]: an agent cannot be its own neighbour")
             if i not in neighbours[j]:
-                raise ValueError(f"neighbours: adjacency must be symmetric, {j} in neighbours[{i}] but not {i} in neighbours[{j}]")
+                raise ValueError(
+                    f"neighbours: adjacency must be symmetric, {j} in neighbours[{i}] but not {i} in neighbours[{j}]"
+                )
 
 
 def _tupleize(value: Any) -> Any:
@@ -100,7 +102,9 @@ class EnvSpec(_DictMixin):
         if self.action_kind not in ("continuous", "discrete"):
             raise ValueError(f"action_kind must be 'continuous' or 'discrete', got {self.action_kind!r}")
         if self.action_kind == "discrete" and (self.act_dim != 1 or self.n_actions < 2):
-            raise ValueError(f"a discrete action needs act_dim 1 and n_actions >= 2, got {self.act_dim}, {self.n_actions}")
+            raise ValueError(
+                f"a discrete action needs act_dim 1 and n_actions >= 2, got {self.act_dim}, {self.n_actions}"
+            )
         if not self.neighbours:
             object.__setattr__(self, "neighbours", cyclic_neighbours(self.n_agents))
         validate_neighbours(self.neighbours, self.n_agents)

@@ -23,7 +23,7 @@ from comat_core.artifact import LoadedModel
 from comat_core.config import _DictMixin
 from comat_core.model import COMAT, ContextKV
 from comat_core.request import AgentState, encode_rows
-from comat_core.sampling import expectation, filter_cdf, sample
+from comat_core.sampling import expectation, sample
 from comat_core.steppers import CachedStepper, NaiveStepper
 
 Mode = Literal["beam", "greedy", "naive"]
@@ -82,7 +82,7 @@ class Planner:
     def __init__(self, loaded: LoadedModel, device: str | torch.device | None = None) -> None:
         self.loaded = loaded
         self.device = torch.device(device) if device is not None else next(loaded.model.parameters()).device
-        self.model = loaded.model.to(self.device).eval()
+        self.model = loaded.model.to(self.device).eval().requires_grad_(False)  # serving never needs gradients
         self._bf16: COMAT | None = None
         cfg = self.model.config
         centers = np.zeros((cfg.n_agents, cfg.transition_dim, cfg.vocab_size))
@@ -101,7 +101,7 @@ class Planner:
         """Plan the next action of every agent of every request (each request lists all agents in order)."""
         config = config or PlannerConfig()
         t0 = time.perf_counter()
-        rows = encode_rows(self.loaded, requests, config.horizon)
+        rows = encode_rows(self.loaded, requests, 0 if config.mode == "greedy" else config.horizon)
         model = self._model(config.precision)
         prefix = rows.prefix.to(self.device)
         step_valid = rows.step_valid.to(self.device)
@@ -118,8 +118,9 @@ class Planner:
         timings = {"prepare_s": t1 - t0, "search_s": t2 - t1, "total_s": time.perf_counter() - t0}
         return [JointPlan(agents=p, timings=timings) for p in plans]
 
-    def _contexts(self, model: COMAT, prefix: torch.Tensor, agent: torch.Tensor, step_valid: torch.Tensor,
-                  n_requests: int) -> ContextKV | None:
+    def _contexts(
+        self, model: COMAT, prefix: torch.Tensor, agent: torch.Tensor, step_valid: torch.Tensor, n_requests: int
+    ) -> ContextKV | None:
         """Every agent's outgoing context from its own history, delivered to its neighbours within its request."""
         if model.aggregator is None:
             return None
@@ -127,10 +128,19 @@ class Planner:
         hist_len = cfg.context_len * cfg.transition_dim
         emb = model.trunk(prefix[:, :hist_len], agent, model.token_valid(step_valid, hist_len))
         msg, ok = model.send_context(emb, step_valid)
-        return model.receive_context(msg.view(n_requests, cfg.n_agents, *msg.shape[1:]), ok.view(n_requests, cfg.n_agents, -1))
+        return model.receive_context(
+            msg.view(n_requests, cfg.n_agents, *msg.shape[1:]), ok.view(n_requests, cfg.n_agents, -1)
+        )
 
-    def _package(self, n_agents: int, actions: torch.Tensor, returns: torch.Tensor, traj: torch.Tensor | None,
-                 agent: torch.Tensor, config: PlannerConfig) -> list[list[AgentPlan]]:
+    def _package(
+        self,
+        n_agents: int,
+        actions: torch.Tensor,
+        returns: torch.Tensor,
+        traj: torch.Tensor | None,
+        agent: torch.Tensor,
+        config: PlannerConfig,
+    ) -> list[list[AgentPlan]]:
         cfg = self.model.config
         tok = self.loaded.tokenizer
         act_tokens = actions.cpu().numpy()
@@ -151,18 +161,33 @@ class Planner:
     def _decode_trajectory(self, agent: int, tokens: torch.Tensor) -> dict[str, list[list[float]]]:
         cfg, tok = self.model.config, self.loaded.tokenizer
         steps = tokens.cpu().numpy().reshape(-1, cfg.transition_dim)
-        values = tok.decode(np.broadcast_to(steps[:, None], (steps.shape[0], cfg.n_agents, cfg.transition_dim)))[:, agent]
+        values = tok.decode(np.broadcast_to(steps[:, None], (steps.shape[0], cfg.n_agents, cfg.transition_dim)))[
+            :, agent
+        ]
         o, a = cfg.obs_dim, cfg.obs_dim + cfg.act_dim
-        return {"observations": values[:, :o].tolist(), "actions": values[:, o:a].tolist(),
-                "rewards": values[:, a].tolist(), "values": values[:, a + 1].tolist()}
+        return {
+            "observations": values[:, :o].tolist(),
+            "actions": values[:, o:a].tolist(),
+            "rewards": values[:, a].tolist(),
+            "values": values[:, a + 1].tolist(),
+        }
 
 
 class _Search:
     """One batched search over G groups (agent x request)."""
 
-    def __init__(self, model: COMAT, centers: torch.Tensor, prefix: torch.Tensor, agent: torch.Tensor,
-                 step_valid: torch.Tensor, ctx: ContextKV | None, legal: torch.Tensor | None,
-                 config: PlannerConfig, gen: torch.Generator) -> None:
+    def __init__(
+        self,
+        model: COMAT,
+        centers: torch.Tensor,
+        prefix: torch.Tensor,
+        agent: torch.Tensor,
+        step_valid: torch.Tensor,
+        ctx: ContextKV | None,
+        legal: torch.Tensor | None,
+        config: PlannerConfig,
+        gen: torch.Generator,
+    ) -> None:
         self.model, self.centers, self.agent, self.ctx, self.legal = model, centers, agent, ctx, legal
         self.config, self.gen = config, gen
         self.cfg = model.config
@@ -173,8 +198,9 @@ class _Search:
         self.n_steps = 1 if greedy else config.horizon + 1
         max_new = self.n_steps * self.cfg.transition_dim - self.cfg.obs_dim
         stepper = NaiveStepper if config.mode == "naive" else CachedStepper
-        self.stepper = stepper(model, prefix, agent, step_valid, ctx, self.width * self.expand_by, max_new,
-                               model.pos_emb.dtype)
+        self.stepper = stepper(
+            model, prefix, agent, step_valid, ctx, self.width * self.expand_by, max_new, model.pos_emb.dtype
+        )
         self.pos = self.t0  # window position of the next token
         self.current_obs = prefix[:, -self.cfg.obs_dim :]
 
@@ -195,7 +221,7 @@ class _Search:
     def _actions(self, logits: torch.Tensor, rows: int, ctx: ContextKV | None) -> tuple[torch.Tensor, torch.Tensor]:
         """Sample (or argmax) the action tokens; returns (tokens (N, act_dim), logits after the last one)."""
         picked = []
-        for k in range(self.cfg.act_dim):
+        for _k in range(self.cfg.act_dim):
             if self.legal is not None:
                 logits = logits.masked_fill(~self.legal.repeat_interleave(rows, dim=0), float("-inf"))
             if self.config.mode == "greedy":
@@ -209,7 +235,9 @@ class _Search:
     def run(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
         cfg, w, e = self.cfg, self.width, self.expand_by
         rew_col, val_col = cfg.transition_dim - 2, cfg.transition_dim - 1
-        discounts = self.config.discount ** torch.arange(self.n_steps + 1, device=self.agent.device, dtype=torch.float32)
+        discounts = self.config.discount ** torch.arange(
+            self.n_steps + 1, device=self.agent.device, dtype=torch.float32
+        )
         logits = self.stepper.first_logits().repeat_interleave(w * e, dim=0)  # (G*W*E, V)
         rewards = torch.zeros(self.groups * w * e, self.n_steps + 1, device=logits.device)
         history: list[torch.Tensor] = []  # generated tokens per row, reordered with the beams

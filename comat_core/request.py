@@ -27,8 +27,9 @@ class AgentState:
     """(n_actions,) bool for discrete actions: which actions may be taken now."""
 
     @classmethod
-    def start(cls, observation: np.ndarray, legal: np.ndarray | None = None, discrete: bool = False,
-              act_dim: int = 1) -> AgentState:
+    def start(
+        cls, observation: np.ndarray, legal: np.ndarray | None = None, discrete: bool = False, act_dim: int = 1
+    ) -> AgentState:
         """An episode's first step: no history yet."""
         obs = np.asarray(observation, dtype=np.float32)
         acts = np.zeros((0,), np.int64) if discrete else np.zeros((0, act_dim), np.float32)
@@ -48,7 +49,7 @@ class Rows:
 
 def _array(value: object, field: str, shape: tuple[int, ...], dtype: type = np.float32) -> np.ndarray:
     try:
-        arr = np.asarray(value, dtype=dtype)
+        arr: np.ndarray = np.asarray(value, dtype=dtype)
     except (TypeError, ValueError) as exc:
         raise InvalidRequest(f"{field}: not a numeric array ({exc})", field) from exc
     if arr.shape != shape:
@@ -72,15 +73,18 @@ def validate_agents(loaded: LoadedModel, agents: list[AgentState]) -> list[Agent
         obs = _array(st.observation, f"{f}.observation", (cfg.obs_dim,))
         h = int(np.shape(st.history_observations)[0]) if np.ndim(st.history_observations) >= 1 else -1
         if not 0 <= h <= cfg.context_len:
-            raise InvalidRequest(f"{f}.history: at most {cfg.context_len} steps (the model's context_len), got {h}",
-                                 f"{f}.history")
+            raise InvalidRequest(
+                f"{f}.history: at most {cfg.context_len} steps (the model's context_len), got {h}", f"{f}.history"
+            )
         hobs = _array(st.history_observations, f"{f}.history.observations", (h, cfg.obs_dim))
         hrew = _array(st.history_rewards, f"{f}.history.rewards", (h,))
         if spec.discrete:
             hact = _array(st.history_actions, f"{f}.history.actions", (h,), np.float64)
             if h and (np.any(hact != np.rint(hact)) or hact.min() < 0 or hact.max() >= cfg.n_actions):
-                raise InvalidRequest(f"{f}.history.actions: discrete actions are integers in [0, {cfg.n_actions})",
-                                     f"{f}.history.actions")
+                raise InvalidRequest(
+                    f"{f}.history.actions: discrete actions are integers in [0, {cfg.n_actions})",
+                    f"{f}.history.actions",
+                )
             hact = hact.astype(np.int64)
         else:
             hact = _array(st.history_actions, f"{f}.history.actions", (h, cfg.act_dim))
@@ -99,8 +103,9 @@ def encode_rows(loaded: LoadedModel, requests: list[list[AgentState]], horizon: 
     """Validate and tokenize requests into planner rows (history left-padded to T_p and masked)."""
     cfg = loaded.config
     if horizon > cfg.horizon:
-        raise InvalidRequest(f"planner.horizon: at most the model's horizon {cfg.horizon}, got {horizon}",
-                             "planner.horizon")
+        raise InvalidRequest(
+            f"planner.horizon: at most the model's horizon {cfg.horizon}, got {horizon}", "planner.horizon"
+        )
     if not requests:
         raise InvalidRequest("requests: nothing to plan", "requests")
     tp, c, a = cfg.context_len, cfg.transition_dim, cfg.n_agents
@@ -111,8 +116,9 @@ def encode_rows(loaded: LoadedModel, requests: list[list[AgentState]], horizon: 
         for i, st in enumerate(validate_agents(loaded, agents)):
             h = st.history_observations.shape[0]
             acts = st.history_actions.reshape(h, cfg.act_dim)
-            cols[r, tp - h : tp, i] = np.concatenate([st.history_observations, acts, st.history_rewards[:, None],
-                                                      np.zeros((h, 1))], axis=1)
+            cols[r, tp - h : tp, i] = np.concatenate(
+                [st.history_observations, acts, st.history_rewards[:, None], np.zeros((h, 1))], axis=1
+            )
             cols[r, tp, i, : cfg.obs_dim] = st.observation
             valid[r, i, tp - h :] = True
             if legal is not None:

@@ -19,8 +19,17 @@ from comat_core.model.transformer import Block
 
 
 class CachedStepper:
-    def __init__(self, model: COMAT, prefix: torch.Tensor, agent: torch.Tensor, step_valid: torch.Tensor,
-                 ctx: ContextKV | None, rows: int, max_new: int, dtype: torch.dtype) -> None:
+    def __init__(
+        self,
+        model: COMAT,
+        prefix: torch.Tensor,
+        agent: torch.Tensor,
+        step_valid: torch.Tensor,
+        ctx: ContextKV | None,
+        rows: int,
+        max_new: int,
+        dtype: torch.dtype,
+    ) -> None:
         cfg = model.config
         self.model, self.dtype, self.ctx_groups = model, dtype, ctx
         self.groups, self.t0 = prefix.shape
@@ -31,7 +40,9 @@ class CachedStepper:
         self.p_bias.masked_fill_(~cache.key_ok[:, None, None, :], float("-inf"))  # (G, 1, 1, T0)
         self.last_emb = emb[:, -1:]  # (G, 1, D)
         hd = cfg.n_embd // cfg.n_head
-        self.gk = torch.zeros(cfg.n_layer, self.groups * rows, cfg.n_head, max_new, hd, device=prefix.device, dtype=dtype)
+        self.gk = torch.zeros(
+            cfg.n_layer, self.groups * rows, cfg.n_head, max_new, hd, device=prefix.device, dtype=dtype
+        )
         self.gv = torch.zeros_like(self.gk)
         self.g_ok = torch.zeros(max_new, dtype=torch.bool, device=prefix.device)
         self.agent_g = agent
@@ -87,8 +98,17 @@ class CachedStepper:
 class NaiveStepper:
     """Recompute every row's full sequence for each new token (reference implementation)."""
 
-    def __init__(self, model: COMAT, prefix: torch.Tensor, agent: torch.Tensor, step_valid: torch.Tensor,
-                 ctx: ContextKV | None, rows: int, max_new: int, dtype: torch.dtype) -> None:
+    def __init__(
+        self,
+        model: COMAT,
+        prefix: torch.Tensor,
+        agent: torch.Tensor,
+        step_valid: torch.Tensor,
+        ctx: ContextKV | None,
+        rows: int,
+        max_new: int,
+        dtype: torch.dtype,
+    ) -> None:
         self.model, self.ctx_groups, self.dtype = model, ctx, dtype
         self.groups, self.t0 = prefix.shape
         self.prefix, self.agent_g, self.step_valid = prefix, agent, step_valid
@@ -114,5 +134,3 @@ class NaiveStepper:
         group = torch.arange(self.groups, device=tokens.device).repeat_interleave(self.rows)
         seq = torch.cat([self.prefix.index_select(0, group), self.generated], dim=1)
         return self._forward(seq, group, ctx)
-
-

@@ -135,8 +135,12 @@ class Tokenizer:
         edges = np.asarray(data["edges"], dtype=np.float64)
         if edges.shape[-1] != int(data["n_bins"]) + 1:
             raise ValueError(f"tokenizer: n_bins {data['n_bins']} does not match edges of shape {edges.shape}")
-        return cls(edges=edges, obs_dim=int(data["obs_dim"]), act_dim=int(data["act_dim"]),
-                   n_actions=int(data.get("n_actions", 0)))
+        return cls(
+            edges=edges,
+            obs_dim=int(data["obs_dim"]),
+            act_dim=int(data["act_dim"]),
+            n_actions=int(data.get("n_actions", 0)),
+        )
 
 
 def dataset_columns(observations: np.ndarray, actions: np.ndarray, rewards: np.ndarray, rtg: np.ndarray) -> np.ndarray:

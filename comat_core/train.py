@@ -43,7 +43,7 @@ class Prepared:
 def split_episodes(n_episodes: int, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """Episode indices for training and validation (at least one of each when possible)."""
     order = np.random.default_rng(seed).permutation(n_episodes)
-    n_val = int(round(val_fraction * n_episodes))
+    n_val = round(val_fraction * n_episodes)
     if val_fraction > 0 and n_episodes >= 2:
         n_val = min(max(n_val, 1), n_episodes - 1)
     return np.sort(order[n_val:]), np.sort(order[:n_val])
@@ -186,7 +186,9 @@ def train(
         start, history = load_checkpoint(out / "checkpoint", model, optimizer, model_config, train_config)
     wrapped: torch.nn.Module = model
     if env.world > 1:
-        wrapped = torch.nn.parallel.DistributedDataParallel(model, device_ids=[env.device] if env.device.type == "cuda" else None)
+        wrapped = torch.nn.parallel.DistributedDataParallel(
+            model, device_ids=[env.device] if env.device.type == "cuda" else None
+        )
     steps = total_steps(len(data.train), train_config)
     loop = _Loop(model, wrapped, optimizer, data, train_config, env, out, steps, history, on_log)
     try:
@@ -194,10 +196,16 @@ def train(
         result = TrainResult(out, final, steps)
         if env.main:
             save_artifact(
-                out, model, data.tokenizer, dataset.env_spec(),
-                dataset={"name": dataset.metadata.get("name", dataset.metadata.get("env", "unknown")),
-                         "quality": dataset.metadata.get("quality", "unknown"), "sha256": dataset.sha256(),
-                         "val_episodes": data.val_episodes},
+                out,
+                model,
+                data.tokenizer,
+                dataset.env_spec(),
+                dataset={
+                    "name": dataset.metadata.get("name", dataset.metadata.get("env", "unknown")),
+                    "quality": dataset.metadata.get("quality", "unknown"),
+                    "sha256": dataset.sha256(),
+                    "val_episodes": data.val_episodes,
+                },
                 train_config=train_config.to_dict(),
                 metrics=final,
             )
@@ -210,12 +218,24 @@ def train(
 class _Loop:
     """The optimisation loop, split out of :func:`train` to keep both readable."""
 
-    def __init__(self, model: COMAT, wrapped: torch.nn.Module, optimizer: torch.optim.Optimizer, data: Prepared,
-                 cfg: TrainConfig, env: Distributed, out: Path, steps: int, history: list[dict[str, Any]],
-                 on_log: LogFn | None) -> None:
+    def __init__(
+        self,
+        model: COMAT,
+        wrapped: torch.nn.Module,
+        optimizer: torch.optim.Optimizer,
+        data: Prepared,
+        cfg: TrainConfig,
+        env: Distributed,
+        out: Path,
+        steps: int,
+        history: list[dict[str, Any]],
+        on_log: LogFn | None,
+    ) -> None:
         self.model, self.wrapped, self.optimizer, self.data = model, wrapped, optimizer, data
         self.cfg, self.env, self.out, self.steps, self.history, self.on_log = cfg, env, out, steps, history, on_log
-        self.weights = column_weights(model.config, cfg.action_weight, cfg.reward_weight, cfg.value_weight).to(env.device)
+        self.weights = column_weights(model.config, cfg.action_weight, cfg.reward_weight, cfg.value_weight).to(
+            env.device
+        )
         self.tokens_per_window = model.config.n_agents * model.config.block_size
 
     def step(self, step: int) -> float:
@@ -261,8 +281,15 @@ class _Loop:
             bar.update()
             done = step + 1
             if done % self.cfg.eval_every == 0 or done == self.steps:
-                self.log({"step": done, "train_loss": ema, "val_loss": self.validate(), "lr": lr_at(step, self.steps, self.cfg),
-                          "tokens_per_s": tok_s})
+                self.log(
+                    {
+                        "step": done,
+                        "train_loss": ema,
+                        "val_loss": self.validate(),
+                        "lr": lr_at(step, self.steps, self.cfg),
+                        "tokens_per_s": tok_s,
+                    }
+                )
             if self.env.main and (done % self.cfg.checkpoint_every == 0 or done == self.steps):
                 save_checkpoint(self.out / "checkpoint", self.model, self.optimizer, done, self.history, self.cfg)
         bar.close()

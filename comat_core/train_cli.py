@@ -33,7 +33,9 @@ TRAIN_HELP: dict[str, str] = {
 }
 
 
-def _add_dataclass_flags(group: argparse._ArgumentGroup, cls: type[Any], helps: dict[str, str], only: list[str] | None) -> None:
+def _add_dataclass_flags(
+    group: argparse._ArgumentGroup, cls: type[Any], helps: dict[str, str], only: list[str] | None
+) -> None:
     defaults = cls(n_agents=1, obs_dim=1, act_dim=1) if cls is ModelConfig else cls()
     for f in dataclasses.fields(cls):
         if only is not None and f.name not in only:
@@ -52,7 +54,7 @@ def _add_dataclass_flags(group: argparse._ArgumentGroup, cls: type[Any], helps: 
         )
 
 
-def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "train",
         help="train a COMAT model on a dataset file",

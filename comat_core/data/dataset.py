@@ -41,7 +41,17 @@ def library_versions() -> dict[str, str]:
     import comat_core
 
     versions = {"comat": comat_core.__version__, "python": platform.python_version()}
-    for dist in ("numpy", "torch", "h5py", "safetensors", "mujoco", "gymnasium", "gymnasium-robotics", "jax", "jaxmarl"):
+    for dist in (
+        "numpy",
+        "torch",
+        "h5py",
+        "safetensors",
+        "mujoco",
+        "gymnasium",
+        "gymnasium-robotics",
+        "jax",
+        "jaxmarl",
+    ):
         try:
             versions[dist] = metadata.version(dist)
         except metadata.PackageNotFoundError:
@@ -100,6 +110,36 @@ class MultiAgentDataset:
         n, a = obs.shape[:2]
         if n == 0 or a == 0 or obs.shape[2] == 0:
             fail("observations", "a non-empty array", f"shape {obs.shape}")
+        self._validate_actions(fail, n, a)
+        for name in ("rewards", "terminals", "truncations"):
+            arr = getattr(self, name)
+            if arr.shape != (n,):
+                fail(name, f"shape ({n},)", f"shape {arr.shape}")
+        if self.rewards.dtype.kind != "f":
+            fail("rewards", "a float array", f"dtype {self.rewards.dtype}")
+        for name in ("terminals", "truncations"):
+            if getattr(self, name).dtype != np.bool_:
+                fail(name, "a bool array", f"dtype {getattr(self, name).dtype}")
+        for name in ("observations", "rewards") + (() if self.discrete else ("actions",)):
+            if not np.isfinite(getattr(self, name)).all():
+                fail(name, "finite values", "NaN or infinity")
+        self._validate_optional(fail, n, a)
+
+    def _validate_optional(self, fail: Any, n: int, a: int) -> None:
+        act = self.actions
+        if self.legals is not None:
+            if not self.discrete:
+                fail("legals", "no legal-action mask for continuous actions", f"shape {self.legals.shape}")
+            if self.legals.ndim != 3 or self.legals.shape[:2] != (n, a):
+                fail("legals", f"shape ({n}, {a}, n_actions)", f"shape {self.legals.shape}")
+            if self.legals.dtype != np.bool_:
+                fail("legals", "a bool array", f"dtype {self.legals.dtype}")
+            if int(act.max()) >= self.legals.shape[2]:
+                fail("actions", f"indices below n_actions={self.legals.shape[2]}", f"maximum {int(act.max())}")
+        if self.states is not None and (self.states.ndim != 2 or self.states.shape[0] != n):
+            fail("states", f"shape ({n}, state_dim)", f"shape {self.states.shape}")
+
+    def _validate_actions(self, fail: Any, n: int, a: int) -> None:
         act = self.actions
         if act.ndim == 2:
             if act.shape != (n, a):
@@ -115,29 +155,6 @@ class MultiAgentDataset:
                 fail("actions", "a float array for continuous actions", f"dtype {act.dtype}")
         else:
             fail("actions", f"shape ({n}, {a}, act_dim) or ({n}, {a})", f"shape {act.shape}")
-        for name in ("rewards", "terminals", "truncations"):
-            arr = getattr(self, name)
-            if arr.shape != (n,):
-                fail(name, f"shape ({n},)", f"shape {arr.shape}")
-        if self.rewards.dtype.kind != "f":
-            fail("rewards", "a float array", f"dtype {self.rewards.dtype}")
-        for name in ("terminals", "truncations"):
-            if getattr(self, name).dtype != np.bool_:
-                fail(name, "a bool array", f"dtype {getattr(self, name).dtype}")
-        for name in ("observations", "rewards") + (() if self.discrete else ("actions",)):
-            if not np.isfinite(getattr(self, name)).all():
-                fail(name, "finite values", "NaN or infinity")
-        if self.legals is not None:
-            if not self.discrete:
-                fail("legals", "no legal-action mask for continuous actions", f"shape {self.legals.shape}")
-            if self.legals.ndim != 3 or self.legals.shape[:2] != (n, a):
-                fail("legals", f"shape ({n}, {a}, n_actions)", f"shape {self.legals.shape}")
-            if self.legals.dtype != np.bool_:
-                fail("legals", "a bool array", f"dtype {self.legals.dtype}")
-            if int(act.max()) >= self.legals.shape[2]:
-                fail("actions", f"indices below n_actions={self.legals.shape[2]}", f"maximum {int(act.max())}")
-        if self.states is not None and (self.states.ndim != 2 or self.states.shape[0] != n):
-            fail("states", f"shape ({n}, state_dim)", f"shape {self.states.shape}")
 
     # ------------------------------------------------------------------ episodes
     def episode_bounds(self) -> tuple[np.ndarray, np.ndarray]:

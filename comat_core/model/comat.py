@@ -210,7 +210,9 @@ class COMAT(nn.Module):
         if start + t > cache.capacity:
             raise ValueError(f"cache holds {cache.capacity} tokens; cannot append {t} at {start}")
         x = self.embed(tokens, agent, start)
-        cache.key_ok[:, start : start + t] = self.key_ok(torch.ones(n, t, dtype=torch.bool, device=tokens.device), start)
+        cache.key_ok[:, start : start + t] = self.key_ok(
+            torch.ones(n, t, dtype=torch.bool, device=tokens.device), start
+        )
         causal = torch.ones(t, start + t, dtype=torch.bool, device=tokens.device).tril(diagonal=start)  # (t, L)
         mask = (cache.key_ok[:, None, : start + t] & causal[None])[:, None]  # (N, 1, t, L)
         for i, block in enumerate(self.blocks):

@@ -60,7 +60,7 @@ class MLPContextEncoder(nn.Module):
 
     def forward(self, hist: torch.Tensor, step_valid: torch.Tensor) -> torch.Tensor:
         """``hist`` (N, T_p, M, D), ``step_valid`` (N, T_p) -> context embeddings (N, 1, n_adj, D)."""
-        n, t, m, d = hist.shape
+        n, _t, m, d = hist.shape
         y = self.mlp(self.ln(hist))  # (N, T_p, M, n_adj*D)
         w = step_valid.to(y.dtype)[:, :, None, None]  # (N, T_p, 1, 1)
         denom = (w.sum(dim=(1, 2)) * m).clamp(min=1.0)  # (N, 1)

@@ -24,7 +24,7 @@ def attention_mask(key_ok: torch.Tensor, query_ok: torch.Tensor) -> torch.Tensor
     queries. An invalid (padded) query may attend any earlier non-reward-to-go token so that its row is never
     empty; its output is never used.
     """
-    n, t = key_ok.shape
+    _n, t = key_ok.shape
     causal = torch.ones(t, t, dtype=torch.bool, device=key_ok.device).tril()  # (T, T)
     allowed = key_ok[:, None, :] | ~query_ok[:, :, None]  # (N, T, T)
     allowed = allowed & causal

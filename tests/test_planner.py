@@ -1,0 +1,185 @@
+"""The planner: cached search equals the naive reference, greedy/BC mode, masks, context routing, errors."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given
+from hypothesis import strategies as st
+
+from comat_core.artifact import LoadedModel
+from comat_core.config import EnvSpec, ModelConfig
+from comat_core.errors import InvalidRequest
+from comat_core.model import COMAT
+from comat_core.planner import Planner, PlannerConfig
+from comat_core.request import AgentState
+from comat_core.tokenizer import Tokenizer
+
+
+def make_planner(n_agents: int = 2, discrete: bool = False, context: str = "attention", seed: int = 0) -> Planner:
+    torch.manual_seed(seed)
+    spec = EnvSpec(
+        name="test",
+        n_agents=n_agents,
+        obs_dim=3,
+        act_dim=1 if discrete else 2,
+        action_kind="discrete" if discrete else "continuous",
+        n_actions=5 if discrete else 0,
+    )
+    cfg = ModelConfig.for_env(
+        spec, n_bins=8, n_embd=16, n_layer=2, n_head=2, dropout=0.0, context_len=3, horizon=2, context=context
+    )  # type: ignore[arg-type]
+    rng = np.random.default_rng(seed)
+    cols = rng.normal(size=(400, n_agents, cfg.transition_dim))
+    if discrete:
+        cols[:, :, 3] = rng.integers(0, 5, size=(400, n_agents))
+    tok = Tokenizer.fit(cols, 3, cfg.act_dim, 8, n_actions=5 if discrete else 0)
+    return Planner(LoadedModel(COMAT(cfg).eval(), tok, spec, {}))
+
+
+def make_agents(planner: Planner, h: int, seed: int = 0, legal: np.ndarray | None = None) -> list[AgentState]:
+    rng = np.random.default_rng(seed)
+    cfg = planner.model.config
+    out = []
+    for i in range(cfg.n_agents):
+        acts = rng.integers(0, cfg.n_actions, size=h) if cfg.n_actions else rng.uniform(-1, 1, size=(h, cfg.act_dim))
+        out.append(
+            AgentState(
+                rng.normal(size=cfg.obs_dim),
+                rng.normal(size=(h, cfg.obs_dim)),
+                acts,
+                rng.normal(size=h),
+                None if legal is None else legal[i],
+            )
+        )
+    return out
+
+
+def actions_and_returns(plans: list) -> tuple[np.ndarray, np.ndarray]:
+    acts = np.array([np.atleast_1d(a.action) for p in plans for a in p.agents], dtype=np.float64)
+    rets = np.array([a.predicted_return for p in plans for a in p.agents])
+    return acts, rets
+
+
+@pytest.mark.parametrize("n_agents", [2, 4])
+@pytest.mark.parametrize("discrete", [False, True])
+@pytest.mark.parametrize(("beam_width", "horizon"), [(1, 0), (4, 1), (6, 2)])
+def test_cached_search_equals_naive(n_agents: int, discrete: bool, beam_width: int, horizon: int) -> None:
+    planner = make_planner(n_agents, discrete)
+    requests = [make_agents(planner, 3, seed=1), make_agents(planner, 1, seed=2)]
+    results = {}
+    for mode in ("beam", "naive"):
+        cfg = PlannerConfig(beam_width=beam_width, horizon=horizon, seed=7, mode=mode)  # type: ignore[arg-type]
+        results[mode] = actions_and_returns(planner.plan(requests, cfg))
+    np.testing.assert_array_equal(results["beam"][0], results["naive"][0])
+    np.testing.assert_allclose(results["beam"][1], results["naive"][1], rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("discrete", [False, True])
+def test_beam_of_one_with_top1_is_greedy(discrete: bool) -> None:
+    planner = make_planner(3, discrete)
+    requests = [make_agents(planner, 2, seed=3)]
+    greedy = actions_and_returns(planner.plan(requests, PlannerConfig(mode="greedy")))[0]
+    narrow = PlannerConfig(beam_width=1, n_expand=1, cdf_act=1e-6, horizon=2, seed=0)
+    np.testing.assert_array_equal(actions_and_returns(planner.plan(requests, narrow))[0], greedy)
+
+
+@given(
+    st.lists(st.lists(st.booleans(), min_size=5, max_size=5).filter(any), min_size=2, max_size=2), st.integers(0, 1000)
+)
+def test_legal_masks_are_respected(masks: list[list[bool]], seed: int) -> None:
+    planner = PLANNER_DISCRETE
+    legal = np.array(masks)
+    for mode in ("beam", "greedy"):
+        cfg = PlannerConfig(beam_width=4, horizon=1, seed=seed, mode=mode)  # type: ignore[arg-type]
+        plan = planner.plan([make_agents(planner, 2, seed=seed, legal=legal)], cfg)[0]
+        for i, agent in enumerate(plan.agents):
+            assert legal[i, int(agent.action)], (masks, agent.action)
+
+
+PLANNER_DISCRETE = make_planner(2, discrete=True)
+
+
+def test_context_from_neighbours_only() -> None:
+    planner = make_planner(4)  # cyclic: agent 0's neighbours are 1 and 3, agent 2 is not one
+    cfg = PlannerConfig(beam_width=4, horizon=1, seed=3)
+    base = make_agents(planner, 3, seed=4)
+    ref = planner.plan([base], cfg)[0].agents[0].predicted_return
+
+    def changed(j: int) -> float:
+        agents = make_agents(planner, 3, seed=4)
+        agents[j].history_observations = agents[j].history_observations + 2.0
+        return planner.plan([agents], cfg)[0].agents[0].predicted_return
+
+    assert changed(1) != pytest.approx(ref, abs=1e-7)
+    assert changed(3) != pytest.approx(ref, abs=1e-7)
+    assert changed(2) == pytest.approx(ref, abs=1e-6)
+
+
+def test_mat_ignores_other_agents() -> None:
+    planner = make_planner(4, context="none")
+    cfg = PlannerConfig(beam_width=4, horizon=1, seed=3)
+    ref = planner.plan([make_agents(planner, 3, seed=4)], cfg)[0].agents[0].predicted_return
+    agents = make_agents(planner, 3, seed=4)
+    agents[1].history_observations = agents[1].history_observations + 2.0
+    assert planner.plan([agents], cfg)[0].agents[0].predicted_return == pytest.approx(ref, abs=1e-6)
+
+
+def test_seed_reproduces_and_no_seed_varies() -> None:
+    planner = make_planner(2)
+    requests = [make_agents(planner, 2, seed=5)]
+    a = actions_and_returns(planner.plan(requests, PlannerConfig(beam_width=4, horizon=1, seed=11)))
+    b = actions_and_returns(planner.plan(requests, PlannerConfig(beam_width=4, horizon=1, seed=11)))
+    np.testing.assert_array_equal(a[0], b[0])
+    unseeded = {
+        actions_and_returns(planner.plan(requests, PlannerConfig(beam_width=4, horizon=1)))[0].tobytes()
+        for _ in range(8)
+    }
+    assert len(unseeded) > 1
+
+
+def test_episode_start_without_history_and_trajectory() -> None:
+    planner = make_planner(2)
+    agents = [AgentState.start(np.zeros(3), act_dim=2) for _ in range(2)]
+    plan = planner.plan([agents], PlannerConfig(beam_width=4, horizon=2, seed=0, return_trajectory=True))[0]
+    traj = plan.agents[0].trajectory
+    assert traj is not None and len(traj["actions"]) == 3 and len(traj["observations"]) == 3
+    assert np.isfinite(plan.agents[0].predicted_return)
+
+
+def test_bf16_plans_are_finite() -> None:
+    planner = make_planner(2)
+    plan = planner.plan([make_agents(planner, 3)], PlannerConfig(beam_width=4, horizon=1, seed=0, precision="bf16"))
+    assert all(np.isfinite(a.predicted_return) for a in plan[0].agents)
+
+
+@pytest.mark.parametrize(
+    ("mutate", "field"),
+    [
+        (lambda a: setattr(a[0], "observation", np.zeros(4)), "agents[0].observation"),
+        (lambda a: a[1].observation.__setitem__(0, np.nan), "agents[1].observation"),
+        (lambda a: setattr(a[0], "history_observations", np.zeros((4, 3))), "agents[0].history"),
+        (lambda a: setattr(a[0], "history_rewards", np.zeros(1)), "agents[0].history.rewards"),
+        (lambda a: a.pop(), "agents"),
+    ],
+)
+def test_bad_inputs_name_the_field(mutate, field: str) -> None:  # type: ignore[no-untyped-def]
+    planner = make_planner(2)
+    agents = make_agents(planner, 2)
+    mutate(agents)
+    with pytest.raises(InvalidRequest) as err:
+        planner.plan([agents], PlannerConfig(beam_width=2, horizon=1, seed=0))
+    assert err.value.field == field
+
+
+def test_fully_masked_agent_and_long_horizon_are_errors() -> None:
+    planner = PLANNER_DISCRETE
+    legal = np.ones((2, 5), bool)
+    legal[1] = False
+    with pytest.raises(InvalidRequest, match="masked") as err:
+        planner.plan([make_agents(planner, 1, legal=legal)], PlannerConfig(horizon=1, seed=0))
+    assert err.value.field == "agents[1].legal"
+    with pytest.raises(InvalidRequest) as err:
+        planner.plan([make_agents(planner, 1)], PlannerConfig(horizon=5, seed=0))
+    assert err.value.field == "planner.horizon"
