@@ -132,7 +132,8 @@ def main() -> None:
                 rows.append(row)
                 print(json.dumps(row), flush=True)
     print(
-        f"\n{'shape':15} {'thr':>3} {'prec':>5} {'mode':>6} {'median ms':>10} {'p90 ms':>9} {'GFLOP/s':>8} {'mm GFLOP/s':>10}"
+        f"\n{'shape':15} {'thr':>3} {'prec':>5} {'mode':>6} {'median ms':>10} {'p90 ms':>9} "
+        f"{'GFLOP/s':>8} {'mm GFLOP/s':>10}"
     )
     for r in rows:
         print(
