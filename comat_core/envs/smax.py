@@ -34,8 +34,15 @@ def import_jaxmarl() -> tuple[Any, Any]:
     return jax, smax
 
 
+_COMPILED: dict[str, tuple[Any, Any, Any]] = {}
+
+
 class SMAXEnv(MultiAgentEnv):
-    """A SMAX map (for example ``5m_vs_6m``) played by our team against SMAX's heuristic enemy."""
+    """A SMAX map (for example ``5m_vs_6m``) played by our team against SMAX's heuristic enemy.
+
+    Each step is one jitted call (environment step, next legal-action mask and observations together), and
+    the scripted policy another, because op-by-op JAX dispatch costs milliseconds per call on a busy CPU.
+    """
 
     def __init__(self, map_name: str) -> None:
         jax, smax = import_jaxmarl()
@@ -52,44 +59,71 @@ class SMAXEnv(MultiAgentEnv):
         obs_dim = int(self._env.observation_spaces[self.agents[0]].shape[0])
         self.spec = EnvSpec(map_name, len(self.agents), obs_dim, 1, "discrete", n_actions)
         policy = create_heuristic_policy(self._env._env, 0, shoot=True, attack_mode="closest")
-        self._heuristic = jax.jit(jax.vmap(policy))
         self._initial_policy_state = jax.tree.map(
             lambda *xs: jax.numpy.stack(xs), *([get_heuristic_policy_initial_state()] * len(self.agents))
         )
-        self._step_fn = jax.jit(self._env.step_env)
-        self._avail_fn = jax.jit(self._env.get_avail_actions)
+        if map_name not in _COMPILED:  # jitted once per map and process: compiling takes seconds
+            _COMPILED[map_name] = (
+                jax.jit(self._reset_arrays),
+                jax.jit(self._step_arrays),
+                jax.jit(lambda key, ps, obs: jax.vmap(policy)(jax.random.split(key, len(obs)), ps, obs)),
+            )
+        self._reset_fn, self._step_fn, self._policy_fn = _COMPILED[map_name]
         self._state: Any = None
+        self._out: dict[str, Any] = {}
 
+    # ------------------------------------------------------------------ jitted bodies
+    def _arrays(self, obs: dict[str, Any], state: Any) -> dict[str, Any]:
+        jnp = self._jax.numpy
+        avail = self._env.get_avail_actions(state)
+        return {
+            "obs": jnp.stack([obs[a] for a in self.agents]),  # (n_agents, obs_dim)
+            "world_state": obs["world_state"],
+            "legal": jnp.stack([avail[a] for a in self.agents]).astype(bool),  # (n_agents, n_actions)
+            "alive": state.state.unit_alive,
+        }
+
+    def _reset_arrays(self, key: Any) -> tuple[Any, Any, dict[str, Any]]:
+        key, sub = self._jax.random.split(key)
+        obs, state = self._env.reset(sub)
+        return key, state, self._arrays(obs, state)
+
+    def _step_arrays(self, key: Any, state: Any, actions: Any) -> tuple[Any, Any, dict[str, Any]]:
+        key, sub = self._jax.random.split(key)
+        acts = {a: actions[i] for i, a in enumerate(self.agents)}
+        obs, state, rewards, dones, _ = self._env.step_env(sub, state, acts)
+        out = self._arrays(obs, state)
+        out["reward"], out["done"] = rewards[self.agents[0]], dones["__all__"]
+        return key, state, out
+
+    # ------------------------------------------------------------------ the interface
     def reset(self, seed: int | None = None) -> np.ndarray:
-        self._key = self._jax.random.PRNGKey(0 if seed is None else seed)
-        self._key, key = self._jax.random.split(self._key)
-        obs, self._state = self._env.reset(key)
-        self._obs = obs
+        key = np.array([0, 0 if seed is None else seed], dtype=np.uint32)  # == jax.random.PRNGKey(seed)
+        self._key, self._state, out = self._reset_fn(key)
+        self._out = {k: np.asarray(v) for k, v in out.items()}
         self._policy_state = self._initial_policy_state
         self._steps = 0
-        return self._stack(obs)
+        return self._out["obs"].astype(np.float32)
 
     def step(self, actions: Any) -> Step:
         if self._state is None:
             raise ComatError(f"{self.spec.name}: call reset() before step() (and after an episode ends)")
         arr = self.check_actions(actions)
-        legal = self.legal_actions()
+        legal = self._out["legal"]
         illegal = [i for i in range(self.spec.n_agents) if not legal[i, arr[i]]]
         if illegal:
             raise ComatError(f"{self.spec.name}: illegal action for agent(s) {illegal}: {arr.tolist()}")
-        self._key, key = self._jax.random.split(self._key)
-        acts = {a: int(arr[i]) for i, a in enumerate(self.agents)}
-        obs, self._state, rewards, dones, _ = self._step_fn(key, self._state, acts)
-        self._obs, self._steps = obs, self._steps + 1
-        alive = np.asarray(self._state.state.unit_alive)
+        self._key, self._state, out = self._step_fn(self._key, self._state, arr.astype(np.int32))
+        self._out = {k: np.asarray(v) for k, v in out.items()}
+        self._steps += 1
+        alive = self._out["alive"]
         won = bool(not alive[self.spec.n_agents :].any())
         lost = bool(not alive[: self.spec.n_agents].any())
-        done = bool(dones["__all__"])
+        done = bool(self._out["done"])
         terminated = done and (won or lost)
         info = {"won": won, "battle_over": won or lost, "step": self._steps}
-        step = Step(
-            self._stack(obs), float(rewards[self.agents[0]]), terminated, done and not terminated, info
-        )
+        obs = self._out["obs"].astype(np.float32)
+        step = Step(obs, float(self._out["reward"]), terminated, done and not terminated, info)
         if done:
             self._state = None
         return step
@@ -98,14 +132,13 @@ class SMAXEnv(MultiAgentEnv):
         """(n_agents, n_actions) bool; dead units may only take the no-op."""
         if self._state is None:
             raise ComatError(f"{self.spec.name}: no episode in progress")
-        avail = self._avail_fn(self._state)
-        return np.stack([np.asarray(avail[a], dtype=bool) for a in self.agents])
+        return np.array(self._out["legal"], dtype=bool)
 
     def state(self) -> np.ndarray | None:
         """SMAX's world state (state_dim,) float32."""
         if self._state is None:
             return None
-        return np.asarray(self._obs["world_state"], dtype=np.float32)
+        return self._out["world_state"].astype(np.float32)
 
     def heuristic_actions(self, rng: np.random.Generator, random_prob: float = 0.0) -> np.ndarray:
         """SMAX's scripted policy for our team; each agent instead acts at random with ``random_prob``.
@@ -114,14 +147,10 @@ class SMAXEnv(MultiAgentEnv):
         unit) is replaced by a legal one too.
         """
         legal = self.legal_actions()
-        obs = self._jax.numpy.stack([self._obs[a] for a in self.agents])
-        keys = self._jax.random.split(self._jax.random.PRNGKey(int(rng.integers(2**31))), self.spec.n_agents)
-        scripted, self._policy_state = self._heuristic(keys, self._policy_state, obs)
+        key = np.array([1, int(rng.integers(2**31))], dtype=np.uint32)
+        scripted, self._policy_state = self._policy_fn(key, self._policy_state, self._out["obs"])
         actions = np.asarray(scripted, dtype=np.int64)
         for i in range(self.spec.n_agents):
             if rng.random() < random_prob or not legal[i, actions[i]]:
                 actions[i] = int(rng.choice(np.flatnonzero(legal[i])))
         return actions
-
-    def _stack(self, obs: dict[str, Any]) -> np.ndarray:
-        return np.stack([np.asarray(obs[a], dtype=np.float32) for a in self.agents])  # (n_agents, obs_dim)
