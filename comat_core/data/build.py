@@ -115,10 +115,9 @@ def _snapshot_actors(env_name: str) -> list[tuple[str, ActFn]]:
 def plan_episodes(env_name: str, quality: str, episodes: int) -> list[tuple[str, ActFn]]:
     """The (behaviour name, actor) of every episode of a build, in order."""
     family = task_info(env_name).family
-    if quality not in task_info(env_name).qualities + (("random",) if family == "mamujoco" else ()):
-        raise ComatError(
-            f"unknown quality {quality!r} for {env_name}; known: {list(task_info(env_name).qualities)}"
-        )
+    known = task_info(env_name).qualities + (("random",) if family == "mamujoco" else ())
+    if quality not in known:
+        raise ComatError(f"unknown quality {quality!r} for {env_name}; known: {list(known)}")
     if family == "smax":
         return [
             (

@@ -129,7 +129,7 @@ class SMAXEnv(MultiAgentEnv):
         return step
 
     def legal_actions(self) -> np.ndarray:
-        """(n_agents, n_actions) bool; dead units may only take the no-op."""
+        """(n_agents, n_actions) bool; a dead unit may only stop (action 4)."""
         if self._state is None:
             raise ComatError(f"{self.spec.name}: no episode in progress")
         return np.array(self._out["legal"], dtype=bool)
