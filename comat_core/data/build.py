@@ -11,7 +11,7 @@ Quality levels (D4RL's for MuJoCo, OG-MARL's for the SMAC-style tasks):
   probability 0, 0.25 and 0.5 (see :data:`SMAX_RANDOM_PROB`).
 
 Episode ``i`` of a build with seed ``s`` resets the simulator with ``s * 1_000_003 + i`` and draws its actions
-from ``numpy.random.default_rng([s, i, part])``, so the same arguments give the same arrays and sha256.
+from ``numpy.random.default_rng([s, i])``, so the same arguments give the same arrays and sha256.
 """
 
 from __future__ import annotations
