@@ -221,5 +221,6 @@ def assemble(
         meta["win_rate"] = float(np.mean([e.won for e in played]))
     if has_references(env_name):
         meta["normalized_score"] = normalized_score(env_name, meta["return_mean"])
+        meta["normalized_score_ours"] = normalized_score(env_name, meta["return_mean"], reference="ours")
     ds.metadata = meta
     return ds
