@@ -57,9 +57,7 @@ def test_d4rl_converts_exactly_to_2_halfcheetah(tmp_path: Path) -> None:
         np.testing.assert_allclose(ds.observations[0], local, atol=1e-6)
         step = env.step(ds.actions[0])
         np.testing.assert_allclose(ds.observations[1], step.observations, atol=1e-5)
-        np.testing.assert_allclose(
-            env.local_to_global_action(ds.actions), episodes_actions(episodes), atol=1e-7
-        )
+        np.testing.assert_allclose(env.local_to_global_action(ds.actions), episodes_actions(episodes), atol=1e-7)
     assert ds.states is not None and ds.states.shape == (50, 17)
 
 

@@ -106,9 +106,7 @@ def _snapshot_actors(env_name: str) -> list[tuple[str, ActFn]]:
     folder = policies_dir() / f"{env_name}-medium-replay"
     stems = sorted(p.with_suffix("") for p in folder.glob("*.safetensors"))
     if not stems:
-        raise ComatError(
-            f"no medium-replay snapshots shipped for {env_name} (expected them in {folder.name}/)"
-        )
+        raise ComatError(f"no medium-replay snapshots shipped for {env_name} (expected them in {folder.name}/)")
     return [(f"{env_name}-medium-replay/{s.name}", policy_actor(MLPPolicy.load(s))) for s in stems]
 
 
@@ -137,9 +135,7 @@ def plan_episodes(env_name: str, quality: str, episodes: int) -> list[tuple[str,
     return [snaps[i * len(snaps) // episodes] for i in range(episodes)]
 
 
-def iter_episodes(
-    env: MultiAgentEnv, quality: str, episodes: int, seed: int
-) -> Iterator[tuple[str, Episode]]:
+def iter_episodes(env: MultiAgentEnv, quality: str, episodes: int, seed: int) -> Iterator[tuple[str, Episode]]:
     """Play the episodes of a build on ``env`` one by one, yielding (behaviour name, episode)."""
     if episodes < 1:
         raise ComatError(f"episodes must be >= 1, got {episodes}")
@@ -174,9 +170,7 @@ def policy_details(behaviours: dict[str, int]) -> dict[str, Any]:
         stem = policies_dir() / name
         if stem.with_suffix(".json").exists():
             info = MLPPolicy.load(stem).info
-            out[name] = {
-                k: info[k] for k in ("algo", "env_id", "timesteps", "wall_minutes", "eval") if k in info
-            }
+            out[name] = {k: info[k] for k in ("algo", "env_id", "timesteps", "wall_minutes", "eval") if k in info}
     return out
 
 

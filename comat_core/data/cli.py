@@ -15,9 +15,7 @@ def add_parser(subparsers: Any) -> None:
     data = subparsers.add_parser("data", help="offline datasets: build, inspect, import")
     sub = data.add_subparsers(dest="data_command", metavar="ACTION", required=True)
 
-    build = sub.add_parser(
-        "build", help="rebuild a dataset deterministically from a shipped behaviour policy"
-    )
+    build = sub.add_parser("build", help="rebuild a dataset deterministically from a shipped behaviour policy")
     build.add_argument("env", metavar="ENV", help="2-halfcheetah, 4-ant, 5m_vs_6m or 3s5z_vs_3s6z")
     build.add_argument(
         "quality",
@@ -41,9 +39,7 @@ def add_parser(subparsers: Any) -> None:
     d4rl.add_argument("--env", default="2-halfcheetah", help="the multi-agent task to split it into")
     minari = fmt.add_parser("minari", help="a locally stored Minari dataset, by id")
     minari.add_argument("source", metavar="ID")
-    minari.add_argument(
-        "--root", default=None, help="Minari's dataset folder (default $MINARI_DATASETS_PATH)"
-    )
+    minari.add_argument("--root", default=None, help="Minari's dataset folder (default $MINARI_DATASETS_PATH)")
     minari.add_argument("--env", default="", help="the multi-agent task (default: guessed from the id)")
     og = fmt.add_parser("og-marl", help="an OG-MARL vault exported as .npy arrays in a folder")
     og.add_argument("source", metavar="DIR")
@@ -73,9 +69,7 @@ def run_build(args: argparse.Namespace) -> int:
 
         ds = build_dataset(args.env, args.quality, args.episodes, seed=args.seed, progress=progress)
     digest = ds.save(args.out)
-    print(
-        f"wrote {args.out} ({ds.n_steps} transitions, sha256 {digest[:16]}, {time.monotonic() - start:.1f} s)"
-    )
+    print(f"wrote {args.out} ({ds.n_steps} transitions, sha256 {digest[:16]}, {time.monotonic() - start:.1f} s)")
     print(format_card(ds))
     return 0
 
@@ -122,8 +116,7 @@ def format_card(ds: MultiAgentDataset) -> str:
         f"dataset      {c['env']} / {c['quality']}",
         f"agents       {c['n_agents']}  obs_dim {c['obs_dim']}  act_dim {c['act_dim']} ({c['action_kind']})",
         "shapes       " + ", ".join(f"{k} {tuple(v.shape)}" for k, v in ds.arrays().items()),
-        f"episodes     {c['episodes']}  transitions {c['transitions']}  "
-        f"mean length {c['episode_length_mean']:.1f}",
+        f"episodes     {c['episodes']}  transitions {c['transitions']}  mean length {c['episode_length_mean']:.1f}",
         f"return       {c['return_mean']:.2f} +- {c['return_std']:.2f}  "
         f"(min {c['return_min']:.2f}, max {c['return_max']:.2f})",
     ]

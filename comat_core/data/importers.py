@@ -73,9 +73,7 @@ def split_single_agent(
 
     with make_env(env_name) as env:
         if not isinstance(env, MaMuJoCoEnv):
-            raise DatasetError(
-                f"{source}: single-agent MuJoCo data converts only to a MuJoCo task, not {env_name}"
-            )
+            raise DatasetError(f"{source}: single-agent MuJoCo data converts only to a MuJoCo task, not {env_name}")
         for name, arr, size in (
             ("observations", observations, env.global_obs_dim),
             ("actions", actions, env.global_act_dim),
@@ -90,9 +88,7 @@ def split_single_agent(
         return local_obs, local_act, env.spec
 
 
-def import_d4rl(
-    path: str | os.PathLike[str], env_name: str = "2-halfcheetah", quality: str = ""
-) -> MultiAgentDataset:
+def import_d4rl(path: str | os.PathLike[str], env_name: str = "2-halfcheetah", quality: str = "") -> MultiAgentDataset:
     """Read a D4RL-layout HDF5 file of single-agent MuJoCo data as the multi-agent task ``env_name``."""
     import h5py
 
@@ -175,8 +171,7 @@ def import_minari(
         t = ep["actions"].shape[0]
         if ep["observations"].shape[0] != t + 1:
             raise DatasetError(
-                f"{path}: episode_{i} has {ep['observations'].shape[0]} observations for {t} actions "
-                f"(expected {t + 1})"
+                f"{path}: episode_{i} has {ep['observations'].shape[0]} observations for {t} actions (expected {t + 1})"
             )
     cat = np.concatenate
     global_obs = cat([ep["observations"][:-1] for ep in episodes])
@@ -218,9 +213,7 @@ def _load_vault_arrays(folder: Path) -> dict[str, np.ndarray]:
     arrays = {k: _load_npy(folder, k) for k in (*OG_MARL_KEYS, "legals", "states")}
     missing = [k for k in OG_MARL_KEYS if arrays[k] is None]
     if missing:
-        raise DatasetError(
-            f"{folder}: missing {[m + '.npy' for m in missing]}; an export needs {list(OG_MARL_KEYS)}"
-        )
+        raise DatasetError(f"{folder}: missing {[m + '.npy' for m in missing]}; an export needs {list(OG_MARL_KEYS)}")
     out = {k: v for k, v in arrays.items() if v is not None}
     if out["observations"].ndim == 4:
         batch = {k: v.shape[0] for k, v in out.items()}
@@ -239,9 +232,7 @@ def _team_flags(arr: np.ndarray) -> np.ndarray:
     return (arr.reshape(arr.shape[0], -1).any(axis=1) if arr.ndim > 1 else arr).astype(bool)
 
 
-def import_og_marl(
-    directory: str | os.PathLike[str], env_name: str = "", quality: str = ""
-) -> MultiAgentDataset:
+def import_og_marl(directory: str | os.PathLike[str], env_name: str = "", quality: str = "") -> MultiAgentDataset:
     """Read an OG-MARL vault exported as ``.npy`` arrays (see the module docstring)."""
     folder = Path(directory)
     if not folder.is_dir():
@@ -250,9 +241,7 @@ def import_og_marl(
     act, rew = arrays["actions"], arrays["rewards"]
     if rew.ndim == 2:
         if not np.allclose(rew, rew[:, :1]):
-            raise DatasetError(
-                f"{folder}: array 'rewards' differs between agents; COMAT needs a shared reward"
-            )
+            raise DatasetError(f"{folder}: array 'rewards' differs between agents; COMAT needs a shared reward")
         rew = rew[:, 0]
     discrete = act.ndim == 2 and act.dtype.kind in "iu"
     legals, states = arrays.get("legals"), arrays.get("states")
@@ -267,6 +256,4 @@ def import_og_marl(
         states=states.astype(np.float32) if states is not None else None,
     )
     spec = ds.env_spec().replace(name=env_name or folder.name)
-    return _finish(
-        ds, spec, quality or guess_quality(folder.name), {"format": "og-marl", "folder": folder.name}
-    )
+    return _finish(ds, spec, quality or guess_quality(folder.name), {"format": "og-marl", "folder": folder.name})

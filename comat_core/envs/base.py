@@ -66,13 +66,10 @@ class MultiAgentEnv(ABC):
             arr = np.asarray(actions)
             if arr.shape != (spec.n_agents,) or arr.dtype.kind not in "iu":
                 raise ComatError(
-                    f"{spec.name}: expected {spec.n_agents} integer actions, "
-                    f"got shape {arr.shape}, dtype {arr.dtype}"
+                    f"{spec.name}: expected {spec.n_agents} integer actions, got shape {arr.shape}, dtype {arr.dtype}"
                 )
             if arr.min() < 0 or arr.max() >= spec.n_actions:
-                raise ComatError(
-                    f"{spec.name}: actions must lie in 0..{spec.n_actions - 1}, got {arr.tolist()}"
-                )
+                raise ComatError(f"{spec.name}: actions must lie in 0..{spec.n_actions - 1}, got {arr.tolist()}")
             return arr.astype(np.int64)
         arr = np.asarray(actions, dtype=np.float64)
         if arr.shape != (spec.n_agents, spec.act_dim):

@@ -70,9 +70,7 @@ class MaMuJoCoEnv(MultiAgentEnv):
         local_obs = np.asarray(local_obs)
         expected = (self.spec.n_agents, self.spec.obs_dim)
         if local_obs.shape[-2:] != expected:
-            raise ComatError(
-                f"{self.spec.name}: expected local observations (..., {expected}), got {local_obs.shape}"
-            )
+            raise ComatError(f"{self.spec.name}: expected local observations (..., {expected}), got {local_obs.shape}")
         out = np.full((*local_obs.shape[:-2], self.global_obs_dim), np.nan, dtype=local_obs.dtype)
         for i in range(self.spec.n_agents):
             out[..., self.obs_index[i]] = local_obs[..., i, :]
@@ -83,8 +81,7 @@ class MaMuJoCoEnv(MultiAgentEnv):
         global_action = np.asarray(global_action)
         if global_action.shape[-1] != self.global_act_dim:
             raise ComatError(
-                f"{self.spec.name}: expected global actions of size {self.global_act_dim}, "
-                f"got {global_action.shape}"
+                f"{self.spec.name}: expected global actions of size {self.global_act_dim}, got {global_action.shape}"
             )
         return global_action[..., self.act_index]
 
@@ -93,9 +90,7 @@ class MaMuJoCoEnv(MultiAgentEnv):
         local_action = np.asarray(local_action)
         expected = (self.spec.n_agents, self.spec.act_dim)
         if local_action.shape[-2:] != expected:
-            raise ComatError(
-                f"{self.spec.name}: expected local actions (..., {expected}), got {local_action.shape}"
-            )
+            raise ComatError(f"{self.spec.name}: expected local actions (..., {expected}), got {local_action.shape}")
         out = np.zeros((*local_action.shape[:-2], self.global_act_dim), dtype=local_action.dtype)
         out[..., self.act_index.reshape(-1)] = local_action.reshape(*local_action.shape[:-2], -1)
         return out

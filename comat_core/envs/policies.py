@@ -147,8 +147,7 @@ class MLPPolicy:
             raise ComatError(f"{meta_path}: expected format {FORMAT!r}")
         try:
             layers = [
-                (tensors[f"layers.{i}.weight"], tensors[f"layers.{i}.bias"])
-                for i in range(int(meta["n_layers"]))
+                (tensors[f"layers.{i}.weight"], tensors[f"layers.{i}.bias"]) for i in range(int(meta["n_layers"]))
             ]
             return cls(
                 layers=layers,

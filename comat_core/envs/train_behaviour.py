@@ -137,9 +137,7 @@ class Recorder:
 
         return _Recording(env)
 
-    def add(
-        self, slot: int, obs: np.ndarray, action: np.ndarray, reward: float, term: bool, trunc: bool
-    ) -> None:
+    def add(self, slot: int, obs: np.ndarray, action: np.ndarray, reward: float, term: bool, trunc: bool) -> None:
         """Append one transition of environment ``slot``; a finished episode moves to ``done_episodes``."""
         steps = self._current[slot]
         steps.append((np.asarray(obs, np.float32), np.asarray(action, np.float32), reward, term, trunc))
@@ -334,9 +332,7 @@ def step_evaluation(
             policy.save(export / f"{args.name}-medium")
             state["medium_at"] = state["timesteps"]
             recorder.on = False
-            ship_snapshots(
-                run_dir, state["snapshots"], export / f"{args.name}-medium-replay", args.n_snapshots
-            )
+            ship_snapshots(run_dir, state["snapshots"], export / f"{args.name}-medium-replay", args.n_snapshots)
     elif sto > state["best_expert"]:
         state["best_expert"] = sto
         policy.save(export / f"{args.name}-expert")
