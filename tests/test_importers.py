@@ -166,3 +166,21 @@ def test_quality_guess() -> None:
     assert guess_quality("halfcheetah_medium_replay-v2.hdf5") == "medium-replay"
     assert guess_quality("mujoco/halfcheetah/expert-v0") == "expert"
     assert guess_quality("whatever") == "unknown"
+
+
+def test_cli_import_og_marl_then_load(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    import argparse
+
+    from comat_core.data import cli
+    from comat_core.data.dataset import MultiAgentDataset
+
+    folder = tmp_path / "vault-poor"
+    _write_vault(folder, batch_axis=True)
+    parser = argparse.ArgumentParser(prog="comat")
+    cli.add_parser(parser.add_subparsers(dest="command", required=True))
+    out = tmp_path / "og.h5"
+    args = parser.parse_args(["data", "import", "og-marl", str(folder), "--env", "toy", "--out", str(out)])
+    assert args.func(args) == 0
+    ds = MultiAgentDataset.load(out)
+    assert ds.metadata["env"] == "toy" and ds.metadata["quality"] == "poor"
+    assert "toy / poor" in capsys.readouterr().out
