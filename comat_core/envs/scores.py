@@ -11,7 +11,7 @@ from comat_core.errors import ComatError
 
 REFERENCES: dict[str, dict[str, tuple[float, float]]] = {
     "2-halfcheetah": {"d4rl": (-280.178953, 12135.0), "ours": (-291.34, 7134.87)},
-    "4-ant": {"d4rl": (-325.6, 3879.7), "ours": (-53.40, 3879.7)},
+    "4-ant": {"d4rl": (-325.6, 3879.7), "ours": (-53.40, 2670.01)},
 }
 
 
