@@ -19,13 +19,21 @@ import torch
 from comat_core.config import EnvSpec, ModelConfig
 from comat_core.data.dataset import library_versions
 from comat_core.errors import ArtifactError
+from comat_core.manifest import FORMAT, MANIFEST_FILE, WEIGHTS_FILE, read_manifest, validate_manifest
 from comat_core.model import COMAT
 from comat_core.tokenizer import Tokenizer
 
-WEIGHTS_FILE = "model.safetensors"
-MANIFEST_FILE = "manifest.json"
-FORMAT = "comat.artifact/1"
-REQUIRED_KEYS = ("format", "model_config", "tokenizer", "env_spec", "weights_sha256")
+__all__ = [
+    "FORMAT",
+    "MANIFEST_FILE",
+    "WEIGHTS_FILE",
+    "LoadedModel",
+    "load_artifact",
+    "load_model_from_bytes",
+    "read_manifest",
+    "save_artifact",
+    "validate_manifest",
+]
 
 
 @dataclass
@@ -99,37 +107,6 @@ def save_artifact(
     )
     write_atomic(out / MANIFEST_FILE, json.dumps(manifest, indent=1, sort_keys=True).encode())
     return out
-
-
-def validate_manifest(manifest: Any, source: str = "manifest") -> dict[str, Any]:
-    """Check a manifest's format and required keys; raise :class:`ArtifactError` saying what is wrong."""
-    if not isinstance(manifest, dict):
-        raise ArtifactError(f"{source}: expected a JSON object, got {type(manifest).__name__}")
-    missing = [k for k in REQUIRED_KEYS if k not in manifest]
-    if missing:
-        raise ArtifactError(f"{source}: missing key(s) {missing}")
-    if manifest["format"] != FORMAT:
-        raise ArtifactError(f"{source}: unknown format {manifest['format']!r}, expected {FORMAT!r}")
-    try:
-        ModelConfig.from_dict(manifest["model_config"])
-        EnvSpec.from_dict(manifest["env_spec"])
-    except (TypeError, ValueError) as exc:
-        raise ArtifactError(f"{source}: invalid model_config or env_spec ({exc})") from exc
-    return manifest
-
-
-def read_manifest(path: str | os.PathLike[str]) -> dict[str, Any]:
-    """Read and validate the manifest of an artifact directory (or a manifest file)."""
-    p = Path(path)
-    if p.is_dir():
-        p = p / MANIFEST_FILE
-    if not p.exists():
-        raise ArtifactError(f"{p}: no manifest; an artifact directory holds {WEIGHTS_FILE} and {MANIFEST_FILE}")
-    try:
-        manifest = json.loads(p.read_text())
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ArtifactError(f"{p}: not valid JSON ({exc})") from exc
-    return validate_manifest(manifest, str(p))
 
 
 def load_model_from_bytes(manifest: dict[str, Any], weights: bytes, device: str = "cpu") -> LoadedModel:

@@ -8,7 +8,6 @@ blob directory under ``COMAT_HOME``). Weights are safetensors and metadata is JS
 from __future__ import annotations
 
 import hashlib
-import json
 import math
 import os
 import time
@@ -16,8 +15,8 @@ from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
-from comat_core.config import EnvSpec, ModelConfig
 from comat_core.errors import ArtifactError, InvalidRequest, ModelNotFound, RegistryError
+from comat_core.manifest import MANIFEST_FILE, WEIGHTS_FILE, parse_manifest
 from comat_core.registry.backend import (
     BlobsMissing,
     BlobStore,
@@ -30,13 +29,6 @@ from comat_core.registry.cache import ModelCache
 from comat_core.registry.local_blobs import LocalBlobStore, sha256_file
 from comat_core.registry.refs import DEFAULT_ALIAS, ModelRef, parse_ref, validate_name
 from comat_core.registry.sqlite_index import SQLiteIndex
-
-# These mirror comat_core.artifact, which is not imported here: it pulls in torch, which publishing,
-# resolving and verifying never need.
-WEIGHTS_FILE = "model.safetensors"
-MANIFEST_FILE = "manifest.json"
-ARTIFACT_FORMAT = "comat.artifact/1"
-REQUIRED_KEYS = ("format", "model_config", "tokenizer", "env_spec", "weights_sha256")
 
 Loader = Callable[[dict[str, Any], bytes, str], Any]
 """Builds a loaded model from a verified manifest, the weights' bytes and a device name."""
@@ -61,34 +53,6 @@ def _artifact_loader(manifest: dict[str, Any], weights: bytes, device: str) -> A
     from comat_core.artifact import load_model_from_bytes  # imported late: torch is only needed to load
 
     return load_model_from_bytes(manifest, weights, device=device)
-
-
-def parse_manifest(data: bytes, source: str) -> dict[str, Any]:
-    """Decode and check the parts of a manifest the registry relies on; raise ``ArtifactError`` otherwise."""
-    try:
-        manifest = json.loads(data.decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ArtifactError(f"{source}: manifest is not valid JSON ({exc})") from None
-    if not isinstance(manifest, dict):
-        raise ArtifactError(f"{source}: manifest must be a JSON object, got {type(manifest).__name__}")
-    if manifest.get("format") != ARTIFACT_FORMAT:
-        raise ArtifactError(
-            f"{source}: unknown artifact format {manifest.get('format')!r}, expected {ARTIFACT_FORMAT!r}"
-        )
-    missing = [k for k in REQUIRED_KEYS if k not in manifest]
-    if missing:
-        raise ArtifactError(f"{source}: manifest is missing key(s) {missing}")
-    try:
-        ModelConfig.from_dict(manifest["model_config"])
-        EnvSpec.from_dict(manifest["env_spec"])
-    except (TypeError, ValueError) as exc:
-        raise ArtifactError(f"{source}: invalid model_config or env_spec ({exc})") from None
-    sha = manifest.get("weights_sha256")
-    if not (isinstance(sha, str) and len(sha) == 64 and all(c in "0123456789abcdef" for c in sha)):
-        raise ArtifactError(
-            f"{source}: manifest field 'weights_sha256' must be 64 lowercase hex digits, got {sha!r}"
-        )
-    return manifest
 
 
 def _check_metrics(metrics: Mapping[str, Any]) -> dict[str, float]:
