@@ -21,7 +21,7 @@ import torch
 
 from comat_core.artifact import LoadedModel
 from comat_core.config import _DictMixin
-from comat_core.model import COMAT, ContextKV
+from comat_core.model import COMAT, ContextKV, KVCache
 from comat_core.request import AgentState, encode_rows
 from comat_core.sampling import expectation, sample
 from comat_core.steppers import CachedStepper, NaiveStepper
@@ -106,27 +106,27 @@ class Planner:
         prefix = rows.prefix.to(self.device)
         step_valid = rows.step_valid.to(self.device)
         agent = rows.agent.to(self.device)
-        ctx = self._contexts(model, prefix, agent, step_valid, len(requests))
+        encoded = model.prefix(prefix, agent, step_valid, capacity=prefix.shape[1])
+        ctx = self._contexts(model, encoded[0], step_valid, len(requests))
         t1 = time.perf_counter()
         gen = torch.Generator(device=self.device)
         gen.manual_seed(config.seed if config.seed is not None else int(torch.randint(0, 2**62, (1,)).item()))
         legal = rows.legal.to(self.device) if rows.legal is not None else None
-        search = _Search(model, self.centers, prefix, agent, step_valid, ctx, legal, config, gen)
+        search = _Search(model, self.centers, prefix, agent, step_valid, encoded, ctx, legal, config, gen)
         actions, returns, traj = search.run()
         t2 = time.perf_counter()
         plans = self._package(rows.n_agents, actions, returns, traj, agent, config)
         timings = {"prepare_s": t1 - t0, "search_s": t2 - t1, "total_s": time.perf_counter() - t0}
         return [JointPlan(agents=p, timings=timings) for p in plans]
 
-    def _contexts(
-        self, model: COMAT, prefix: torch.Tensor, agent: torch.Tensor, step_valid: torch.Tensor, n_requests: int
-    ) -> ContextKV | None:
-        """Every agent's outgoing context from its own history, delivered to its neighbours within its request."""
+    def _contexts(self, model: COMAT, emb: torch.Tensor, step_valid: torch.Tensor, n_requests: int) -> ContextKV | None:
+        """Every agent's outgoing context from its own history, delivered to its neighbours within its request.
+
+        ``emb`` are the prefix embeddings; by causality their history part is what the history alone gives.
+        """
         if model.aggregator is None:
             return None
         cfg = model.config
-        hist_len = cfg.context_len * cfg.transition_dim
-        emb = model.trunk(prefix[:, :hist_len], agent, model.token_valid(step_valid, hist_len))
         msg, ok = model.send_context(emb, step_valid)
         return model.receive_context(
             msg.view(n_requests, cfg.n_agents, *msg.shape[1:]), ok.view(n_requests, cfg.n_agents, -1)
@@ -183,6 +183,7 @@ class _Search:
         prefix: torch.Tensor,
         agent: torch.Tensor,
         step_valid: torch.Tensor,
+        encoded: tuple[torch.Tensor, KVCache],
         ctx: ContextKV | None,
         legal: torch.Tensor | None,
         config: PlannerConfig,
@@ -198,9 +199,7 @@ class _Search:
         self.n_steps = 1 if greedy else config.horizon + 1
         max_new = self.n_steps * self.cfg.transition_dim - self.cfg.obs_dim
         stepper = NaiveStepper if config.mode == "naive" else CachedStepper
-        self.stepper = stepper(
-            model, prefix, agent, step_valid, ctx, self.width * self.expand_by, max_new, model.pos_emb.dtype
-        )
+        self.stepper = stepper(model, prefix, agent, step_valid, encoded, ctx, self.width * self.expand_by, max_new)
         self.pos = self.t0  # window position of the next token
         self.current_obs = prefix[:, -self.cfg.obs_dim :]
 

@@ -14,7 +14,7 @@ from typing import cast
 
 import torch
 
-from comat_core.model import COMAT, ContextKV
+from comat_core.model import COMAT, ContextKV, KVCache
 from comat_core.model.transformer import Block
 
 
@@ -25,17 +25,18 @@ class CachedStepper:
         prefix: torch.Tensor,
         agent: torch.Tensor,
         step_valid: torch.Tensor,
+        encoded: tuple[torch.Tensor, KVCache],
         ctx: ContextKV | None,
         rows: int,
         max_new: int,
-        dtype: torch.dtype,
     ) -> None:
         cfg = model.config
-        self.model, self.dtype, self.ctx_groups = model, dtype, ctx
+        dtype = model.pos_emb.dtype
+        self.model, self.ctx_groups = model, ctx
         self.groups, self.t0 = prefix.shape
-        emb, cache = model.prefix(prefix, agent, step_valid, capacity=self.t0)
-        self.pk = [k.to(dtype) for k in cache.k]  # per layer (G, H, T0, hd)
-        self.pv = [v.to(dtype) for v in cache.v]
+        emb, cache = encoded  # model.prefix over the whole prefix, computed once by the planner
+        self.pk = cache.k  # per layer (G, H, T0, hd)
+        self.pv = cache.v
         self.p_bias = torch.zeros(self.groups, 1, 1, self.t0, device=prefix.device, dtype=dtype)
         self.p_bias.masked_fill_(~cache.key_ok[:, None, None, :], float("-inf"))  # (G, 1, 1, T0)
         self.last_emb = emb[:, -1:]  # (G, 1, D)
@@ -78,7 +79,7 @@ class CachedStepper:
         """Append one token per row (N,) at window position ``pos``; returns next-token logits (N, V)."""
         model, t = self.model, self.length
         agent = self.agent_g.repeat_interleave(self.rows)
-        x = model.embed(tokens[:, None], agent, pos)[:, 0].to(self.dtype)  # (N, D)
+        x = model.embed(tokens[:, None], agent, pos)[:, 0]  # (N, D)
         self.g_ok[t] = bool(model.key_ok(torch.ones(1, 1, dtype=torch.bool, device=x.device), pos)[0, 0])
         n, d = x.shape
         for i, blk in enumerate(model.blocks):
@@ -104,12 +105,12 @@ class NaiveStepper:
         prefix: torch.Tensor,
         agent: torch.Tensor,
         step_valid: torch.Tensor,
+        encoded: tuple[torch.Tensor, KVCache],
         ctx: ContextKV | None,
         rows: int,
         max_new: int,
-        dtype: torch.dtype,
     ) -> None:
-        self.model, self.ctx_groups, self.dtype = model, ctx, dtype
+        self.model, self.ctx_groups = model, ctx
         self.groups, self.t0 = prefix.shape
         self.prefix, self.agent_g, self.step_valid = prefix, agent, step_valid
         self.generated = torch.zeros(self.groups * rows, 0, dtype=torch.long, device=prefix.device)

@@ -52,15 +52,6 @@ class KVCache:
     def capacity(self) -> int:
         return int(self.key_ok.shape[1])
 
-    def select(self, index: torch.Tensor) -> KVCache:
-        """A cache whose row r is row ``index[r]`` of this one (beam reordering and expansion)."""
-        return KVCache(
-            k=[t.index_select(0, index) for t in self.k],
-            v=[t.index_select(0, index) for t in self.v],
-            key_ok=self.key_ok.index_select(0, index),
-            length=self.length,
-        )
-
 
 class CausalSelfAttention(nn.Module):
     def __init__(self, config: ModelConfig) -> None:
