@@ -7,6 +7,7 @@ DistributedDataParallel and only rank 0 writes checkpoints and the artifact.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
@@ -69,14 +70,19 @@ def prepare(dataset: MultiAgentDataset, config: ModelConfig, train: TrainConfig)
     return Prepared(tokenizer, train_sampler, sampler(val_ep), [int(e) for e in val_ep])
 
 
+@functools.lru_cache(maxsize=2)
+def _epoch_permutation(n: int, seed: int, epoch: int) -> torch.Tensor:
+    # Cached: every step of an epoch slices the same permutation; drawing it anew per step costs O(n).
+    return torch.randperm(n, generator=torch.Generator().manual_seed(seed * 1_000_003 + epoch))
+
+
 def batch_indices(step: int, batch_size: int, n: int, seed: int) -> torch.Tensor:
     """The window indices of global batch ``step``: consecutive slices of per-epoch permutations."""
     out: list[int] = []
     pos = step * batch_size
     while len(out) < batch_size:
         epoch, offset = divmod(pos, n)
-        perm = torch.randperm(n, generator=torch.Generator().manual_seed(seed * 1_000_003 + epoch))
-        take = perm[offset : offset + batch_size - len(out)]
+        take = _epoch_permutation(n, seed, epoch)[offset : offset + batch_size - len(out)]
         out.extend(take.tolist())
         pos += len(take)
     return torch.tensor(out)
