@@ -212,7 +212,7 @@ class _Search:
     def _centers(self, col: int, rows: int) -> torch.Tensor:
         return self.centers[self.agent, col].repeat_interleave(rows, dim=0)  # (N, V)
 
-    def _append(self, tokens: torch.Tensor, rows: int, ctx: ContextKV | None) -> torch.Tensor:
+    def _append(self, tokens: torch.Tensor, ctx: ContextKV | None) -> torch.Tensor:
         logits = self.stepper.step(tokens, self.pos, ctx)
         self.pos += 1
         return logits
@@ -228,7 +228,7 @@ class _Search:
             else:
                 token = sample(logits, self.gen, self.config.cdf_act)
             picked.append(token)
-            logits = self._append(token, rows, ctx)
+            logits = self._append(token, ctx)
         return torch.stack(picked, dim=1), logits
 
     def run(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
@@ -240,21 +240,19 @@ class _Search:
         logits = self.stepper.first_logits().repeat_interleave(w * e, dim=0)  # (G*W*E, V)
         rewards = torch.zeros(self.groups * w * e, self.n_steps + 1, device=logits.device)
         history: list[torch.Tensor] = []  # generated tokens per row, reordered with the beams
-        first_actions = torch.zeros(self.groups * w * e, cfg.act_dim, dtype=torch.long, device=logits.device)
         ctx_e, ctx_w = self._ctx(w * e), self._ctx(w)
-        scores = torch.zeros(self.groups, w, device=logits.device)
         for t in range(self.n_steps):
             acts, logits = self._actions(logits, w * e, ctx_e)
             if t == 0:
                 first_actions = acts
             rewards[:, t] = expectation(logits, self._centers(rew_col, w * e))
             r_token = logits.argmax(dim=-1)
-            logits = self._append(r_token, w * e, ctx_e)
+            logits = self._append(r_token, ctx_e)
             rewards[:, t + 1] = expectation(logits, self._centers(val_col, w * e))
-            logits = self._append(torch.zeros_like(r_token), w * e, ctx_e)  # reward-to-go placeholder
+            logits = self._append(torch.zeros_like(r_token), ctx_e)  # reward-to-go placeholder
             history.append(torch.cat([acts, r_token[:, None], torch.zeros_like(r_token)[:, None]], dim=1))
             values = (rewards * discounts).sum(dim=-1).view(self.groups, w * e)
-            scores, keep = values.topk(w, dim=-1)  # (G, W), ties broken by index
+            scores, keep = values.topk(w, dim=-1)  # (G, W), best first
             flat = (keep + torch.arange(self.groups, device=keep.device)[:, None] * (w * e)).flatten()
             rewards, first_actions, logits = rewards[flat], first_actions[flat], logits[flat]
             history = [h[flat] for h in history]
@@ -265,18 +263,17 @@ class _Search:
             for _ in range(cfg.obs_dim):
                 token = logits.argmax(dim=-1)  # observation tokens: top-1
                 obs.append(token)
-                logits = self._append(token, w, ctx_w)
+                logits = self._append(token, ctx_w)
             history.append(torch.stack(obs, dim=1))
             again = torch.arange(self.groups * w, device=logits.device).repeat_interleave(e)
             rewards, first_actions, logits = rewards[again], first_actions[again], logits[again]
             history = [h[again] for h in history]
             self.stepper.expand(again, w * e)
-        best = scores.argmax(dim=-1)  # (G,)
-        rows = torch.arange(self.groups, device=best.device) * w + best
+        rows = torch.arange(self.groups, device=scores.device) * w  # topk sorts: each group's best beam is its first
         traj = None
         if self.config.return_trajectory:
             traj = self._trajectory(history, rows)
-        return first_actions[rows], scores.max(dim=-1).values, traj
+        return first_actions[rows], scores[:, 0], traj
 
     def _trajectory(self, history: list[torch.Tensor], rows: torch.Tensor) -> torch.Tensor:
         """Tokens of the best beams from the current observation on, (G, n_steps * transition_dim)."""
