@@ -115,7 +115,7 @@ class Planner:
         search = _Search(model, self.centers, prefix, agent, step_valid, encoded, ctx, legal, config, gen)
         actions, returns, traj = search.run()
         t2 = time.perf_counter()
-        plans = self._package(rows.n_agents, actions, returns, traj, agent, config)
+        plans = self._package(actions, returns, traj, agent)
         timings = {"prepare_s": t1 - t0, "search_s": t2 - t1, "total_s": time.perf_counter() - t0}
         return [JointPlan(agents=p, timings=timings) for p in plans]
 
@@ -133,13 +133,7 @@ class Planner:
         )
 
     def _package(
-        self,
-        n_agents: int,
-        actions: torch.Tensor,
-        returns: torch.Tensor,
-        traj: torch.Tensor | None,
-        agent: torch.Tensor,
-        config: PlannerConfig,
+        self, actions: torch.Tensor, returns: torch.Tensor, traj: torch.Tensor | None, agent: torch.Tensor
     ) -> list[list[AgentPlan]]:
         cfg = self.model.config
         tok = self.loaded.tokenizer
