@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import copy
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -21,12 +22,36 @@ import torch
 
 from comat_core.artifact import LoadedModel
 from comat_core.config import _DictMixin
+from comat_core.errors import InvalidRequest
 from comat_core.model import COMAT, ContextKV, KVCache
 from comat_core.request import AgentState, encode_rows
 from comat_core.sampling import expectation, sample
 from comat_core.steppers import CachedStepper, NaiveStepper
 
 Mode = Literal["beam", "greedy", "naive"]
+
+
+def agent_seed(seed: int, agent: int) -> int:
+    """The seed of one agent's generator in a plan seeded with ``seed`` (a 64-bit mix of both)."""
+    state = np.random.SeedSequence([seed % 2**63, agent]).generate_state(2, np.uint64)
+    return int(state[0] >> np.uint64(1))
+
+
+def _planned_rows(n_requests: int, n_agents: int, only: Sequence[Sequence[int] | None] | None) -> list[int]:
+    """Flat row index (request * n_agents + agent) of every agent to plan, requests and agents in order."""
+    if only is None:
+        return list(range(n_requests * n_agents))
+    if len(only) != n_requests:
+        raise InvalidRequest(f"plan_agents: one entry per request ({n_requests}), got {len(only)}", "plan_agents")
+    out: list[int] = []
+    for r, agents in enumerate(only):
+        chosen = range(n_agents) if agents is None else sorted(set(agents))
+        if not chosen or chosen[0] < 0 or chosen[-1] >= n_agents:
+            raise InvalidRequest(
+                f"plan_agents: agent indices in [0, {n_agents}), at least one, got {list(chosen)}", "plan_agents"
+            )
+        out.extend(r * n_agents + a for a in chosen)
+    return out
 
 
 @dataclass(frozen=True)
@@ -65,6 +90,7 @@ class PlannerConfig(_DictMixin):
 class AgentPlan:
     """One agent's answer: the action (continuous vector or discrete index) and its predicted return."""
 
+    agent: int
     action: np.ndarray | int
     predicted_return: float
     trajectory: dict[str, list[list[float]]] | None = None
@@ -97,27 +123,68 @@ class Planner:
         return self._bf16
 
     @torch.inference_mode()
-    def plan(self, requests: list[list[AgentState]], config: PlannerConfig | None = None) -> list[JointPlan]:
-        """Plan the next action of every agent of every request (each request lists all agents in order)."""
+    def plan(
+        self,
+        requests: list[list[AgentState]],
+        config: PlannerConfig | None = None,
+        *,
+        seeds: Sequence[int | None] | None = None,
+        only: Sequence[Sequence[int] | None] | None = None,
+    ) -> list[JointPlan]:
+        """Plan the next action of every agent of every request (each request lists all agents in order).
+
+        ``seeds[r]`` overrides ``config.seed`` for request r. ``only[r]`` names the agents of request r to plan
+        (None: all); the others contribute their history as context only, and their current observation is
+        ignored. Each planned agent samples from its own generator derived from (seed, agent), so its plan does
+        not depend on what else shares the batch: planning agent i alone gives the joint plan's action for i.
+        """
         config = config or PlannerConfig()
         t0 = time.perf_counter()
         rows = encode_rows(self.loaded, requests, 0 if config.mode == "greedy" else config.horizon)
+        planned = _planned_rows(len(requests), rows.n_agents, only)
         model = self._model(config.precision)
         prefix = rows.prefix.to(self.device)
         step_valid = rows.step_valid.to(self.device)
         agent = rows.agent.to(self.device)
-        encoded = model.prefix(prefix, agent, step_valid, capacity=prefix.shape[1])
-        ctx = self._contexts(model, encoded[0], step_valid, len(requests))
+        emb, cache = model.prefix(prefix, agent, step_valid, capacity=prefix.shape[1])
+        ctx = self._contexts(model, emb, step_valid, len(requests))
+        sel = torch.as_tensor(planned, device=self.device)
+        if len(planned) < prefix.shape[0]:
+            prefix, agent, step_valid = prefix[sel], agent[sel], step_valid[sel]
+            emb, cache = emb[sel], KVCache([k[sel] for k in cache.k], [v[sel] for v in cache.v], cache.key_ok[sel])
+            ctx = ctx.select(sel) if ctx is not None else None
+        legal = rows.legal[planned].to(self.device) if rows.legal is not None else None
+        uniforms = self._uniforms(config, requests, planned, rows.n_agents, seeds)
         t1 = time.perf_counter()
-        gen = torch.Generator(device=self.device)
-        gen.manual_seed(config.seed if config.seed is not None else int(torch.randint(0, 2**62, (1,)).item()))
-        legal = rows.legal.to(self.device) if rows.legal is not None else None
-        search = _Search(model, self.centers, prefix, agent, step_valid, encoded, ctx, legal, config, gen)
+        search = _Search(model, self.centers, prefix, agent, step_valid, (emb, cache), ctx, legal, config, uniforms)
         actions, returns, traj = search.run()
         t2 = time.perf_counter()
-        plans = self._package(actions, returns, traj, agent)
+        plans = self._package(actions, returns, traj, agent, [p // rows.n_agents for p in planned], len(requests))
         timings = {"prepare_s": t1 - t0, "search_s": t2 - t1, "total_s": time.perf_counter() - t0}
         return [JointPlan(agents=p, timings=timings) for p in plans]
+
+    def _uniforms(
+        self,
+        config: PlannerConfig,
+        requests: list[list[AgentState]],
+        planned: list[int],
+        n_agents: int,
+        seeds: Sequence[int | None] | None,
+    ) -> torch.Tensor | None:
+        """Every random draw of the search, (draws, G * W * E), each planned agent's from its own generator."""
+        if config.mode == "greedy":
+            return None
+        if seeds is not None and len(seeds) != len(requests):
+            raise ValueError(f"seeds: one per request ({len(requests)}), got {len(seeds)}")
+        asked = [config.seed if seeds is None else seeds[r] for r in range(len(requests))]
+        per_request = [s if s is not None else int(torch.randint(0, 2**62, (1,)).item()) for s in asked]
+        n_draws = (config.horizon + 1) * self.model.config.act_dim
+        rows = config.beam_width * config.n_expand
+        draws = []
+        for row in planned:
+            gen = torch.Generator().manual_seed(agent_seed(per_request[row // n_agents], row % n_agents))
+            draws.append(torch.rand(n_draws, rows, generator=gen))
+        return torch.cat(draws, dim=1).to(self.device)  # (draws, G * W * E), groups in order
 
     def _contexts(self, model: COMAT, emb: torch.Tensor, step_valid: torch.Tensor, n_requests: int) -> ContextKV | None:
         """Every agent's outgoing context from its own history, delivered to its neighbours within its request.
@@ -133,12 +200,18 @@ class Planner:
         )
 
     def _package(
-        self, actions: torch.Tensor, returns: torch.Tensor, traj: torch.Tensor | None, agent: torch.Tensor
+        self,
+        actions: torch.Tensor,
+        returns: torch.Tensor,
+        traj: torch.Tensor | None,
+        agent: torch.Tensor,
+        request_of: list[int],
+        n_requests: int,
     ) -> list[list[AgentPlan]]:
         cfg = self.model.config
         tok = self.loaded.tokenizer
         act_tokens = actions.cpu().numpy()
-        out: list[list[AgentPlan]] = []
+        out: list[list[AgentPlan]] = [[] for _ in range(n_requests)]
         for g in range(act_tokens.shape[0]):
             a = int(agent[g])
             if tok.discrete:
@@ -147,9 +220,7 @@ class Planner:
                 cols = np.arange(cfg.obs_dim, cfg.obs_dim + cfg.act_dim)
                 action = tok.centers[a, cols, act_tokens[g]].astype(np.float32)
             trajectory = self._decode_trajectory(a, traj[g]) if traj is not None else None
-            if a == 0:
-                out.append([])
-            out[-1].append(AgentPlan(action, float(returns[g]), trajectory))
+            out[request_of[g]].append(AgentPlan(a, action, float(returns[g]), trajectory))
         return out
 
     def _decode_trajectory(self, agent: int, tokens: torch.Tensor) -> dict[str, list[list[float]]]:
@@ -181,10 +252,10 @@ class _Search:
         ctx: ContextKV | None,
         legal: torch.Tensor | None,
         config: PlannerConfig,
-        gen: torch.Generator,
+        uniforms: torch.Tensor | None,
     ) -> None:
         self.model, self.centers, self.agent, self.ctx, self.legal = model, centers, agent, ctx, legal
-        self.config, self.gen = config, gen
+        self.config, self.uniforms, self.n_draws = config, uniforms, 0
         self.cfg = model.config
         self.groups, self.t0 = prefix.shape
         greedy = config.mode == "greedy"
@@ -211,6 +282,13 @@ class _Search:
         self.pos += 1
         return logits
 
+    def _draw(self, rows: int) -> torch.Tensor:
+        """The next uniform draw of every current row; the draws' columns follow the row order."""
+        assert self.uniforms is not None
+        u = self.uniforms[self.n_draws].view(self.groups, -1)[:, :rows].flatten()
+        self.n_draws += 1
+        return u
+
     def _actions(self, logits: torch.Tensor, rows: int, ctx: ContextKV | None) -> tuple[torch.Tensor, torch.Tensor]:
         """Sample (or argmax) the action tokens; returns (tokens (N, act_dim), logits after the last one)."""
         picked = []
@@ -220,7 +298,8 @@ class _Search:
             if self.config.mode == "greedy":
                 token = logits.argmax(dim=-1)
             else:
-                token = sample(logits, self.gen, self.config.cdf_act)
+                assert self.uniforms is not None  # drawn for every mode but greedy
+                token = sample(logits, self._draw(rows), self.config.cdf_act)
             picked.append(token)
             logits = self._append(token, ctx)
         return torch.stack(picked, dim=1), logits

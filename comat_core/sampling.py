@@ -15,12 +15,20 @@ def filter_cdf(logits: torch.Tensor, threshold: float) -> torch.Tensor:
     return logits.masked_fill(drop, float("-inf"))
 
 
-def sample(logits: torch.Tensor, generator: torch.Generator | None, cdf: float | None = None) -> torch.Tensor:
-    """One token per row from (N, V) logits, optionally cdf-filtered. Returns (N,) int64."""
+def sample(logits: torch.Tensor, uniform: torch.Tensor, cdf: float | None = None) -> torch.Tensor:
+    """One token per row from (N, V) logits by inverse-CDF sampling with the row's uniform draw ``uniform`` (N,)
+    in [0, 1), optionally cdf-filtered. Returns (N,) int64.
+
+    The caller supplies the draws, so a row's token depends only on its own logits and its own draw: a search can
+    take each agent's draws from that agent's own generator and stay reproducible whatever shares the batch.
+    """
     if cdf is not None:
         logits = filter_cdf(logits, cdf)
-    probs = logits.float().softmax(dim=-1)
-    return torch.multinomial(probs, 1, generator=generator)[:, 0]
+    cum = logits.float().softmax(dim=-1).cumsum(dim=-1)  # (N, V)
+    target = uniform.to(cum.dtype)[:, None] * cum[:, -1:]  # (N, 1)
+    # The first token whose cumulative mass exceeds the target; a zero-probability token never is that first one.
+    token = torch.searchsorted(cum, target, right=True)[:, 0]
+    return token.clamp_(max=logits.shape[-1] - 1)
 
 
 def expectation(logits: torch.Tensor, centers: torch.Tensor) -> torch.Tensor:

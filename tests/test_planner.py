@@ -139,6 +139,42 @@ def test_seed_reproduces_and_no_seed_varies() -> None:
     assert len(unseeded) > 1
 
 
+@pytest.mark.parametrize("discrete", [False, True])
+def test_an_agent_planned_alone_gets_its_joint_plan(discrete: bool) -> None:
+    planner = make_planner(4, discrete)
+    agents = make_agents(planner, 3, seed=6)
+    cfg = PlannerConfig(beam_width=4, horizon=1, seed=21)
+    joint = planner.plan([agents], cfg)[0].agents
+    for i in range(4):
+        others = [
+            a if j == i else AgentState(np.zeros(3), a.history_observations, a.history_actions, a.history_rewards)
+            for j, a in enumerate(agents)
+        ]  # the others' current observations are not needed
+        alone = planner.plan([others], cfg, only=[[i]])[0].agents
+        assert [p.agent for p in alone] == [i]
+        np.testing.assert_allclose(np.atleast_1d(alone[0].action), np.atleast_1d(joint[i].action))
+        assert alone[0].predicted_return == pytest.approx(joint[i].predicted_return, abs=1e-5)
+
+
+def test_a_seeded_plan_does_not_depend_on_its_batch() -> None:
+    planner = make_planner(2)
+    mine, other = make_agents(planner, 2, seed=8), make_agents(planner, 3, seed=9)
+    cfg = PlannerConfig(beam_width=4, horizon=2)
+    alone = actions_and_returns(planner.plan([mine], cfg, seeds=[5]))
+    batched = planner.plan([other, mine, other], cfg, seeds=[None, 5, 1], only=[None, None, [1]])
+    assert [len(p.agents) for p in batched] == [2, 2, 1]
+    together = actions_and_returns(batched[1:2])
+    np.testing.assert_allclose(alone[0], together[0])
+    np.testing.assert_allclose(alone[1], together[1], atol=1e-5)
+
+
+def test_plan_agents_out_of_range_is_refused() -> None:
+    planner = make_planner(2)
+    with pytest.raises(InvalidRequest) as err:
+        planner.plan([make_agents(planner, 1)], PlannerConfig(beam_width=2, horizon=1, seed=0), only=[[2]])
+    assert err.value.field == "plan_agents"
+
+
 def test_episode_start_without_history_and_trajectory() -> None:
     planner = make_planner(2)
     agents = [AgentState.start(np.zeros(3), act_dim=2) for _ in range(2)]
