@@ -1,0 +1,498 @@
+"""The planning service both transports share: resolve a model, validate a request, batch it, plan it.
+
+:class:`PlanningService` resolves a model reference through the registry on every request (so a moved alias
+serves its new version from the next request on, while requests already queued finish on the old one),
+validates the request synchronously (a bad request never reaches a batch), and hands it to the micro-batcher
+of its model version: one worker thread per version owning one :class:`~comat_core.planner.Planner`, fed by a
+bounded queue. The worker gathers up to ``max_batch`` queued requests with the same planner config (seeds
+aside: every request keeps its own) for at most ``max_wait_ms`` and plans them in one call, so throughput
+grows with concurrency. A full queue is refused (:class:`~comat_core.errors.QueueFull`) instead of letting
+latency grow without bound; a request still queued past its deadline fails with
+:class:`~comat_core.errors.DeadlineExceeded` without being planned.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import dataclasses
+import logging
+import math
+import random
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+from comat_core.artifact import LoadedModel
+from comat_core.errors import DeadlineExceeded, InvalidRequest, QueueFull
+from comat_core.planner import AgentPlan, Planner, PlannerConfig
+from comat_core.registry import ModelVersion, Registry
+from comat_core.request import AgentState, validate_agents
+
+log = logging.getLogger(__name__)
+
+SEED_LIMIT = 2**62
+"""Seeds are integers in ``[0, SEED_LIMIT)``."""
+
+
+def step_seed(seed: int, t: int) -> int:
+    """The seed of step ``t`` of an episode whose session seed is ``seed``.
+
+    A pure function of both, so an episode planned step by step over per-agent streams draws the same actions
+    as one planned with joint requests seeded ``step_seed(seed, t)``. The result is in ``[0, 2**62)``.
+    """
+    return (seed * 1_000_003 + t) % SEED_LIMIT
+
+
+@dataclass(frozen=True)
+class ServiceConfig:
+    """Deployment knobs of the planning service (the model's own hyperparameters travel with its weights)."""
+
+    max_batch: int = 16
+    """Most requests planned in one planner call."""
+    max_wait_ms: float = 2.0
+    """How long a worker waits for more requests to fill a batch, milliseconds."""
+    max_queue: int = 256
+    """Queued requests per model version before new ones are refused with QueueFull."""
+    batching: bool = True
+    """False: every request is planned on its own."""
+    device: str = "cpu"
+    max_agents: int = 64
+    """Requests with more agents are refused (InvalidRequest, field ``agents``)."""
+    max_beam_width: int = 1024
+    """Largest ``planner.beam_width`` a request may ask for (memory grows with it)."""
+    max_n_expand: int = 16
+    """Largest ``planner.n_expand`` a request may ask for."""
+    idle_worker_s: float = 300.0
+    """A version's worker with nothing to do for this long is retired (it restarts on the next request)."""
+
+    def __post_init__(self) -> None:
+        for name in ("max_batch", "max_queue", "max_agents", "max_beam_width", "max_n_expand"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not self.max_wait_ms >= 0:
+            raise ValueError(f"max_wait_ms must be >= 0, got {self.max_wait_ms}")
+        if not self.idle_worker_s > 0:
+            raise ValueError(f"idle_worker_s must be > 0, got {self.idle_worker_s}")
+
+
+@dataclass
+class PlanResult:
+    """The answer to one request: the version that planned it, one plan per planned agent, and timings."""
+
+    model: str
+    version: int
+    agents: list[AgentPlan]
+    timings: dict[str, float]
+    """queue_s, plan_s, total_s (seconds) and batch_size (requests in the planner call)."""
+
+
+@dataclass(frozen=True)
+class BatchReport:
+    """What one planner call did, for metrics observers."""
+
+    model: str
+    version: int
+    size: int
+    plan_s: float
+    ok: bool
+
+
+class ServiceClosed(QueueFull):
+    """The service is shutting down and takes no more requests."""
+
+
+_FIELD_TYPES: dict[str, tuple[type, ...]] = {
+    "beam_width": (int,),
+    "horizon": (int,),
+    "n_expand": (int,),
+    "cdf_act": (int, float),
+    "discount": (int, float),
+    "mode": (str,),
+    "precision": (str,),
+    "seed": (int,),
+    "return_trajectory": (bool,),
+}
+
+
+def _check_override(key: str, value: Any) -> Any:
+    """One override's type and range, alone (the other fields at their defaults); returns it normalised."""
+    types = _FIELD_TYPES[key]
+    if key == "seed" and value is None:
+        return None
+    if (isinstance(value, bool) and bool not in types) or not isinstance(value, types):
+        kinds = " or ".join(t.__name__ for t in types)
+        raise InvalidRequest(f"planner.{key}: expected {kinds}, got {value!r}", f"planner.{key}")
+    if float in types:
+        number = float(value)
+        if not math.isfinite(number):
+            raise InvalidRequest(f"planner.{key}: must be finite, got {value!r}", f"planner.{key}")
+        value = number
+    if key == "seed" and not 0 <= value < SEED_LIMIT:
+        raise InvalidRequest(f"planner.seed: must be in [0, 2**62), got {value}", "planner.seed")
+    try:
+        PlannerConfig(**{key: value})
+    except ValueError as exc:
+        raise InvalidRequest(f"planner.{key}: {exc}", f"planner.{key}") from exc
+    return value
+
+
+def planner_config(
+    overrides: Mapping[str, Any] | None, loaded: LoadedModel, config: ServiceConfig = ServiceConfig()
+) -> PlannerConfig:
+    """The :class:`PlannerConfig` a request's overrides ask for, checked against the model and the service.
+
+    Unknown keys and bad values raise :class:`InvalidRequest` with field ``planner.<key>``. Without a
+    ``horizon`` override the default horizon is capped at the model's.
+    """
+    overrides = dict(overrides or {})
+    known = {f.name for f in dataclasses.fields(PlannerConfig)}
+    kwargs: dict[str, Any] = {}
+    for key, value in overrides.items():
+        if key not in known:
+            raise InvalidRequest(
+                f"planner.{key}: unknown planner setting (known: {', '.join(sorted(known))})", f"planner.{key}"
+            )
+        kwargs[key] = _check_override(key, value)
+    model_horizon = loaded.config.horizon
+    if "horizon" not in kwargs:
+        kwargs["horizon"] = min(PlannerConfig.horizon, model_horizon)
+    elif kwargs["horizon"] > model_horizon:
+        raise InvalidRequest(
+            f"planner.horizon: at most the model's horizon {model_horizon}, got {kwargs['horizon']}",
+            "planner.horizon",
+        )
+    for key, limit in (("beam_width", config.max_beam_width), ("n_expand", config.max_n_expand)):
+        if kwargs.get(key, 0) > limit:
+            raise InvalidRequest(f"planner.{key}: at most {limit} on this server, got {kwargs[key]}", f"planner.{key}")
+    return PlannerConfig(**kwargs)
+
+
+def _check_only(only: Sequence[int] | None, n_agents: int) -> list[int] | None:
+    if only is None:
+        return None
+    picked = list(only)
+    if not picked:
+        raise InvalidRequest("plan_agents: name at least one agent (or leave it out to plan all)", "plan_agents")
+    for i in picked:
+        if isinstance(i, bool) or not isinstance(i, int) or not 0 <= i < n_agents:
+            raise InvalidRequest(
+                f"plan_agents: agent indices are integers in [0, {n_agents}), got {i!r}", "plan_agents"
+            )
+    if len(set(picked)) != len(picked):
+        raise InvalidRequest(f"plan_agents: each agent at most once, got {picked}", "plan_agents")
+    return sorted(picked)
+
+
+@dataclass
+class _Request:
+    agents: list[AgentState]
+    config: PlannerConfig  # seed cleared: requests with equal configs share a batch
+    seed: int
+    only: list[int] | None
+    deadline: float | None
+    submitted: float
+    future: concurrent.futures.Future[PlanResult] = field(default_factory=concurrent.futures.Future)
+
+
+class _VersionWorker:
+    """One model version's queue and the thread that drains it into planner batches."""
+
+    def __init__(
+        self, version: ModelVersion, loaded: LoadedModel, config: ServiceConfig, observe: Callable[[BatchReport], None]
+    ) -> None:
+        self.version, self.loaded, self.config, self.observe = version, loaded, config, observe
+        self.planner = Planner(loaded, device=config.device)
+        self.queue: deque[_Request] = deque()
+        self.cond = threading.Condition()
+        self.closed = False
+        self.in_flight = 0
+        self.batches = 0
+        self.planned = 0
+        self.thread = threading.Thread(target=self._run, name=f"comat-plan-{version.ref}", daemon=True)
+        self.thread.start()
+
+    def enqueue(self, request: _Request) -> bool:
+        """Queue ``request``; False when this worker has retired (the caller makes a new one)."""
+        with self.cond:
+            if self.closed:
+                return False
+            if len(self.queue) >= self.config.max_queue:
+                raise QueueFull(
+                    f"{self.version.ref}: {len(self.queue)} requests queued (max_queue {self.config.max_queue}); "
+                    "retry later"
+                )
+            self.queue.append(request)
+            self.cond.notify()
+            return True
+
+    def close(self, reason: str) -> None:
+        with self.cond:
+            self.closed = True
+            pending = list(self.queue)
+            self.queue.clear()
+            self.cond.notify_all()
+        for req in pending:
+            if req.future.set_running_or_notify_cancel():
+                req.future.set_exception(ServiceClosed(reason))
+
+    def _run(self) -> None:
+        while True:
+            batch = self._next_batch()
+            if batch is None:
+                return
+            if batch:
+                self._plan(batch)
+
+    def _next_batch(self) -> list[_Request] | None:
+        """Wait for work and gather one batch; None once closed or retired when idle."""
+        with self.cond:
+            idle_since = time.monotonic()
+            while not self.queue:
+                if self.closed:
+                    return None
+                left = self.config.idle_worker_s - (time.monotonic() - idle_since)
+                if left <= 0:
+                    self.closed = True  # retire: enqueue() now refuses, the service makes a fresh worker
+                    return None
+                self.cond.wait(left)
+            first = self.queue.popleft()
+            batch = [first]
+            if self.config.batching:
+                self._gather(batch, first.config)
+            self.in_flight = len(batch)
+        return self._admit(batch)
+
+    def _gather(self, batch: list[_Request], key: PlannerConfig) -> None:
+        """Move queued requests with planner config ``key`` into ``batch`` for at most max_wait_ms."""
+        until = time.monotonic() + self.config.max_wait_ms / 1000.0
+        while True:
+            keep: deque[_Request] = deque()
+            while self.queue:
+                req = self.queue.popleft()
+                if len(batch) < self.config.max_batch and req.config == key:
+                    batch.append(req)
+                else:
+                    keep.append(req)
+            self.queue = keep
+            left = until - time.monotonic()
+            if len(batch) >= self.config.max_batch or left <= 0 or self.closed:
+                return
+            self.cond.wait(left)
+
+    @staticmethod
+    def _admit(batch: list[_Request]) -> list[_Request]:
+        """Drop cancelled requests and fail the expired ones; the rest are planned."""
+        now = time.monotonic()
+        admitted = []
+        for req in batch:
+            if not req.future.set_running_or_notify_cancel():
+                continue
+            if req.deadline is not None and now > req.deadline:
+                waited = (now - req.submitted) * 1000
+                req.future.set_exception(DeadlineExceeded(f"deadline passed after {waited:.1f} ms in the queue"))
+                continue
+            admitted.append(req)
+        return admitted
+
+    def _plan(self, batch: list[_Request]) -> None:
+        start = time.monotonic()
+        ok = False
+        try:
+            only = [r.only for r in batch]
+            plans = self.planner.plan(
+                [r.agents for r in batch],
+                batch[0].config,
+                seeds=[r.seed for r in batch],
+                only=only if any(o is not None for o in only) else None,
+            )
+            ok = True
+        except Exception as exc:  # validated requests should never fail; if one does, fail its batch only
+            log.exception("planning a batch of %d on %s failed", len(batch), self.version.ref)
+            for req in batch:
+                req.future.set_exception(exc)
+        end = time.monotonic()
+        with self.cond:
+            self.in_flight = 0
+            self.batches += 1
+            self.planned += len(batch)
+        self.observe(BatchReport(self.version.name, self.version.version, len(batch), end - start, ok))
+        if not ok:
+            return
+        for req, plan in zip(batch, plans, strict=True):
+            timings = {
+                "queue_s": start - req.submitted,
+                "plan_s": end - start,
+                "total_s": time.monotonic() - req.submitted,
+                "batch_size": float(len(batch)),
+            }
+            if req.deadline is not None and end > req.deadline:
+                req.future.set_exception(
+                    DeadlineExceeded(f"deadline passed while planning ({timings['total_s'] * 1000:.1f} ms in all)")
+                )
+            else:
+                req.future.set_result(PlanResult(self.version.name, self.version.version, plan.agents, timings))
+
+    def stats(self) -> dict[str, Any]:
+        with self.cond:
+            return {
+                "queue_depth": len(self.queue),
+                "in_flight": self.in_flight,
+                "batches": self.batches,
+                "planned": self.planned,
+            }
+
+
+class PlanningService:
+    """Plans requests for any model of ``registry``, batching concurrent requests per model version.
+
+    Thread-safe: submit from any thread or event loop. Each model version gets one worker thread with its own
+    planner; workers idle for ``config.idle_worker_s`` are retired.
+    """
+
+    def __init__(self, registry: Registry, config: ServiceConfig = ServiceConfig()) -> None:
+        self.registry = registry
+        self.config = config
+        self.observers: list[Callable[[BatchReport], None]] = []
+        """Called from the worker threads after every planner call (keep them cheap)."""
+        self._workers: dict[tuple[str, int], _VersionWorker] = {}
+        self._lock = threading.Lock()
+        self._closed = False
+
+    def resolve(self, ref: str) -> ModelVersion:
+        """The version ``ref`` names now (``name``, ``name:3`` or ``name@alias``); ModelNotFound if none."""
+        return self.registry.resolve(ref)
+
+    def loaded(self, ref: str) -> tuple[ModelVersion, LoadedModel]:
+        """The version ``ref`` names and its loaded model (cached by content)."""
+        version = self.resolve(ref)
+        return version, self._worker(version).loaded
+
+    def submit(
+        self,
+        model: str,
+        agents: list[AgentState],
+        planner: Mapping[str, Any] | None = None,
+        *,
+        deadline: float | None = None,
+        only: Sequence[int] | None = None,
+    ) -> concurrent.futures.Future[PlanResult]:
+        """Validate and queue one request; the future holds its :class:`PlanResult`.
+
+        Raises synchronously: ModelNotFound (unknown ``model``), InvalidRequest (bad agents, planner overrides
+        ``planner.<key>`` or ``only`` indices ``plan_agents``), QueueFull. ``deadline`` is an absolute
+        ``time.monotonic()``: a request still queued past it fails with DeadlineExceeded.
+        """
+        submitted = time.monotonic()
+        if self._closed:
+            raise ServiceClosed("the planning service is shutting down")
+        if len(agents) > self.config.max_agents:
+            raise InvalidRequest(
+                f"agents: at most {self.config.max_agents} agents per request on this server, got {len(agents)}",
+                "agents",
+            )
+        version = self.resolve(model)
+        worker = self._worker(version)
+        loaded = worker.loaded
+        checked = validate_agents(loaded, agents)
+        cfg = planner_config(planner, loaded, self.config)
+        seed = cfg.seed if cfg.seed is not None else random.getrandbits(62)
+        request = _Request(
+            agents=checked,
+            config=cfg.replace(seed=None),
+            seed=seed,
+            only=_check_only(only, loaded.config.n_agents),
+            deadline=deadline,
+            submitted=submitted,
+        )
+        while not worker.enqueue(request):  # it retired between lookup and enqueue
+            worker = self._worker(version, retired=worker)
+        return request.future
+
+    def plan(
+        self,
+        model: str,
+        agents: list[AgentState],
+        planner: Mapping[str, Any] | None = None,
+        *,
+        deadline: float | None = None,
+        only: Sequence[int] | None = None,
+    ) -> PlanResult:
+        """:meth:`submit` and wait for the result (at most until ``deadline``)."""
+        future = self.submit(model, agents, planner, deadline=deadline, only=only)
+        timeout = None if deadline is None else max(0.0, deadline - time.monotonic())
+        try:
+            return future.result(timeout)
+        except concurrent.futures.TimeoutError:
+            future.cancel()
+            raise DeadlineExceeded("deadline passed before the plan was ready") from None
+
+    async def plan_async(
+        self,
+        model: str,
+        agents: list[AgentState],
+        planner: Mapping[str, Any] | None = None,
+        *,
+        deadline: float | None = None,
+        only: Sequence[int] | None = None,
+    ) -> PlanResult:
+        """:meth:`submit` and await the result without blocking the event loop (at most until ``deadline``)."""
+        future = self.submit(model, agents, planner, deadline=deadline, only=only)
+        waiter = asyncio.wrap_future(future)
+        if deadline is None:
+            return await waiter
+        try:
+            return await asyncio.wait_for(waiter, max(0.0, deadline - time.monotonic()))
+        except TimeoutError:  # wait_for cancelled the future: if it was still queued it will not be planned
+            raise DeadlineExceeded("deadline passed before the plan was ready") from None
+
+    def _worker(self, version: ModelVersion, retired: _VersionWorker | None = None) -> _VersionWorker:
+        key = (version.name, version.version)
+        with self._lock:
+            if self._closed:
+                raise ServiceClosed("the planning service is shutting down")
+            worker = self._workers.get(key)
+            if worker is None or worker is retired or worker.closed:
+                loaded = self.registry.load(version.ref, device=self.config.device)
+                worker = _VersionWorker(version, loaded, self.config, self._observe)
+                self._workers[key] = worker
+            return worker
+
+    def _observe(self, report: BatchReport) -> None:
+        for fn in list(self.observers):
+            try:
+                fn(report)
+            except Exception:  # a broken observer must not stop planning
+                log.exception("batch observer failed")
+
+    def stats(self) -> dict[str, Any]:
+        """Queue depth (queued, not yet planned) and counters per loaded model version, and in total."""
+        with self._lock:
+            workers = {f"{n}:{v}": w for (n, v), w in self._workers.items() if not w.closed}
+        per = {ref: w.stats() for ref, w in workers.items()}
+        return {
+            "queue_depth": sum(s["queue_depth"] for s in per.values()),
+            "in_flight": sum(s["in_flight"] for s in per.values()),
+            "models": per,
+        }
+
+    def close(self, timeout: float = 10.0) -> None:
+        """Stop taking requests, fail the queued ones (ServiceClosed), let running batches finish."""
+        with self._lock:
+            self._closed = True
+            workers = list(self._workers.values())
+            self._workers.clear()
+        for w in workers:
+            w.close("the planning service is shutting down")
+        until = time.monotonic() + timeout
+        for w in workers:
+            w.thread.join(max(0.0, until - time.monotonic()))
+
+    def __enter__(self) -> PlanningService:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
