@@ -24,7 +24,7 @@ import time
 from collections import deque
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 from comat_core.artifact import LoadedModel
 from comat_core.errors import DeadlineExceeded, InvalidRequest, QueueFull
@@ -127,7 +127,7 @@ def _check_override(key: str, value: Any) -> Any:
         kinds = " or ".join(t.__name__ for t in types)
         raise InvalidRequest(f"planner.{key}: expected {kinds}, got {value!r}", f"planner.{key}")
     if float in types:
-        number = float(value)
+        number = float(cast(float, value))
         if not math.isfinite(number):
             raise InvalidRequest(f"planner.{key}: must be finite, got {value!r}", f"planner.{key}")
         value = number
