@@ -1,0 +1,367 @@
+"""``comat-eval``: play episodes of a task with a published COMAT model and report returns, scores and latency.
+
+The episode loop is one function for every transport (:mod:`client.transports`): each step every agent gets
+its plan (in-process, over REST, or over gRPC with one stream per agent in its own thread), and the
+environment steps once every agent has answered. Step ``t`` of the episode with environment seed ``s`` is
+planned with seed ``step_seed(step_seed(planner_seed, s), t)`` (``= step_seed(s, t)`` for the default planner
+seed 0), so the same seeds give the same returns over every transport.
+
+The JSON it writes (``--out``)::
+
+    env, model {name, version}, transport, planner (the overrides sent), planner_resolved (local only),
+    planner_seed, max_steps, episode_limit,
+    episodes [{seed, session_seed, return, length, capped, normalized_score, win}],
+    n_episodes, return_mean, return_std, normalized_mean, normalized_std, normalization, win_rate,
+    latency_ms {p50, p90, p99, mean, n} (per agent decision), wall_s, frames
+
+``normalized_score`` is D4RL's 100 * (return - random) / (expert - random) (null for tasks without
+references). A *capped* episode (cut by ``--max-steps`` before the task ended it) is scored on its return
+scaled to the task's episode length (return * episode_limit / length), and ``normalization`` says so. ``win``
+and ``win_rate`` are set for the SMAC-style (discrete) tasks only.
+"""
+
+from __future__ import annotations
+
+import os
+
+# Before torch loads its OpenMP runtime: spinning worker threads make small ops far slower on busy cores.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from client.transports import TRANSPORTS, Decision, Transport, open_transport
+from comat_core.envs.base import MultiAgentEnv
+from comat_core.errors import ComatError
+from comat_core.planning import step_seed
+from comat_core.rollout import AgentHistory
+
+
+@dataclass
+class EpisodeRecord:
+    """One played episode, as it appears in the JSON's ``episodes``."""
+
+    seed: int
+    session_seed: int
+    episode_return: float
+    length: int
+    capped: bool
+    normalized_score: float | None
+    win: bool | None
+
+    def to_json(self) -> dict[str, Any]:
+        out = asdict(self)
+        return {"seed": out.pop("seed"), "return": out.pop("episode_return"), **out}
+
+
+class FrameRecorder:
+    """Offscreen MuJoCo rendering of an episode to ``frame_00000.png``, ... (EGL or OSMesa, no display)."""
+
+    def __init__(self, env: MultiAgentEnv, out_dir: Path, width: int = 480, height: int = 320, every: int = 1):
+        raw = getattr(getattr(env, "_raw", None), "single_agent_env", None)
+        if raw is None:
+            raise ComatError(f"--frames: {env.spec.name} is not a MuJoCo task; only MuJoCo tasks render frames")
+        import mujoco
+
+        sim = raw.unwrapped
+        self.data, self.every, self.out_dir, self.count = sim.data, max(1, every), out_dir, 0
+        try:
+            self.renderer = mujoco.Renderer(sim.model, height, width)
+        except Exception as exc:  # no GL platform: say which one was tried
+            backend = os.environ.get("MUJOCO_GL", "(unset)")
+            raise ComatError(
+                f"--frames: MuJoCo offscreen rendering is not available here (MUJOCO_GL={backend}: {exc}); "
+                "install EGL or OSMesa and set MUJOCO_GL=egl or osmesa, or drop --frames"
+            ) from exc
+        self.camera = mujoco.MjvCamera()
+        self.camera.type = mujoco.mjtCamera.mjCAMERA_TRACKING
+        self.camera.trackbodyid, self.camera.distance = 1, 5.0  # follow the torso
+        self.camera.azimuth, self.camera.elevation = 90.0, -15.0  # from the side
+        out_dir.mkdir(parents=True, exist_ok=True)
+
+    def capture(self, t: int) -> None:
+        if t % self.every:
+            return
+        import matplotlib.image
+
+        self.renderer.update_scene(self.data, camera=self.camera)
+        matplotlib.image.imsave(self.out_dir / f"frame_{t:05d}.png", self.renderer.render())
+        self.count += 1
+
+    def close(self) -> None:
+        self.renderer.close()
+
+
+def _normalized(env_name: str, episode_return: float, length: int, limit: int, capped: bool) -> float | None:
+    from comat_core.envs.scores import has_references, normalized_score
+
+    if not has_references(env_name):
+        return None
+    scaled = episode_return * limit / max(length, 1) if capped else episode_return
+    return normalized_score(env_name, scaled)
+
+
+def play_episode(env: MultiAgentEnv, transport: Transport, seed: int, planner_seed: int = 0,
+                 max_steps: int | None = None, *, bar: Any = None, frames: FrameRecorder | None = None
+                 ) -> tuple[EpisodeRecord, list[float]]:
+    """Play one episode; returns its record and the latency (ms) of every agent decision."""
+    spec = env.spec
+    act_shape: tuple[int, ...] = () if spec.discrete else (spec.act_dim,)
+    histories = [AgentHistory(transport.info.context_len) for _ in range(spec.n_agents)]
+    limit = min(max_steps or env.episode_limit, env.episode_limit)
+    session = step_seed(planner_seed, seed)
+    obs, total, latencies, won, ended, t = env.reset(seed=seed), 0.0, [], None, False, 0
+    transport.begin_episode(session)
+    try:
+        for t in range(limit):
+            if frames is not None:
+                frames.capture(t)
+            legal = env.legal_actions()
+            agents = [h.state(obs[i], act_shape, None if legal is None else legal[i]) for i, h in enumerate(histories)]
+            decision: Decision = transport.act(t, agents)
+            latencies.extend(decision.latency_ms)
+            actions = np.array(decision.actions)  # (A, act_dim) float32 or (A,) int
+            out = env.step(actions)
+            for i, h in enumerate(histories):
+                h.push(obs[i], actions[i], out.reward)
+            total += out.reward
+            obs = out.observations
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(ret=f"{total:.1f}")
+            if out.terminated or out.truncated:
+                ended = True
+                if spec.discrete:
+                    won = bool(out.info.get("won", False))
+                break
+    finally:
+        transport.end_episode()
+    length = t + 1
+    capped = not ended and length < env.episode_limit
+    score = _normalized(spec.name, total, length, env.episode_limit, capped)
+    return EpisodeRecord(seed, session, float(total), length, capped, score, won), latencies
+
+
+def _stats(values: Sequence[float]) -> tuple[float, float]:
+    arr = np.asarray(values, dtype=np.float64)
+    return float(arr.mean()), float(arr.std())
+
+
+def latency_summary(latencies: Sequence[float]) -> dict[str, float]:
+    """p50 / p90 / p99 / mean (ms) and count of the agent decisions."""
+    if not latencies:
+        return {"p50": 0.0, "p90": 0.0, "p99": 0.0, "mean": 0.0, "n": 0}
+    arr = np.asarray(latencies, dtype=np.float64)
+    p50, p90, p99 = np.percentile(arr, [50, 90, 99])
+    return {"p50": float(p50), "p90": float(p90), "p99": float(p99), "mean": float(arr.mean()), "n": int(arr.size)}
+
+
+def summarize(env: MultiAgentEnv, transport: Transport, records: list[EpisodeRecord], latencies: list[float],
+              planner_seed: int, max_steps: int | None, wall_s: float) -> dict[str, Any]:
+    """The documented result JSON (see the module docstring)."""
+    ret_mean, ret_std = _stats([r.episode_return for r in records])
+    scores = [r.normalized_score for r in records if r.normalized_score is not None]
+    norm = _stats(scores) if scores else (None, None)
+    resolved = getattr(transport, "config", None)
+    return {
+        "env": env.spec.name,
+        "model": {"name": transport.info.name, "version": transport.info.version},
+        "transport": transport.name,
+        "planner": dict(transport.planner),
+        "planner_resolved": resolved.to_dict() if resolved is not None else None,
+        "planner_seed": planner_seed,
+        "max_steps": min(max_steps or env.episode_limit, env.episode_limit),
+        "episode_limit": env.episode_limit,
+        "episodes": [r.to_json() for r in records],
+        "n_episodes": len(records),
+        "return_mean": ret_mean,
+        "return_std": ret_std,
+        "normalized_mean": norm[0],
+        "normalized_std": norm[1],
+        "normalization": "d4rl; capped episodes scaled to episode_limit"
+        if any(r.capped for r in records) else "d4rl",
+        "win_rate": float(np.mean([bool(r.win) for r in records])) if env.spec.discrete else None,
+        "latency_ms": latency_summary(latencies),
+        "wall_s": wall_s,
+    }
+
+
+def evaluate(transport: Transport, env_name: str, seeds: Sequence[int], *, planner_seed: int = 0,
+             max_steps: int | None = None, progress: bool = True, frames_dir: Path | None = None,
+             frame_size: tuple[int, int] = (480, 320), frame_every: int = 1) -> dict[str, Any]:
+    """Play one episode per environment seed through ``transport`` and return the result JSON."""
+    from tqdm.auto import tqdm
+
+    from comat_core.envs import make_env
+
+    if not seeds:
+        raise ComatError("evaluate: no episodes to play (give at least one seed)")
+    start = time.perf_counter()
+    records, latencies = [], []
+    with make_env(env_name) as env:
+        if env.spec.n_agents != transport.info.n_agents:
+            raise ComatError(f"{transport.info.ref} plans for {transport.info.n_agents} agents, "
+                             f"{env_name} has {env.spec.n_agents}")
+        frames = FrameRecorder(env, frames_dir, *frame_size, every=frame_every) if frames_dir else None
+        limit = min(max_steps or env.episode_limit, env.episode_limit)
+        for k, seed in enumerate(seeds):
+            desc = f"episode {k + 1}/{len(seeds)} seed {seed}"
+            with tqdm(total=limit, desc=desc, unit="step", disable=not progress, dynamic_ncols=True) as bar:
+                record, lat = play_episode(env, transport, seed, planner_seed, max_steps, bar=bar,
+                                           frames=frames if k == 0 else None)
+            records.append(record)
+            latencies.extend(lat)
+        result = summarize(env, transport, records, latencies, planner_seed, max_steps, time.perf_counter() - start)
+    if frames is not None:
+        frames.close()
+        result["frames"] = {"dir": str(frames_dir), "count": frames.count, "episode_seed": seeds[0]}
+    return result
+
+
+def plot_returns(result: dict[str, Any], path: Path) -> None:
+    """A PNG of the per-episode returns with their mean (matplotlib, Agg backend)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    episodes = result["episodes"]
+    fig, ax = plt.subplots(figsize=(6.4, 3.6), dpi=100)
+    ax.bar([str(e["seed"]) for e in episodes], [e["return"] for e in episodes], color="#4878a8")
+    ax.axhline(result["return_mean"], color="#c44e52", linestyle="--",
+               label=f"mean {result['return_mean']:.1f} ± {result['return_std']:.1f}")
+    ax.set_xlabel("episode (environment seed)")
+    ax.set_ylabel(f"return ({result['max_steps']} steps max)")
+    model = result["model"]
+    ax.set_title(f"{result['env']}  {model['name']}:{model['version']}  via {result['transport']}", fontsize=10)
+    ax.legend(loc="lower right", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+# ------------------------------------------------------------------------------------------ command line
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="comat-eval",
+        description="Play episodes of a multi-agent task with a published COMAT model, through a running "
+        "comat-serve (REST, or gRPC with one stream per agent) or in-process (--local), and report returns, "
+        "normalized scores, win rate and planning latency as JSON.",
+        epilog="examples:\n"
+        "  comat-eval --local --model halfcheetah-medium --episodes 2 --max-steps 200\n"
+        "  comat-eval --transport grpc --target 127.0.0.1:50051 --seeds 0 1 2 --out results.json\n"
+        "  comat-eval --transport rest --port-file ports.json --plot returns.png --frames frames/\n"
+        "The same --seeds (and --seed) give the same returns over every transport.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--model", default="halfcheetah-medium", help="model reference: name, name:3 or name@alias")
+    p.add_argument("--env", default="2-halfcheetah", help="task: 2-halfcheetah, 4-ant, 5m_vs_6m, 3s5z_vs_3s6z")
+    p.add_argument("--episodes", type=int, default=4, help="episodes, with environment seeds 0..N-1")
+    p.add_argument("--seeds", type=int, nargs="+", help="environment seeds, one episode each (overrides --episodes)")
+    p.add_argument("--max-steps", type=int, default=None, help="cap on episode length (default: the task's limit)")
+    net = p.add_argument_group("transport")
+    net.add_argument("--transport", choices=TRANSPORTS, default="grpc",
+                     help="grpc: one PlanStream per agent, each in its own thread; grpc-unary: one joint Plan per "
+                     "step; rest: POST /v1/plan per step; local: in-process (default: grpc)")
+    net.add_argument("--local", action="store_const", const="local", dest="transport", help="= --transport local")
+    net.add_argument("--url", default="http://127.0.0.1:8000", help="REST base URL")
+    net.add_argument("--target", default="127.0.0.1:50051", help="gRPC host:port")
+    net.add_argument("--port-file", type=Path, help="read the ports from comat-serve's --port-file (waits for it)")
+    net.add_argument("--host", default="127.0.0.1", help="host for --port-file")
+    net.add_argument("--timeout", type=float, default=60.0, help="seconds per plan call, and to wait for --port-file")
+    plan = p.add_argument_group("planner overrides (unset: the planner's defaults)")
+    plan.add_argument("--beam-width", type=int, help="beams kept per agent")
+    plan.add_argument("--horizon", type=int, help="T_h: future steps searched (at most the model's)")
+    plan.add_argument("--n-expand", type=int, help="samples per beam and step")
+    plan.add_argument("--cdf-act", type=float, help="probability mass kept when sampling actions")
+    plan.add_argument("--mode", choices=("beam", "greedy", "naive"), help="greedy = COMAT-BC (argmax, no search)")
+    plan.add_argument("--precision", choices=("fp32", "bf16"))
+    plan.add_argument("--seed", type=int, default=0, help="planner seed: episode seed s plans step t with "
+                      "step_seed(step_seed(SEED, s), t)")
+    out = p.add_argument_group("output")
+    out.add_argument("--out", type=Path, help="write the result JSON here")
+    out.add_argument("--plot", type=Path, help="write a PNG of the per-episode returns")
+    out.add_argument("--frames", type=Path, help="render the first episode offscreen (MuJoCo) as PNGs here")
+    out.add_argument("--frame-every", type=int, default=1, help="with --frames: keep every k-th step")
+    out.add_argument("--no-progress", action="store_true", help="no progress bars")
+    out.add_argument("--threads", type=int, default=1, help="torch threads for --local")
+    return p
+
+
+def planner_overrides(args: argparse.Namespace) -> dict[str, Any]:
+    """The planner overrides given on the command line (unset ones are left to the planner)."""
+    keys = ("beam_width", "horizon", "n_expand", "cdf_act", "mode", "precision")
+    return {k: getattr(args, k) for k in keys if getattr(args, k) is not None}
+
+
+def resolve_endpoints(args: argparse.Namespace) -> None:
+    """Fill --url / --target from --port-file, waiting up to --timeout for comat-serve to write it."""
+    if args.port_file is None:
+        return
+    deadline = time.monotonic() + args.timeout
+    while True:
+        try:
+            ports = json.loads(args.port_file.read_text())
+            break
+        except (FileNotFoundError, json.JSONDecodeError) as exc:
+            if time.monotonic() > deadline:
+                raise ComatError(f"--port-file: no ports in {args.port_file} after {args.timeout:.0f} s") from exc
+            time.sleep(0.1)
+    args.url = f"http://{args.host}:{int(ports['http_port'])}"
+    args.target = f"{args.host}:{int(ports['grpc_port'])}"
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    """Evaluate as the parsed command line asks; returns the result JSON (also written to --out)."""
+    if args.frames is not None:
+        os.environ.setdefault("MUJOCO_GL", "egl")  # before MuJoCo first renders; EGL needs no display
+    if args.transport == "local":
+        import torch
+
+        torch.set_num_threads(max(1, args.threads))
+    resolve_endpoints(args)
+    seeds = list(args.seeds) if args.seeds else list(range(args.episodes))
+    with open_transport(args.transport, args.model, planner_overrides(args), url=args.url, target=args.target,
+                        timeout=args.timeout) as transport:
+        result = evaluate(transport, args.env, seeds, planner_seed=args.seed, max_steps=args.max_steps,
+                          progress=not args.no_progress, frames_dir=args.frames, frame_every=args.frame_every)
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(result, indent=2) + "\n")
+    if args.plot is not None:
+        plot_returns(result, args.plot)
+    return result
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """The ``comat-eval`` entry point: prints a one-line summary and the result JSON."""
+    args = build_parser().parse_args(argv)
+    try:
+        result = run(args)
+    except ComatError as exc:
+        print(f"comat-eval: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("comat-eval: interrupted", file=sys.stderr)
+        return 130
+    model = result["model"]
+    norm = "" if result["normalized_mean"] is None else f", normalized {result['normalized_mean']:.1f}"
+    print(f"{result['env']} {model['name']}:{model['version']} via {result['transport']}: return "
+          f"{result['return_mean']:.2f} ± {result['return_std']:.2f} over {result['n_episodes']} episode(s){norm}, "
+          f"p50 {result['latency_ms']['p50']:.1f} ms per agent decision", file=sys.stderr)
+    print(json.dumps(result, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
