@@ -264,15 +264,11 @@ class _Search:
         self.n_steps = 1 if greedy else config.horizon + 1
         max_new = self.n_steps * self.cfg.transition_dim - self.cfg.obs_dim
         stepper = NaiveStepper if config.mode == "naive" else CachedStepper
-        self.stepper = stepper(model, prefix, agent, step_valid, encoded, ctx, self.width * self.expand_by, max_new)
+        self.stepper = stepper(
+            model, prefix, agent, step_valid, encoded, ctx, self.width * self.expand_by, max_new, self.expand_by
+        )
         self.pos = self.t0  # window position of the next token
         self.current_obs = prefix[:, -self.cfg.obs_dim :]
-
-    def _rows_of(self, rows: int) -> torch.Tensor:
-        return torch.arange(self.groups, device=self.agent.device).repeat_interleave(rows)
-
-    def _ctx(self, rows: int) -> ContextKV | None:
-        return self.ctx.select(self._rows_of(rows)) if self.ctx is not None else None
 
     def _centers(self, col: int, rows: int) -> torch.Tensor:
         return self.centers[self.agent, col].repeat_interleave(rows, dim=0)  # (N, V)
@@ -313,35 +309,37 @@ class _Search:
         logits = self.stepper.first_logits().repeat_interleave(w * e, dim=0)  # (G*W*E, V)
         rewards = torch.zeros(self.groups * w * e, self.n_steps + 1, device=logits.device)
         history: list[torch.Tensor] = []  # generated tokens per row, reordered with the beams
-        ctx_e, ctx_w = self._ctx(w * e), self._ctx(w)
+        ctx = self.ctx  # one per group: the aggregator shares it among the group's consecutive rows
         for t in range(self.n_steps):
-            acts, logits = self._actions(logits, w * e, ctx_e)
+            acts, logits = self._actions(logits, w * e, ctx)
             if t == 0:
                 first_actions = acts
             rewards[:, t] = expectation(logits, self._centers(rew_col, w * e))
             r_token = logits.argmax(dim=-1)
-            logits = self._append(r_token, ctx_e)
+            logits = self._append(r_token, ctx)
             rewards[:, t + 1] = expectation(logits, self._centers(val_col, w * e))
-            logits = self._append(torch.zeros_like(r_token), ctx_e)  # reward-to-go placeholder
+            last = t == self.n_steps - 1
+            if not last:  # the reward-to-go placeholder only matters for the next step's observation
+                logits = self._append(torch.zeros_like(r_token), ctx)
             history.append(torch.cat([acts, r_token[:, None], torch.zeros_like(r_token)[:, None]], dim=1))
             values = (rewards * discounts).sum(dim=-1).view(self.groups, w * e)
             scores, keep = values.topk(w, dim=-1)  # (G, W), best first
             flat = (keep + torch.arange(self.groups, device=keep.device)[:, None] * (w * e)).flatten()
-            rewards, first_actions, logits = rewards[flat], first_actions[flat], logits[flat]
-            history = [h[flat] for h in history]
-            if t == self.n_steps - 1:
+            first_actions, history = first_actions[flat], [h[flat] for h in history]
+            if last:
                 break
-            self.stepper.expand(flat, w)
+            rewards, logits = rewards[flat], logits[flat]
+            self.stepper.select(flat)
             obs = []
             for _ in range(cfg.obs_dim):
                 token = logits.argmax(dim=-1)  # observation tokens: top-1
                 obs.append(token)
-                logits = self._append(token, ctx_w)
+                logits = self._append(token, ctx)
             history.append(torch.stack(obs, dim=1))
             again = torch.arange(self.groups * w, device=logits.device).repeat_interleave(e)
             rewards, first_actions, logits = rewards[again], first_actions[again], logits[again]
             history = [h[again] for h in history]
-            self.stepper.expand(again, w * e)
+            self.stepper.expand()
         rows = torch.arange(self.groups, device=scores.device) * w  # topk sorts: each group's best beam is its first
         traj = None
         if self.config.return_trajectory:

@@ -19,6 +19,15 @@ from comat_core.model.transformer import Block
 
 
 class CachedStepper:
+    """Three-level key/value cache: prefix per group, completed steps per beam, the current step per expansion.
+
+    During a step's action, reward and reward-to-go tokens there are ``W * E`` rows (each beam expanded E times);
+    they share their beam's keys of the earlier steps, so those are stored once per beam (``W`` rows) and each
+    expansion keeps only its own current-step tokens. ``select`` keeps the best expansions as the new beams
+    (copying only the filled part of the beam cache); during the observation tokens there are ``W`` rows.
+    Keys are stored transposed, (rows, H, hd, capacity), the layout the batched score products read fastest.
+    """
+
     def __init__(
         self,
         model: COMAT,
@@ -29,69 +38,118 @@ class CachedStepper:
         ctx: ContextKV | None,
         rows: int,
         max_new: int,
+        expand_by: int = 1,
     ) -> None:
         cfg = model.config
-        dtype = model.pos_emb.dtype
+        dtype = torch.float32  # attention runs in fp32 even for a bf16 model: its small products gain nothing
+        dev = prefix.device
         self.model, self.ctx_groups = model, ctx
         self.groups, self.t0 = prefix.shape
         emb, cache = encoded  # model.prefix over the whole prefix, computed once by the planner
-        self.pk = cache.k  # per layer (G, H, T0, hd)
-        self.pv = cache.v
-        self.p_bias = torch.zeros(self.groups, 1, 1, self.t0, device=prefix.device, dtype=dtype)
-        self.p_bias.masked_fill_(~cache.key_ok[:, None, None, :], float("-inf"))  # (G, 1, 1, T0)
+        # Heads lead every layout below, so no score or weight tensor is ever transposed and copied.
+        self.pk = [k.permute(1, 0, 3, 2).float().contiguous() for k in cache.k]  # per layer (H, G, hd, T0)
+        self.pv = [v.transpose(0, 1).float().contiguous() for v in cache.v]  # per layer (H, G, T0, hd)
+        self.p_bias = torch.zeros(self.groups, 1, self.t0, device=dev, dtype=torch.float32)
+        self.p_bias.masked_fill_(~cache.key_ok[:, None, :], float("-inf"))  # (G, 1, T0)
         self.last_emb = emb[:, -1:]  # (G, 1, D)
-        hd = cfg.n_embd // cfg.n_head
-        self.gk = torch.zeros(
-            cfg.n_layer, self.groups * rows, cfg.n_head, max_new, hd, device=prefix.device, dtype=dtype
-        )
-        self.gv = torch.zeros_like(self.gk)
-        self.g_ok = torch.zeros(max_new, dtype=torch.bool, device=prefix.device)
+        self.hd = cfg.n_embd // cfg.n_head
+        self.e = expand_by
+        self.beams = self.groups * rows // expand_by
+        self.beam_keys, self.beam_values = self._buffers(self.beams, max_new, dtype, dev)
+        self.spare_keys, self.spare_values = self._buffers(self.beams, max_new, dtype, dev)
+        self.beam_ok = torch.zeros(max_new, dtype=torch.bool, device=dev)
+        self.beam_len = 0
+        self.exp_keys, self.exp_values = self._buffers(self.beams * expand_by, cfg.act_dim + 2, dtype, dev)
+        self.exp_ok = torch.zeros(cfg.act_dim + 2, dtype=torch.bool, device=dev)
+        self.exp_len = 0
+        self.expanding = expand_by > 1 or rows > 0
         self.agent_g = agent
-        self.rows, self.length = rows, 0
-        self.scale = 1.0 / math.sqrt(hd)
+        self.rows = rows
+        self.scale = 1.0 / math.sqrt(self.hd)
+
+    def _buffers(
+        self, rows: int, capacity: int, dtype: torch.dtype, device: torch.device
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        cfg = self.model.config
+        keys = torch.empty(cfg.n_layer, cfg.n_head, rows, self.hd, capacity, device=device, dtype=dtype)
+        values = torch.empty(cfg.n_layer, cfg.n_head, rows, capacity, self.hd, device=device, dtype=dtype)
+        return keys, values  # never read past what was written: no need to clear
 
     def first_logits(self) -> torch.Tensor:
         """Logits after the prefix, one row per group (G, V)."""
         return self.model.decode(self.last_emb, self.t0 - 1, self.ctx_groups)[:, 0]
 
-    def expand(self, index: torch.Tensor, rows: int) -> None:
-        """Keep rows ``index`` (a flat row index per new row, groups in order, ``rows`` per group)."""
-        self.gk = self.gk.index_select(1, index)
-        self.gv = self.gv.index_select(1, index)
-        self.rows = rows
+    def select(self, index: torch.Tensor) -> None:
+        """Keep expansions ``index`` (flat rows, W per group, groups in order) as the beams of the next step."""
+        n, m = self.beam_len, self.exp_len
+        parent = torch.div(index, self.e, rounding_mode="floor")  # the beam each kept expansion came from
+        for src, exp, dst in ((self.beam_keys, self.exp_keys, self.spare_keys),
+                              (self.beam_values, self.exp_values, self.spare_values)):
+            if n:
+                dst.narrow(-1 if dst is self.spare_keys else -2, 0, n).copy_(
+                    src.narrow(-1 if src is self.beam_keys else -2, 0, n).index_select(2, parent)
+                )
+            axis = -1 if dst is self.spare_keys else -2
+            dst.narrow(axis, n, m).copy_(exp.narrow(axis, 0, m).index_select(2, index))
+        self.beam_keys, self.spare_keys = self.spare_keys, self.beam_keys
+        self.beam_values, self.spare_values = self.spare_values, self.beam_values
+        self.beam_ok[n : n + m] = self.exp_ok[:m]
+        self.beam_len, self.exp_len = n + m, 0
+        self.expanding, self.rows = False, index.numel() // self.groups
+
+    def expand(self) -> None:
+        """Start a new step: every beam becomes E expansion rows (nothing is copied)."""
+        self.expanding, self.rows = True, self.rows * self.e
 
     def _attend(self, layer: int, q: torch.Tensor) -> torch.Tensor:
-        g, b, t = self.groups, self.rows, self.length + 1
-        n, h, hd = q.shape
-        qg = q.view(g, b, h, hd).transpose(1, 2)  # (G, H, B, hd)
-        s_p = torch.matmul(qg, self.pk[layer].transpose(-1, -2)) * self.scale + self.p_bias  # (G, H, B, T0)
-        keys = self.gk[layer, :, :, :t]  # (N, H, t, hd)
-        s_g = torch.matmul(q[:, :, None], keys.transpose(-1, -2))[:, :, 0] * self.scale  # (N, H, t)
-        s_g = s_g.masked_fill(~self.g_ok[:t], float("-inf"))
-        s_p = s_p.transpose(1, 2).reshape(n, h, self.t0)
-        w = torch.softmax(torch.cat([s_p, s_g], dim=-1).float(), dim=-1).to(q.dtype)  # (N, H, T0 + t)
-        w_p = w[..., : self.t0].view(g, b, h, self.t0).transpose(1, 2)  # (G, H, B, T0)
-        out = torch.matmul(w_p, self.pv[layer]).transpose(1, 2).reshape(n, h, hd)
-        out = out + torch.matmul(w[..., self.t0 :, None].transpose(-1, -2), self.gv[layer, :, :, :t])[:, :, 0]
-        return out  # (N, H, hd)
+        """Attention of the new tokens ``q`` (H, N, hd) over prefix, beam and expansion keys in one softmax."""
+        g, (h, n, hd) = self.groups, q.shape
+        e = self.e if self.expanding else 1
+        s_p = torch.matmul(q.view(h, g, n // g, hd), self.pk[layer]) + self.p_bias  # (H, G, B, T0)
+        parts = [s_p.view(h, n, self.t0)]
+        nb, ne = self.beam_len, self.exp_len if self.expanding else 0
+        if nb:
+            qb = q.view(h, n // e, e, hd)  # an expansion shares its beam's keys
+            s_b = torch.matmul(qb, self.beam_keys[layer, :, :, :, :nb])  # (H, beams, E, nb)
+            parts.append(s_b.view(h, n, nb).masked_fill(~self.beam_ok[:nb], float("-inf")))
+        if ne:
+            # At most act_dim + 2 keys: a broadcast product beats a batched matmul of 1 x ne matrices here.
+            s_e = (q[..., None] * self.exp_keys[layer, :, :, :, :ne]).sum(dim=-2)  # (H, N, ne)
+            parts.append(s_e.masked_fill(~self.exp_ok[:ne], float("-inf")))
+        w = torch.softmax(torch.cat(parts, dim=-1) * self.scale, dim=-1)  # (H, N, T0 + nb + ne)
+        out = torch.matmul(w[..., : self.t0].view(h, g, n // g, self.t0), self.pv[layer]).view(h, n, hd)
+        if nb:
+            w_b = w[..., self.t0 : self.t0 + nb].view(h, n // e, e, nb)
+            out = out + torch.matmul(w_b, self.beam_values[layer, :, :, :nb]).view(h, n, hd)
+        if ne:
+            out = out + (w[..., self.t0 + nb :, None] * self.exp_values[layer, :, :, :ne]).sum(dim=-2)
+        return out  # (H, N, hd)
 
     def step(self, tokens: torch.Tensor, pos: int, ctx: ContextKV | None) -> torch.Tensor:
         """Append one token per row (N,) at window position ``pos``; returns next-token logits (N, V)."""
-        model, t = self.model, self.length
+        model = self.model
         agent = self.agent_g.repeat_interleave(self.rows)
         x = model.embed(tokens[:, None], agent, pos)[:, 0]  # (N, D)
-        self.g_ok[t] = bool(model.key_ok(torch.ones(1, 1, dtype=torch.bool, device=x.device), pos)[0, 0])
+        ok = bool(model.key_ok(torch.ones(1, 1, dtype=torch.bool, device=x.device), pos)[0, 0])
+        keys, values, t = (
+            (self.exp_keys, self.exp_values, self.exp_len) if self.expanding
+            else (self.beam_keys, self.beam_values, self.beam_len)
+        )
+        (self.exp_ok if self.expanding else self.beam_ok)[t] = ok
+        if self.expanding:
+            self.exp_len = t + 1
+        else:
+            self.beam_len = t + 1
         n, d = x.shape
         for i, blk in enumerate(model.blocks):
             block = cast(Block, blk)
-            q, k, v = block.attn.qkv(block.ln_1(x)).split(d, dim=-1)
             h = block.attn.n_head
-            q, k, v = (z.view(n, h, d // h) for z in (q, k, v))
-            self.gk[i, :, :, t] = k
-            self.gv[i, :, :, t] = v
-            x = x + block.attn.proj(self._attend(i, q).reshape(n, d))
+            qkv = block.attn.qkv(block.ln_1(x)).float().view(n, 3, h, d // h).permute(1, 2, 0, 3)  # (3, H, N, hd)
+            keys[i, :, :, :, t] = qkv[1]
+            values[i, :, :, t] = qkv[2]
+            y = self._attend(i, qkv[0].contiguous()).transpose(0, 1).reshape(n, d).to(x.dtype)  # (N, D)
+            x = x + block.attn.proj(y)
             x = x + block.mlp(block.ln_2(x))
-        self.length = t + 1
         emb = model.ln_f(x)[:, None]
         return model.decode(emb, pos, ctx)[:, 0]
 
@@ -109,8 +167,10 @@ class NaiveStepper:
         ctx: ContextKV | None,
         rows: int,
         max_new: int,
+        expand_by: int = 1,
     ) -> None:
         self.model, self.ctx_groups = model, ctx
+        self.e = expand_by
         self.groups, self.t0 = prefix.shape
         self.prefix, self.agent_g, self.step_valid = prefix, agent, step_valid
         self.generated = torch.zeros(self.groups * rows, 0, dtype=torch.long, device=prefix.device)
@@ -126,9 +186,13 @@ class NaiveStepper:
         group = torch.arange(self.groups, device=self.prefix.device)
         return self._forward(self.prefix, group, self.ctx_groups)
 
-    def expand(self, index: torch.Tensor, rows: int) -> None:
+    def select(self, index: torch.Tensor) -> None:
         self.generated = self.generated.index_select(0, index)
-        self.rows = rows
+        self.rows = index.numel() // self.groups
+
+    def expand(self) -> None:
+        self.generated = self.generated.repeat_interleave(self.e, dim=0)
+        self.rows *= self.e
 
     def step(self, tokens: torch.Tensor, pos: int, ctx: ContextKV | None) -> torch.Tensor:
         self.generated = torch.cat([self.generated, tokens[:, None]], dim=1)

@@ -144,15 +144,25 @@ class ContextAggregator(nn.Module):
         return ContextKV(k, v, ok)
 
     def forward(self, x: torch.Tensor, ctx: ContextKV) -> torch.Tensor:
-        """``x`` (N, T, D) trajectory embeddings -> aggregated embeddings (N, T, D)."""
+        """``x`` (N, T, D) trajectory embeddings -> aggregated embeddings (N, T, D).
+
+        ``ctx`` has one row per row of ``x``, or one per group of N / G consecutive rows that share it (the
+        planner's beams of one agent): those are attended as one product per group, not one per row.
+        """
         n, t, d = x.shape
         h, hd = self.n_head, d // self.n_head
         q, k_self, v_self = (z.view(n, t, h, hd).transpose(1, 2) for z in self.qkv(self.ln(x)).split(d, dim=-1))
         scale = 1.0 / math.sqrt(hd)
         s_self = (q * k_self).sum(-1, keepdim=True) * scale  # (N, H, T, 1)
-        s_ctx = torch.matmul(q, ctx.k.transpose(-1, -2).to(q.dtype)) * scale  # (N, H, T, K)
+        g = ctx.k.shape[0]
+        b = n // g
+        qg = q.reshape(g, b, h, t, hd).transpose(1, 2).reshape(g, h, b * t, hd)  # (G, H, B*T, hd)
+        s_ctx = torch.matmul(qg, ctx.k.transpose(-1, -2).to(q.dtype)) * scale  # (G, H, B*T, K)
         s_ctx = s_ctx.masked_fill(~ctx.ok[:, None, None, :], float("-inf"))
+        s_ctx = s_ctx.view(g, h, b, t, -1).transpose(1, 2).reshape(n, h, t, -1)  # (N, H, T, K)
         w = torch.softmax(torch.cat([s_self, s_ctx], dim=-1), dim=-1)  # (N, H, T, 1+K)
-        y = w[..., :1] * v_self + torch.matmul(w[..., 1:], ctx.v.to(q.dtype))  # (N, H, T, hd)
+        w_ctx = w[..., 1:].reshape(g, b, h, t, -1).transpose(1, 2).reshape(g, h, b * t, -1)  # (G, H, B*T, K)
+        y_ctx = torch.matmul(w_ctx, ctx.v.to(q.dtype)).view(g, h, b, t, hd).transpose(1, 2)  # (G, B, H, T, hd)
+        y = w[..., :1] * v_self + y_ctx.reshape(n, h, t, hd)  # (N, H, T, hd)
         y = y.transpose(1, 2).reshape(n, t, d)
         return x + self.drop(self.proj(y))
