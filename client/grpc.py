@@ -1,0 +1,197 @@
+"""Synchronous gRPC client of the planning service: unary plans, model listing, and per-agent episode streams.
+
+``PlannerGrpcClient.plan`` answers with the same dict as the REST client (``client.http``), so evaluation code is
+transport agnostic. ``agent_stream`` opens one agent's ``PlanStream`` into an episode session: each
+``AgentStream.step`` sends that agent's step and waits for its action. Failed calls raise comat's errors
+(ModelNotFound, InvalidRequest with its field, QueueFull, DeadlineExceeded, SessionAborted).
+"""
+
+from __future__ import annotations
+
+import queue
+from collections.abc import Iterator, Mapping, Sequence
+from typing import Any
+
+import grpc
+import numpy as np
+
+from comat_core.request import AgentState
+from service.grpc import convert
+from service.grpc._gen import planner_pb2 as pb
+from service.grpc._gen import planner_pb2_grpc as pb_grpc
+from service.grpc.errors import error_from_rpc
+
+_END = object()
+
+
+class AgentStream:
+    """One agent's stream of an episode session; use :meth:`PlannerGrpcClient.agent_stream` to open one.
+
+    Not thread-safe: drive each stream from one thread (different streams may run in different threads).
+    """
+
+    def __init__(self, stub: pb_grpc.PlannerStub, open_msg: pb.StreamOpen, timeout_s: float | None = None) -> None:
+        self._requests: queue.Queue[object] = queue.Queue()
+        self._requests.put(pb.StreamRequest(open=open_msg))
+        self._call = stub.PlanStream(self._iterate(), timeout=timeout_s)
+        self._replies: Iterator[pb.StreamReply] = iter(self._call)
+        self.agent = open_msg.agent
+        self.t = 0
+        """The next step's index."""
+        self._closed = False
+
+    def _iterate(self) -> Iterator[pb.StreamRequest]:
+        while True:
+            item = self._requests.get()
+            if item is _END:
+                return
+            assert isinstance(item, pb.StreamRequest)
+            yield item
+
+    def step(
+        self,
+        observation: Sequence[float] | np.ndarray,
+        reward: float | None = None,
+        legal: Sequence[bool] | np.ndarray | None = None,
+        action_taken: Sequence[float] | np.ndarray | int | None = None,
+    ) -> dict[str, Any]:
+        """Send this agent's step and wait for its action.
+
+        ``reward`` is the team reward after the previous step (None at t = 0); ``action_taken`` the action
+        executed at the previous step when it was not the planned one (a discrete index or an (act_dim,) vector).
+        Returns ``{"t", "agent", "action", "predicted_return", "model": {"name", "version"}, "timings"}``.
+        """
+        if self._closed:
+            raise RuntimeError("the stream is closed")
+        msg = pb.StreamStep(t=self.t, observation=np.asarray(observation, np.float32).reshape(-1).tolist())
+        if reward is not None:
+            msg.reward = float(reward)
+        if legal is not None:
+            msg.legal.extend(np.asarray(legal, bool).reshape(-1).tolist())
+        if isinstance(action_taken, int | np.integer):
+            msg.discrete_action_taken = int(action_taken)
+        elif action_taken is not None:
+            msg.action_taken.extend(np.asarray(action_taken, np.float32).reshape(-1).tolist())
+        self._requests.put(pb.StreamRequest(step=msg))
+        try:
+            reply = next(self._replies)
+        except grpc.RpcError as err:
+            self._closed = True
+            raise error_from_rpc(err) from None
+        except StopIteration:
+            self._closed = True
+            raise RuntimeError("the server ended the stream without answering") from None
+        self.t += 1
+        return convert.reply_dict(reply)
+
+    def close(self) -> None:
+        """End this agent's part of the episode (half-close) and wait for the server to finish the stream."""
+        if self._closed:
+            return
+        self._closed = True
+        self._requests.put(_END)
+        try:
+            for _ in self._replies:
+                pass
+        except grpc.RpcError as err:
+            if err.code() != grpc.StatusCode.CANCELLED:
+                raise error_from_rpc(err) from None
+
+    def cancel(self) -> None:
+        """Abandon the stream at once (the server closes the whole session, like a vanished client)."""
+        self._closed = True
+        self._call.cancel()
+        self._requests.put(_END)
+
+    def __enter__(self) -> AgentStream:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if exc[0] is None:
+            self.close()
+        else:
+            self.cancel()
+
+
+class PlannerGrpcClient:
+    """A client of one server, e.g. ``PlannerGrpcClient("127.0.0.1:50051")``; a context manager."""
+
+    def __init__(self, target: str, *, max_message_bytes: int = 4 * 1024 * 1024) -> None:
+        self.target = target
+        self.channel = grpc.insecure_channel(
+            target,
+            options=[
+                ("grpc.max_send_message_length", max_message_bytes),
+                ("grpc.max_receive_message_length", max_message_bytes),
+            ],
+        )
+        self.stub = pb_grpc.PlannerStub(self.channel)
+
+    def plan(
+        self,
+        model: str,
+        agents: Sequence[AgentState],
+        planner: Mapping[str, Any] | None = None,
+        plan_agents: Sequence[int] | None = None,
+        timeout_s: float | None = None,
+    ) -> dict[str, Any]:
+        """Plan the next action of ``plan_agents`` (default all); the answer is shaped like the REST response.
+
+        ``timeout_s`` is the call's gRPC deadline (the server stops trying once it passes).
+        """
+        request = convert.plan_request(model, agents, planner, plan_agents)
+        try:
+            response = self.stub.Plan(request, timeout=timeout_s)
+        except grpc.RpcError as err:
+            raise error_from_rpc(err) from None
+        return convert.response_dict(response)
+
+    def models(self, timeout_s: float | None = 30.0) -> list[dict[str, Any]]:
+        """Every model name: ``{"name", "n_versions", "latest_version", "aliases", "updated_at"}``."""
+        try:
+            response = self.stub.ListModels(pb.ListModelsRequest(), timeout=timeout_s)
+        except grpc.RpcError as err:
+            raise error_from_rpc(err) from None
+        return [convert.summary_dict(m) for m in response.models]
+
+    def model(self, name: str, timeout_s: float | None = 30.0) -> dict[str, Any]:
+        """One model name: ``{"name", "versions": [...newest first], "aliases"}``."""
+        try:
+            response = self.stub.GetModel(pb.GetModelRequest(name=name), timeout=timeout_s)
+        except grpc.RpcError as err:
+            raise error_from_rpc(err) from None
+        return {
+            "name": response.name,
+            "versions": [convert.version_dict(v) for v in response.versions],
+            "aliases": dict(response.aliases),
+        }
+
+    def agent_stream(
+        self,
+        session_id: str,
+        model: str,
+        agent: int,
+        n_agents: int,
+        planner: Mapping[str, Any] | None = None,
+        seed: int | None = None,
+        timeout_s: float | None = None,
+    ) -> AgentStream:
+        """Open agent ``agent``'s stream into episode session ``session_id`` (created by its first stream).
+
+        With a session ``seed`` s, step t is planned with seed ``step_seed(s, t)``. ``timeout_s`` bounds the whole
+        stream. An invalid opening is reported by the first :meth:`AgentStream.step`.
+        """
+        open_msg = pb.StreamOpen(session_id=session_id, model=model, agent=agent, n_agents=n_agents,
+                                 planner=convert.planner_message(planner))
+        if seed is not None:
+            open_msg.seed = seed
+        return AgentStream(self.stub, open_msg, timeout_s)
+
+    def close(self) -> None:
+        self.channel.close()
+
+    def __enter__(self) -> PlannerGrpcClient:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

@@ -1,0 +1,111 @@
+"""Build and start the gRPC server: the Planner servicer, the standard health service and server reflection.
+
+``start_grpc_server(service, host, port)`` is what ``comat-serve`` calls; :func:`serve_grpc` returns the same
+server together with its session table (tests look at it). Port 0 binds a free port; the bound one is
+returned. A request over ``max_message_bytes`` is refused by gRPC itself with RESOURCE_EXHAUSTED.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+from dataclasses import dataclass
+
+import grpc
+from grpc_health.v1 import health, health_pb2, health_pb2_grpc
+from grpc_reflection.v1alpha import reflection
+
+from comat_core.planning import PlanningService
+from service.grpc._gen import planner_pb2 as pb
+from service.grpc._gen import planner_pb2_grpc as pb_grpc
+from service.grpc.servicer import PlannerServicer
+from service.grpc.sessions import SessionManager
+
+log = logging.getLogger(__name__)
+
+SERVICE_NAME: str = pb.DESCRIPTOR.services_by_name["Planner"].full_name
+"""``comat.v1.Planner``."""
+
+_TASKS: set[asyncio.Task[None]] = set()
+
+
+@dataclass
+class GrpcServer:
+    """A started server with the pieces tests and the launcher look at."""
+
+    server: grpc.aio.Server
+    port: int
+    sessions: SessionManager
+    health: health.aio.HealthServicer
+    sweeper: asyncio.Task[None]
+    """Sweeps idle sessions until the server stops."""
+
+    async def stop(self, grace: float | None = 5.0) -> None:
+        """Report NOT_SERVING, close every session, and stop (in-flight calls get ``grace`` seconds)."""
+        await self.health.enter_graceful_shutdown()
+        self.sessions.close_all("the server is shutting down")
+        await self.server.stop(grace)
+
+
+async def _sweep_until_stopped(server: grpc.aio.Server, sessions: SessionManager) -> None:
+    """Sweep idle sessions for as long as the server runs, then close the rest."""
+    sweeper = asyncio.create_task(sessions.run_sweeper())
+    try:
+        await server.wait_for_termination()
+    finally:
+        sweeper.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await sweeper
+        sessions.close_all("the server stopped")
+
+
+async def serve_grpc(
+    service: PlanningService,
+    host: str,
+    port: int,
+    *,
+    session_idle_s: float = 60.0,
+    max_message_bytes: int = 4 * 1024 * 1024,
+    max_sessions: int = 1024,
+) -> GrpcServer:
+    """Build the server (Planner + health + reflection), bind ``host:port`` (0 = any free port) and start it."""
+    server = grpc.aio.server(
+        options=[
+            ("grpc.max_receive_message_length", max_message_bytes),
+            ("grpc.max_send_message_length", max_message_bytes),
+        ]
+    )
+    sessions = SessionManager(service, idle_s=session_idle_s, max_sessions=max_sessions)
+    pb_grpc.add_PlannerServicer_to_server(PlannerServicer(service, sessions), server)
+    health_servicer = health.aio.HealthServicer()
+    health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
+    reflection.enable_server_reflection(
+        (SERVICE_NAME, health_pb2.DESCRIPTOR.services_by_name["Health"].full_name, reflection.SERVICE_NAME), server
+    )
+    bound = server.add_insecure_port(f"{host}:{port}")
+    if bound == 0:
+        raise OSError(f"gRPC server could not bind {host}:{port}")
+    await server.start()
+    for name in ("", SERVICE_NAME):  # "" is the server as a whole
+        await health_servicer.set(name, health_pb2.HealthCheckResponse.SERVING)
+    sweeper = asyncio.get_running_loop().create_task(_sweep_until_stopped(server, sessions))
+    _TASKS.add(sweeper)  # the loop keeps only weak references to tasks
+    sweeper.add_done_callback(_TASKS.discard)
+    log.info("gRPC server listening on %s:%d", host, bound)
+    return GrpcServer(server, bound, sessions, health_servicer, sweeper)
+
+
+async def start_grpc_server(
+    service: PlanningService,
+    host: str,
+    port: int,
+    *,
+    session_idle_s: float = 60.0,
+    max_message_bytes: int = 4 * 1024 * 1024,
+) -> tuple[grpc.aio.Server, int]:
+    """Build, register (Planner servicer, health, reflection) and start the server; return it and its port."""
+    started = await serve_grpc(
+        service, host, port, session_idle_s=session_idle_s, max_message_bytes=max_message_bytes
+    )
+    return started.server, started.port

@@ -1,0 +1,92 @@
+"""The ``comat.v1.Planner`` servicer: decode, call the planning service or a session, encode. Nothing else.
+
+Every comat error leaves as the status of :mod:`service.grpc.errors`; deadlines come from the call's gRPC
+deadline (``context.time_remaining()``) and are passed on as the planning service's absolute deadline.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from collections.abc import AsyncIterator
+
+import grpc
+
+from comat_core.errors import ComatError, InvalidRequest
+from comat_core.planning import PlanningService
+from service.grpc import convert
+from service.grpc._gen import planner_pb2 as pb
+from service.grpc._gen import planner_pb2_grpc as pb_grpc
+from service.grpc.errors import abort
+from service.grpc.sessions import AgentHandle, SessionManager
+
+
+def deadline_of(context: grpc.aio.ServicerContext) -> float | None:
+    """The call's deadline as an absolute ``time.monotonic()``, or None when the client set none."""
+    remaining = context.time_remaining()
+    return None if remaining is None else time.monotonic() + remaining
+
+
+class PlannerServicer(pb_grpc.PlannerServicer):
+    """Plans through one :class:`PlanningService`; streaming episodes live in ``sessions``."""
+
+    def __init__(self, service: PlanningService, sessions: SessionManager) -> None:
+        self.service = service
+        self.sessions = sessions
+
+    async def Plan(self, request: pb.PlanRequest, context: grpc.aio.ServicerContext) -> pb.PlanResponse:
+        """Unary plan: the same request and answer as REST ``POST /v1/plan``."""
+        deadline = deadline_of(context)
+        try:
+            # Resolve once (off the loop: a first use loads the model) and plan that exact version.
+            version, loaded = await asyncio.to_thread(self.service.loaded, request.model)
+            agents = convert.agent_states(request.agents, loaded)
+            result = await self.service.plan_async(
+                version.ref, agents, convert.overrides(request.planner), deadline=deadline,
+                only=list(request.plan_agents) or None,
+            )
+        except ComatError as exc:
+            await abort(context, exc)
+        return convert.plan_response(result)
+
+    async def PlanStream(
+        self, request_iterator: AsyncIterator[pb.StreamRequest], context: grpc.aio.ServicerContext
+    ) -> AsyncIterator[pb.StreamReply]:
+        """One agent's stream of an episode session: ``open`` first, then one reply per ``step``."""
+        handle: AgentHandle | None = None
+        clean = False
+        try:
+            async for req in request_iterator:
+                kind = req.WhichOneof("kind")
+                if handle is None:
+                    if kind != "open":
+                        raise InvalidRequest("open: the first message of a stream must be open", "open")
+                    handle = await self.sessions.open(convert.open_spec(req.open))
+                    continue
+                if kind != "step":
+                    raise InvalidRequest("step: every message after open must be a step", "step")
+                out = await handle.step(convert.step_input(req.step), deadline_of(context))
+                yield convert.stream_reply(out)
+            clean = True
+        except ComatError as exc:
+            await abort(context, exc)
+        finally:  # cancelled, failed or done: the session must know this agent has gone
+            if handle is not None:
+                handle.detach(clean)
+
+    async def ListModels(self, request: pb.ListModelsRequest, context: grpc.aio.ServicerContext
+                         ) -> pb.ListModelsResponse:
+        """Every model name in the registry."""
+        summaries = await asyncio.to_thread(self.service.registry.list_models)
+        return pb.ListModelsResponse(models=[convert.model_summary(s) for s in summaries])
+
+    async def GetModel(self, request: pb.GetModelRequest, context: grpc.aio.ServicerContext) -> pb.GetModelResponse:
+        """One model name's versions (newest first) and aliases; NOT_FOUND if it has none."""
+        try:
+            versions = await asyncio.to_thread(self.service.registry.versions, request.name)
+        except ComatError as exc:
+            await abort(context, exc)
+        aliases = {a: v.version for v in versions for a in v.aliases}
+        ordered = sorted(versions, key=lambda v: -v.version)
+        return pb.GetModelResponse(name=request.name, versions=[convert.model_version(v) for v in ordered],
+                                   aliases=aliases)
