@@ -115,7 +115,8 @@ def play_episode(env: MultiAgentEnv, transport: Transport, seed: int, planner_se
     """Play one episode; returns its record and the latency (ms) of every agent decision."""
     spec = env.spec
     act_shape: tuple[int, ...] = () if spec.discrete else (spec.act_dim,)
-    histories = [AgentHistory(transport.info.context_len) for _ in range(spec.n_agents)]
+    # A streaming transport keeps the history on the server and only reads the last reward from these.
+    histories = [AgentHistory(transport.info.context_len or 1) for _ in range(spec.n_agents)]
     limit = min(max_steps or env.episode_limit, env.episode_limit)
     session = step_seed(planner_seed, seed)
     obs, total, latencies, won, ended, t = env.reset(seed=seed), 0.0, [], None, False, 0
@@ -207,7 +208,7 @@ def evaluate(transport: Transport, env_name: str, seeds: Sequence[int], *, plann
     start = time.perf_counter()
     records, latencies = [], []
     with make_env(env_name) as env:
-        if env.spec.n_agents != transport.info.n_agents:
+        if transport.info.n_agents not in (None, env.spec.n_agents):
             raise ComatError(f"{transport.info.ref} plans for {transport.info.n_agents} agents, "
                              f"{env_name} has {env.spec.n_agents}")
         frames = FrameRecorder(env, frames_dir, *frame_size, every=frame_every) if frames_dir else None
@@ -274,7 +275,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="grpc: one PlanStream per agent, each in its own thread; grpc-unary: one joint Plan per "
                      "step; rest: POST /v1/plan per step; local: in-process (default: grpc)")
     net.add_argument("--local", action="store_const", const="local", dest="transport", help="= --transport local")
-    net.add_argument("--url", default="http://127.0.0.1:8000", help="REST base URL")
+    net.add_argument("--url", help="REST base URL (rest, grpc-unary; default http://127.0.0.1:8000); with grpc "
+                     "it only adds the model's shape to the results")
     net.add_argument("--target", default="127.0.0.1:50051", help="gRPC host:port")
     net.add_argument("--port-file", type=Path, help="read the ports from comat-serve's --port-file (waits for it)")
     net.add_argument("--host", default="127.0.0.1", help="host for --port-file")
@@ -330,8 +332,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
         torch.set_num_threads(max(1, args.threads))
     resolve_endpoints(args)
+    if args.url is None and args.transport in ("rest", "grpc-unary"):
+        args.url = "http://127.0.0.1:8000"
     seeds = list(args.seeds) if args.seeds else list(range(args.episodes))
-    with open_transport(args.transport, args.model, planner_overrides(args), url=args.url, target=args.target,
+    with open_transport(args.transport, args.model, planner_overrides(args), url=args.url or "", target=args.target,
                         timeout=args.timeout) as transport:
         result = evaluate(transport, args.env, seeds, planner_seed=args.seed, max_steps=args.max_steps,
                           progress=not args.no_progress, frames_dir=args.frames, frame_every=args.frame_every)

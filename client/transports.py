@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from comat_core.errors import ComatError, InvalidRequest
+from comat_core.errors import ComatError, InvalidRequest, ModelNotFound
 from comat_core.planning import step_seed
 from comat_core.request import AgentState
 
@@ -33,11 +33,13 @@ class ModelInfo:
 
     name: str
     version: int
-    n_agents: int
-    context_len: int
-    """T_p: how many history steps a joint request may carry."""
-    horizon: int
+    n_agents: int | None = None
+    """None when the transport cannot tell (gRPC streams without a REST URL): the environment decides."""
+    context_len: int | None = None
+    """T_p: how many history steps a joint request may carry (None: the server keeps the history)."""
+    horizon: int | None = None
     """The model's T_h (the most a planner horizon may ask for)."""
+    discrete: bool = False
 
     @property
     def ref(self) -> str:
@@ -54,9 +56,9 @@ class Decision:
     """Per agent: from asking to getting its action, milliseconds."""
 
 
-def _action(value: Any, discrete: bool) -> np.ndarray | int:
-    """A wire action (a list of floats, or an int) as the environment takes it."""
-    if discrete:
+def _action(value: Any) -> np.ndarray | int:
+    """A planned action as the environment takes it: an (act_dim,) float32 vector, or a discrete index."""
+    if isinstance(value, int | np.integer):
         return int(value)
     return np.asarray(value, dtype=np.float32)
 
@@ -74,7 +76,6 @@ class Transport(ABC):
         if "seed" in self.planner:
             raise InvalidRequest("planner.seed: seeds are set per step by the seeded protocol", "planner.seed")
         self.session_seed = 0
-        self.discrete = False
 
     def begin_episode(self, session_seed: int) -> None:
         """Start an episode whose step t is planned with seed ``step_seed(session_seed, t)``."""
@@ -126,34 +127,74 @@ class LocalTransport(Transport):
         self.config = planner_config(self.planner, loaded)  # the same resolution of overrides as the server's
         self.planner_impl = Planner(loaded, device=device)
         cfg = loaded.config
-        self.discrete = loaded.env_spec.discrete
-        self.info = ModelInfo(version.name, version.version, cfg.n_agents, cfg.context_len, cfg.horizon)
+        self.info = ModelInfo(version.name, version.version, cfg.n_agents, cfg.context_len, cfg.horizon,
+                              loaded.env_spec.discrete)
 
     def act(self, t: int, agents: list[AgentState]) -> Decision:
         start = time.perf_counter()
         plan = self.planner_impl.plan([agents], self.config, seeds=[step_seed(self.session_seed, t)])[0]
         ms = (time.perf_counter() - start) * 1e3
         return Decision(
-            [_action(a.action, self.discrete) for a in plan.agents],
+            [_action(a.action) for a in plan.agents],
             [float(a.predicted_return) for a in plan.agents],
             [ms] * len(plan.agents),
         )
 
 
-# ------------------------------------------------------------------------------------------ remote, joint
+# ------------------------------------------------------------------------------------------ remote
+
+
+def resolve_remote(model_doc: Mapping[str, Any], ref: str) -> int:
+    """The version ``ref`` names, from a server's model document ``{"name", "aliases", "versions"}``.
+
+    The same rule as the registry's: ``name:N`` is N, ``name@alias`` the alias' version, a bare name the
+    ``default`` alias when set, else the newest version.
+    """
+    from comat_core.registry import DEFAULT_ALIAS, parse_ref
+
+    parsed = parse_ref(ref)
+    versions = sorted(int(v["version"]) for v in model_doc.get("versions", []))
+    aliases = {str(k): int(v) for k, v in (model_doc.get("aliases") or {}).items()}
+    if parsed.version is not None:
+        found: int | None = parsed.version if parsed.version in versions else None
+    elif parsed.alias is not None:
+        found = aliases.get(parsed.alias)
+    else:
+        found = aliases.get(DEFAULT_ALIAS, versions[-1] if versions else None)
+    if found is None:
+        raise ModelNotFound(f"the server has no {ref}")
+    return found
+
+
+def describe_http(client: Any, ref: str) -> ModelInfo:
+    """Pin ``ref`` to the version it names now and read its shape through the REST model endpoints."""
+    from comat_core.registry import parse_ref
+
+    name = parse_ref(ref).name
+    version = resolve_remote(client.model(name), ref)
+    doc = client.version(name, version)
+    cfg, spec = doc["config"], doc["env_spec"]
+    return ModelInfo(name, version, int(cfg["n_agents"]), int(cfg["context_len"]), int(cfg["horizon"]),
+                     spec.get("action_kind") == "discrete")
+
+
+def _describe_grpc(client: Any, ref: str, url: str, timeout: float) -> ModelInfo:
+    """Through REST when ``url`` is given (the config is there); else only name and version from gRPC."""
+    if url:
+        from client.http import PlannerHttpClient
+
+        with PlannerHttpClient(url, timeout=timeout) as http:
+            return describe_http(http, ref)
+    from comat_core.registry import parse_ref
+
+    name = parse_ref(ref).name
+    return ModelInfo(name, resolve_remote(client.model(name), ref))
 
 
 class _JointRemote(Transport):
     """Shared by REST and gRPC unary: one joint request per step, answers in agent order."""
 
     client: Any
-
-    def _open(self, info: Mapping[str, Any]) -> None:
-        self.info = ModelInfo(
-            str(info["name"]), int(info["version"]), int(info["n_agents"]), int(info["context_len"]),
-            int(info["horizon"]),
-        )
-        self.discrete = bool(info.get("discrete", False))
 
     def _plan(self, agents: list[AgentState], planner: dict[str, Any]) -> dict[str, Any]:
         raise NotImplementedError
@@ -167,7 +208,7 @@ class _JointRemote(Transport):
             raise ComatError(f"the server planned with {got['name']}:{got['version']}, not the pinned {self.info.ref}")
         plans = sorted(response["agents"], key=lambda a: int(a["agent"]))
         return Decision(
-            [_action(a["action"], self.discrete) for a in plans],
+            [_action(a["action"]) for a in plans],
             [float(a["predicted_return"]) for a in plans],
             [ms] * len(plans),
         )
@@ -176,39 +217,17 @@ class _JointRemote(Transport):
         self.client.close()
 
 
-def describe_remote(model_doc: Mapping[str, Any]) -> dict[str, Any]:
-    """The fields a transport needs (n_agents, context_len, horizon, discrete) from a model version document.
-
-    Accepts a manifest (``config`` and ``env_spec`` keys) or a document holding one under ``manifest``.
-    """
-    manifest = model_doc.get("manifest", model_doc)
-    cfg = manifest.get("config") or manifest.get("model_config")
-    if not isinstance(cfg, Mapping):
-        raise ComatError("the server's model description carries no model config (n_agents, context_len)")
-    spec = manifest.get("env_spec") or {}
-    return {
-        "n_agents": int(cfg["n_agents"]),
-        "context_len": int(cfg["context_len"]),
-        "horizon": int(cfg["horizon"]),
-        "discrete": spec.get("action_kind") == "discrete" or cfg.get("n_actions", 0) > 0,
-    }
-
-
 class HttpTransport(_JointRemote):
     """``POST /v1/plan`` per step through :class:`client.http.PlannerHttpClient`."""
 
     name = "rest"
 
-    def __init__(self, model: str, url: str, planner: Mapping[str, Any] | None = None, timeout: float = 60.0,
-                 describe: Mapping[str, Any] | None = None) -> None:
+    def __init__(self, model: str, url: str, planner: Mapping[str, Any] | None = None, timeout: float = 60.0) -> None:
         super().__init__(model, planner)
         from client.http import PlannerHttpClient
 
         self.client = PlannerHttpClient(url, timeout=timeout)
-        self._open(describe if describe is not None else self._describe())
-
-    def _describe(self) -> dict[str, Any]:
-        return remote_info(self.client, self.model)
+        self.info = describe_http(self.client, model)
 
     def _plan(self, agents: list[AgentState], planner: dict[str, Any]) -> dict[str, Any]:
         out: dict[str, Any] = self.client.plan(self.info.ref, agents, planner=planner)
@@ -216,31 +235,28 @@ class HttpTransport(_JointRemote):
 
 
 class GrpcUnaryTransport(_JointRemote):
-    """The unary ``Plan`` RPC per step through :class:`client.grpc.PlannerGrpcClient`."""
+    """The unary ``Plan`` RPC per step through :class:`client.grpc.PlannerGrpcClient`.
+
+    A joint request carries each agent's history, so this transport needs the model's ``context_len``: it
+    reads it through the same server's REST endpoint (``url``).
+    """
 
     name = "grpc-unary"
 
-    def __init__(self, model: str, target: str, planner: Mapping[str, Any] | None = None,
-                 timeout: float = 60.0, describe: Mapping[str, Any] | None = None) -> None:
+    def __init__(self, model: str, target: str, planner: Mapping[str, Any] | None = None, *, url: str = "",
+                 timeout: float = 60.0) -> None:
         super().__init__(model, planner)
         from client.grpc import PlannerGrpcClient
 
+        if not url:
+            raise InvalidRequest("--url: grpc-unary reads the model's context_len from the server's REST API", "url")
         self.timeout = timeout
         self.client = PlannerGrpcClient(target)
-        self._open(describe if describe is not None else remote_info(self.client, self.model))
+        self.info = _describe_grpc(self.client, model, url, timeout)
 
     def _plan(self, agents: list[AgentState], planner: dict[str, Any]) -> dict[str, Any]:
         out: dict[str, Any] = self.client.plan(self.info.ref, agents, planner=planner, timeout_s=self.timeout)
         return out
-
-
-def remote_info(client: Any, model: str) -> dict[str, Any]:
-    """Pin ``model`` to the version it names now and read its shape, through the client's ``describe``."""
-    doc: Mapping[str, Any] = client.describe(model)
-    return {"name": doc["name"], "version": int(doc["version"]), **describe_remote(doc)}
-
-
-# ------------------------------------------------------------------------------------------ remote, streams
 
 
 class _AgentWorker(threading.Thread):
@@ -263,62 +279,69 @@ class _AgentWorker(threading.Thread):
 
 
 class GrpcStreamTransport(Transport):
-    """One ``PlanStream`` per agent, each driven from its own thread; only the agent's own step is sent."""
+    """One ``PlanStream`` per agent, each driven from its own thread; each sends only its agent's own step.
+
+    The server keeps every agent's history in the episode session, so no ``context_len`` is needed here; the
+    streams open at the episode's first step (one per agent the environment has) with the session seed.
+    """
 
     name = "grpc"
 
-    def __init__(self, model: str, target: str, planner: Mapping[str, Any] | None = None,
-                 describe: Mapping[str, Any] | None = None, timeout: float = 60.0) -> None:
+    def __init__(self, model: str, target: str, planner: Mapping[str, Any] | None = None, *, url: str = "",
+                 timeout: float = 60.0) -> None:
         super().__init__(model, planner)
         from client.grpc import PlannerGrpcClient
 
         self.client = PlannerGrpcClient(target)
-        doc = describe if describe is not None else remote_info(self.client, model)
-        self.info = ModelInfo(str(doc["name"]), int(doc["version"]), int(doc["n_agents"]),
-                              int(doc["context_len"]), int(doc["horizon"]))
-        self.discrete = bool(doc.get("discrete", False))
+        self.info = _describe_grpc(self.client, model, url, timeout)
         self.timeout = timeout
         self.workers: list[_AgentWorker] = []
+        self.session = ""
 
     def begin_episode(self, session_seed: int) -> None:
         super().begin_episode(session_seed)
-        session = f"eval-{uuid.uuid4().hex}"
-        self.workers = []
-        for i in range(self.info.n_agents):
-            stream = self.client.agent_stream(session, self.info.ref, i, self.info.n_agents,
-                                              planner=self.planner or None, seed=session_seed)
+        self.end_episode()
+        self.session = f"eval-{uuid.uuid4().hex}"
+
+    def _open(self, n_agents: int) -> None:
+        for i in range(n_agents):
+            stream = self.client.agent_stream(self.session, self.info.ref, i, n_agents,
+                                              planner=self.planner or None, seed=self.session_seed)
             worker = _AgentWorker(stream, i)
             worker.start()
             self.workers.append(worker)
 
     def act(self, t: int, agents: list[AgentState]) -> Decision:
+        if t == 0:
+            self._open(len(agents))
         if len(self.workers) != len(agents):
             raise ComatError(f"act: {len(agents)} agents but {len(self.workers)} open streams (begin_episode first)")
         for worker, state in zip(self.workers, agents, strict=True):
             reward = float(state.history_rewards[-1]) if t > 0 else None
             worker.inbox.put({"observation": state.observation, "reward": reward, "legal": state.legal})
-        actions: list[np.ndarray | int] = []
-        returns, latencies = [], []
-        for worker in self.workers:  # every agent answers before the environment steps
-            reply, ms, error = worker.outbox.get(timeout=self.timeout)
+        replies = [worker.outbox.get(timeout=self.timeout) for worker in self.workers]  # every agent answers
+        for reply, _, error in replies:
             if error is not None:
-                self.end_episode()
                 raise error
-            assert reply is not None
-            if int(reply["t"]) != t:
-                raise ComatError(f"agent {worker.agent}: the stream answered step {reply['t']}, expected {t}")
-            actions.append(_action(reply["action"], self.discrete))
-            returns.append(float(reply["predicted_return"]))
-            latencies.append(ms)
-        return Decision(actions, returns, latencies)
+            if reply is None or int(reply["t"]) != t:
+                raise ComatError(f"a stream answered step {None if reply is None else reply['t']}, expected {t}")
+        return Decision(
+            [_action(r["action"]) for r, _, _ in replies if r is not None],
+            [float(r["predicted_return"]) for r, _, _ in replies if r is not None],
+            [ms for _, ms, _ in replies],
+        )
 
     def end_episode(self) -> None:
-        for worker in self.workers:
+        """Half-close every agent's stream (the session ends with the last) and stop the agent threads."""
+        workers, self.workers = self.workers, []
+        for worker in workers:
             worker.inbox.put(None)
-        for worker in self.workers:
+        for worker in workers:
             worker.join(timeout=self.timeout)
-            worker.stream.close()
-        self.workers = []
+            try:
+                worker.stream.close()
+            except ComatError:
+                worker.stream.cancel()  # an aborted session: nothing left to finish
 
     def close(self) -> None:
         self.end_episode()
@@ -327,7 +350,11 @@ class GrpcStreamTransport(Transport):
 
 def open_transport(kind: str, model: str, planner: Mapping[str, Any] | None = None, *, url: str = "",
                    target: str = "", timeout: float = 60.0) -> Transport:
-    """Build the transport ``kind`` (one of :data:`TRANSPORTS`) for ``model``."""
+    """Build the transport ``kind`` (one of :data:`TRANSPORTS`) for ``model``.
+
+    ``url`` is the REST base URL (needed by ``rest`` and ``grpc-unary``; optional for ``grpc``, where it only
+    adds the model's shape to the results), ``target`` the gRPC ``host:port``.
+    """
     if kind == "local":
         return LocalTransport(model, planner)
     if kind == "rest":
@@ -338,5 +365,5 @@ def open_transport(kind: str, model: str, planner: Mapping[str, Any] | None = No
         if not target:
             raise InvalidRequest("--target: the gRPC transport needs the server's host:port", "target")
         cls = GrpcStreamTransport if kind == "grpc" else GrpcUnaryTransport
-        return cls(model, target, planner, timeout=timeout)
+        return cls(model, target, planner, url=url, timeout=timeout)
     raise InvalidRequest(f"transport: expected one of {', '.join(TRANSPORTS)}, got {kind!r}", "transport")
