@@ -26,6 +26,8 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, cast
 
+import numpy as np
+
 from comat_core.artifact import LoadedModel
 from comat_core.errors import DeadlineExceeded, InvalidRequest, QueueFull
 from comat_core.planner import AgentPlan, Planner, PlannerConfig
@@ -185,6 +187,24 @@ def _check_only(only: Sequence[int] | None, n_agents: int) -> list[int] | None:
     if len(set(picked)) != len(picked):
         raise InvalidRequest(f"plan_agents: each agent at most once, got {picked}", "plan_agents")
     return sorted(picked)
+
+
+def _shape_empty_histories(agents: Sequence[AgentState], loaded: LoadedModel) -> list[AgentState]:
+    """Give empty histories their model's shapes: JSON and protobuf cannot tell ``[]`` from ``[[]]``."""
+    cfg = loaded.config
+    out = []
+    for st in agents:
+        if np.size(st.history_observations) == 0 and np.size(st.history_actions) == 0:
+            acts = np.zeros((0,), np.int64) if loaded.env_spec.discrete else np.zeros((0, cfg.act_dim), np.float32)
+            st = AgentState(
+                st.observation,
+                np.zeros((0, cfg.obs_dim), np.float32),
+                acts,
+                np.asarray(st.history_rewards, np.float32).reshape(-1),
+                st.legal,
+            )
+        out.append(st)
+    return out
 
 
 @dataclass
@@ -397,7 +417,7 @@ class PlanningService:
         version = self.resolve(model)
         worker = self._worker(version)
         loaded = worker.loaded
-        checked = validate_agents(loaded, agents)
+        checked = validate_agents(loaded, _shape_empty_histories(agents, loaded))
         cfg = planner_config(planner, loaded, self.config)
         seed = cfg.seed if cfg.seed is not None else random.getrandbits(62)
         request = _Request(

@@ -41,9 +41,7 @@ def tiny_spec(n_agents: int = 2, discrete: bool = False) -> EnvSpec:
 def tiny_artifact(path: Path, n_agents: int = 2, seed: int = 0, discrete: bool = False, **overrides: Any) -> Path:
     """Write a tiny seeded model (1 layer, 16 wide, T_p 2, T_h 1) with a fitted tokenizer to ``path``."""
     spec = tiny_spec(n_agents, discrete)
-    cfg: ModelConfig = tiny_config(
-        n_agents, act_dim=spec.act_dim, n_actions=spec.n_actions, **overrides
-    )
+    cfg: ModelConfig = tiny_config(n_agents, act_dim=spec.act_dim, n_actions=spec.n_actions, **overrides)
     rng = np.random.default_rng(seed)
     cols = rng.normal(size=(300, n_agents, cfg.transition_dim))
     if discrete:
@@ -65,9 +63,7 @@ def publish_tiny(
     return registry.publish(path, name, aliases=aliases)
 
 
-def make_agents(
-    n_agents: int = 2, h: int = 1, seed: int = 0, obs_dim: int = 3, act_dim: int = 2
-) -> list[AgentState]:
+def make_agents(n_agents: int = 2, h: int = 1, seed: int = 0, obs_dim: int = 3, act_dim: int = 2) -> list[AgentState]:
     """A valid continuous-action request: every agent with ``h`` history steps (h <= 2 for the tiny models)."""
     rng = np.random.default_rng(seed)
     return [
@@ -97,6 +93,26 @@ def agents_json(agents: list[AgentState]) -> list[dict[str, Any]]:
     ]
 
 
+def block_worker(service: Any, model: str = "tiny") -> threading.Event:
+    """Hold ``model``'s planning worker just after its next batch until the returned event is set.
+
+    Submits one request and parks the worker in a batch observer, so later requests stay queued.
+    """
+    release = threading.Event()
+    entered = threading.Event()
+
+    def hold(report: Any) -> None:
+        if not release.is_set():
+            entered.set()
+            release.wait(10)
+
+    service.observers.append(hold)
+    service.submit(model, make_agents(), {"beam_width": 2, "horizon": 1})
+    if not entered.wait(10):
+        raise RuntimeError("the planning worker never took the blocking request")
+    return release
+
+
 def free_port() -> int:
     """A TCP port on 127.0.0.1 that was free a moment ago."""
     with socket.socket() as s:
@@ -107,12 +123,13 @@ def free_port() -> int:
 class RestServer:
     """The REST app on a real uvicorn server on 127.0.0.1 and a free port, in a background thread."""
 
-    def __init__(self, service: Any, **app_kwargs: Any) -> None:
+    def __init__(self, service: Any, options: Any = None) -> None:
         import uvicorn
+
         from service.rest.app import create_app
 
         self.service = service
-        self.app = create_app(service, **app_kwargs)
+        self.app = create_app(service, options)
         self.port = free_port()
         config = uvicorn.Config(self.app, host="127.0.0.1", port=self.port, log_level="warning", lifespan="on")
         self.server = uvicorn.Server(config)
@@ -140,9 +157,9 @@ class RestServer:
 
 
 @contextlib.contextmanager
-def rest_server(service: Any, **app_kwargs: Any) -> Iterator[RestServer]:
-    """A started :class:`RestServer`, stopped on exit."""
-    server = RestServer(service, **app_kwargs).start()
+def rest_server(service: Any, options: Any = None) -> Iterator[RestServer]:
+    """A started :class:`RestServer` (``options``: a ``service.rest.deps.AppOptions``), stopped on exit."""
+    server = RestServer(service, options).start()
     try:
         yield server
     finally:

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from servers import make_agents, publish_tiny
+from servers import block_worker, make_agents, publish_tiny
 
 from comat_core.errors import DeadlineExceeded, InvalidRequest, ModelNotFound, QueueFull
 from comat_core.planner import Planner, PlannerConfig
@@ -92,15 +92,6 @@ def test_no_batching_plans_one_at_a_time(registry: Registry) -> None:
     with PlanningService(registry, ServiceConfig(batching=False, max_wait_ms=20.0)) as svc:
         futures = [svc.submit("tiny", make_agents(), FAST) for _ in range(6)]
         assert all(f.result(10).timings["batch_size"] == 1 for f in futures)
-
-
-def block_worker(service: PlanningService) -> threading.Event:
-    """Hold the tiny model's worker inside its next batch until the returned event is set."""
-    release = threading.Event()
-    service.observers.append(lambda report: release.wait(10))
-    service.submit("tiny", make_agents(), FAST)
-    time.sleep(0.2)  # the worker has taken that request and now waits in the observer
-    return release
 
 
 def test_full_queue_is_refused(registry: Registry) -> None:

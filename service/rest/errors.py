@@ -1,0 +1,130 @@
+"""The REST error table: every refusal is a JSON body ``{"error": {"code", "message", "field"}}``.
+
+========================  ======  =====================
+exception                 status  code
+========================  ======  =====================
+ModelNotFound             404     model_not_found
+InvalidRequest            422     invalid_request
+(pydantic validation)     422     invalid_request
+(body over the limit)     413     payload_too_large
+QueueFull                 429     queue_full
+ServiceClosed             503     unavailable
+DeadlineExceeded          504     deadline_exceeded
+RegistryError             409     conflict
+any other error           500     internal
+========================  ======  =====================
+
+Field paths are dotted, the way pydantic writes them: ``agents.0.observation``, ``planner.beam_width``.
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from comat_core.errors import (
+    ArtifactError,
+    ComatError,
+    DeadlineExceeded,
+    InvalidRequest,
+    ModelNotFound,
+    QueueFull,
+    RegistryError,
+)
+from comat_core.planning import ServiceClosed
+
+log = logging.getLogger(__name__)
+
+# Most specific first: ServiceClosed is a QueueFull.
+ERROR_TABLE: tuple[tuple[type[BaseException], int, str], ...] = (
+    (ModelNotFound, 404, "model_not_found"),
+    (InvalidRequest, 422, "invalid_request"),
+    (ServiceClosed, 503, "unavailable"),
+    (QueueFull, 429, "queue_full"),
+    (DeadlineExceeded, 504, "deadline_exceeded"),
+    (RegistryError, 409, "conflict"),
+    (ArtifactError, 500, "artifact_error"),
+)
+HTTP_CODES = {404: "not_found", 405: "method_not_allowed", 413: "payload_too_large", 422: "invalid_request"}
+
+
+def status_of(exc: BaseException) -> tuple[int, str]:
+    """The HTTP status and error code of ``exc``."""
+    for kind, status, code in ERROR_TABLE:
+        if isinstance(exc, kind):
+            return status, code
+    return 500, "internal"
+
+
+def dotted(field: str | None) -> str | None:
+    """``agents[1].history.actions`` -> ``agents.1.history.actions`` (pydantic's path style)."""
+    return None if field is None else re.sub(r"\[(\d+)\]", r".\1", field)
+
+
+def error_response(status: int, code: str, message: str, field: str | None = None) -> JSONResponse:
+    """A JSON error body."""
+    return JSONResponse({"error": {"code": code, "message": message, "field": field}}, status_code=status)
+
+
+def _location(loc: tuple[Any, ...]) -> str:
+    parts = list(loc[1:]) if loc and loc[0] in ("body", "path", "query") else list(loc)
+    # pydantic names union branches in the path (e.g. 'list[list[float]]'); they are not fields
+    return ".".join(str(p) for p in parts if not (isinstance(p, str) and ("[" in p or p in ("int", "float"))))
+
+
+def validation_message(exc: RequestValidationError) -> tuple[str, str | None]:
+    """One message for a pydantic error list, and the field of its first error."""
+    errors = exc.errors()
+    if not errors:
+        return "invalid request", None
+    first = errors[0]
+    field = _location(tuple(first.get("loc", ()))) or None
+    message = f"{field or 'body'}: {first.get('msg', 'invalid value')}"
+    if len(errors) > 1:
+        message += f" (and {len(errors) - 1} more)"
+    return message, field
+
+
+def _count(request: Request, code: str) -> None:
+    metrics = getattr(request.app.state, "metrics", None)
+    if metrics is not None:
+        metrics.error("rest", code)
+
+
+def install(app: FastAPI) -> None:
+    """Register the handlers that turn exceptions into the error table's JSON bodies (counted in metrics)."""
+
+    async def on_comat_error(request: Request, exc: Exception) -> JSONResponse:
+        status, code = status_of(exc)
+        _count(request, code)
+        if status >= 500 and code != "unavailable":
+            log.error("request failed: %s", exc)
+        return error_response(status, code, str(exc), dotted(getattr(exc, "field", None)))
+
+    async def on_validation_error(request: Request, exc: Exception) -> JSONResponse:
+        assert isinstance(exc, RequestValidationError)
+        message, field = validation_message(exc)
+        _count(request, "invalid_request")
+        return error_response(422, "invalid_request", message, field)
+
+    async def on_http_error(request: Request, exc: Exception) -> JSONResponse:
+        assert isinstance(exc, StarletteHTTPException)
+        code = HTTP_CODES.get(exc.status_code, "http_error")
+        _count(request, code)
+        return error_response(exc.status_code, code, str(exc.detail))
+
+    async def on_unexpected(request: Request, exc: Exception) -> JSONResponse:
+        log.exception("unexpected error on %s", request.url.path)
+        _count(request, "internal")
+        return error_response(500, "internal", f"internal error: {type(exc).__name__}")
+
+    app.add_exception_handler(ComatError, on_comat_error)
+    app.add_exception_handler(RequestValidationError, on_validation_error)
+    app.add_exception_handler(StarletteHTTPException, on_http_error)
+    app.add_exception_handler(Exception, on_unexpected)

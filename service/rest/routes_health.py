@@ -1,0 +1,41 @@
+"""Liveness, readiness and Prometheus metrics."""
+
+from __future__ import annotations
+
+import asyncio
+from typing import Annotated
+
+from fastapi import APIRouter, Depends
+from fastapi.responses import JSONResponse, Response
+
+from comat_core.errors import ComatError
+from comat_core.planning import PlanningService
+from service.metrics import Metrics
+from service.rest.deps import AppOptions, get_metrics, get_options, get_service
+from service.rest.schemas import HealthOut
+
+router = APIRouter(tags=["health"])
+
+
+@router.get("/healthz", response_model=HealthOut, summary="The process is up")
+async def healthz() -> dict[str, str]:
+    return {"status": "ok"}
+
+
+@router.get("/readyz", response_model=HealthOut, responses={503: {"model": HealthOut}}, summary="Ready to plan")
+async def readyz(
+    service: Annotated[PlanningService, Depends(get_service)],
+    options: Annotated[AppOptions, Depends(get_options)],
+) -> JSONResponse:
+    """Ready once the default model resolves and loads (loaded once, then cached)."""
+    try:
+        version, _ = await asyncio.to_thread(service.loaded, options.default_model)
+    except ComatError as exc:
+        return JSONResponse({"status": "unavailable", "detail": str(exc)}, status_code=503)
+    return JSONResponse({"status": "ready", "detail": version.ref})
+
+
+@router.get("/metrics", summary="Prometheus metrics (comat_ prefix, seconds)")
+async def metrics(m: Annotated[Metrics, Depends(get_metrics)]) -> Response:
+    data, content_type = m.render()
+    return Response(data, media_type=content_type)

@@ -1,0 +1,89 @@
+"""``POST /v1/plan`` (and ``/plan``): decode, hand to the planning service, encode."""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
+
+import numpy as np
+from fastapi import APIRouter, Depends, Request
+
+from comat_core.planning import PlanningService, PlanResult
+from comat_core.request import AgentState
+from service.rest.deps import AppOptions, get_options, get_service
+from service.rest.schemas import AgentIn, ErrorOut, PlanRequest, PlanResponse
+
+router = APIRouter(tags=["plan"])
+
+ERRORS: dict[int | str, dict[str, Any]] = {
+    404: {"model": ErrorOut, "description": "unknown model, version or alias"},
+    413: {"model": ErrorOut, "description": "request body too large"},
+    422: {"model": ErrorOut, "description": "malformed request (the field is named)"},
+    429: {"model": ErrorOut, "description": "planning queue full: retry later"},
+    504: {"model": ErrorOut, "description": "deadline passed before the plan was ready"},
+}
+
+
+def to_agent_state(agent: AgentIn) -> AgentState:
+    """One request agent as the planner's AgentState (shapes are checked by the service)."""
+    h = agent.history
+    actions = h.actions
+    discrete = bool(actions) and isinstance(actions[0], int)
+    return AgentState(
+        observation=np.asarray(agent.observation, np.float32),
+        history_observations=_ragged_ok(h.observations, np.float32),
+        history_actions=np.asarray(actions, np.int64) if discrete else _ragged_ok(actions, np.float32),
+        history_rewards=np.asarray(h.rewards, np.float32),
+        legal=None if agent.legal is None else np.asarray(agent.legal, bool),
+    )
+
+
+def _ragged_ok(rows: list[Any], dtype: type) -> Any:
+    """An array, or the nested lists unchanged when ragged (the service then names the field and shape)."""
+    try:
+        return np.asarray(rows, dtype)
+    except ValueError:
+        return rows
+
+
+def to_response(result: PlanResult) -> dict[str, Any]:
+    """A PlanResult as the response JSON (milliseconds)."""
+    t = result.timings
+    return {
+        "model": {"name": result.model, "version": result.version},
+        "agents": [
+            {
+                "agent": a.agent,
+                "action": int(a.action) if isinstance(a.action, int | np.integer) else np.asarray(a.action).tolist(),
+                "predicted_return": float(a.predicted_return),
+                "trajectory": a.trajectory,
+            }
+            for a in result.agents
+        ],
+        "timings": {
+            "queue_ms": t["queue_s"] * 1e3,
+            "plan_ms": t["plan_s"] * 1e3,
+            "total_ms": t["total_s"] * 1e3,
+            "batch_size": int(t["batch_size"]),
+        },
+    }
+
+
+@router.post("/v1/plan", response_model=PlanResponse, responses=ERRORS, summary="Plan one joint step")
+@router.post("/plan", response_model=PlanResponse, responses=ERRORS, include_in_schema=False)
+async def plan(
+    body: PlanRequest,
+    request: Request,
+    service: Annotated[PlanningService, Depends(get_service)],
+    options: Annotated[AppOptions, Depends(get_options)],
+) -> dict[str, Any]:
+    """Plan the next action of every agent (or of ``plan_agents``); the other agents give context only."""
+    arrival: float = request.state.arrival
+    deadline = None if body.deadline_ms is None else arrival + body.deadline_ms / 1000.0
+    result = await service.plan_async(
+        body.model or options.default_model,
+        [to_agent_state(a) for a in body.agents],
+        body.planner.overrides(),
+        deadline=deadline,
+        only=body.plan_agents,
+    )
+    return to_response(result)
