@@ -93,6 +93,7 @@ def main() -> None:
         "machine": platform.processor() or platform.machine(),
         "cpus": os.cpu_count(),
         "torch": torch.__version__,
+        "load_average_at_start": os.getloadavg(),
         "rows": [],
     }
     rows: list[dict[str, object]] = results["rows"]  # type: ignore[assignment]
@@ -140,6 +141,8 @@ def main() -> None:
             f"{r['shape']:15} {r['threads']:>3} {r['precision']:>5} {r['mode']:>6} {r['median_ms']:>10.1f} "
             f"{r['p90_ms']:>9.1f} {r.get('gflops', float('nan')):>8.1f} {r.get('matmul_gflops', float('nan')):>10.1f}"
         )
+    results["load_average_at_end"] = os.getloadavg()
+    print(f"load average (1, 5, 15 min): start {results['load_average_at_start']}, end {os.getloadavg()}")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(results, indent=1))
     print(f"wrote {args.out}")
