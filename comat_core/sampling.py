@@ -17,18 +17,22 @@ def filter_cdf(logits: torch.Tensor, threshold: float) -> torch.Tensor:
 
 def sample(logits: torch.Tensor, uniform: torch.Tensor, cdf: float | None = None) -> torch.Tensor:
     """One token per row from (N, V) logits by inverse-CDF sampling with the row's uniform draw ``uniform`` (N,)
-    in [0, 1), optionally cdf-filtered. Returns (N,) int64.
+    in [0, 1), optionally cdf-filtered (see :func:`filter_cdf`). Returns (N,) int64.
 
     The caller supplies the draws, so a row's token depends only on its own logits and its own draw: a search can
     take each agent's draws from that agent's own generator and stay reproducible whatever shares the batch.
+    With a cdf threshold the filtering and the sampling share one sort (ascending probabilities).
     """
+    probs = logits.float().softmax(dim=-1)  # (N, V)
+    order = None
     if cdf is not None:
-        logits = filter_cdf(logits, cdf)
-    cum = logits.float().softmax(dim=-1).cumsum(dim=-1)  # (N, V)
+        probs, order = probs.sort(dim=-1)  # ascending
+        probs = probs.masked_fill(probs.cumsum(dim=-1) < (1.0 - cdf), 0.0)
+    cum = probs.cumsum(dim=-1)
     target = uniform.to(cum.dtype)[:, None] * cum[:, -1:]  # (N, 1)
     # The first token whose cumulative mass exceeds the target; a zero-probability token never is that first one.
-    token = torch.searchsorted(cum, target, right=True)[:, 0]
-    return token.clamp_(max=logits.shape[-1] - 1)
+    index = torch.searchsorted(cum, target, right=True).clamp_(max=logits.shape[-1] - 1)  # (N, 1)
+    return (index if order is None else order.gather(1, index))[:, 0]
 
 
 def expectation(logits: torch.Tensor, centers: torch.Tensor) -> torch.Tensor:
