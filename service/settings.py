@@ -1,0 +1,56 @@
+"""Deployment settings of ``comat-serve``: where to listen, which registry, how to batch. Nothing about models.
+
+Every field can be set from the environment as ``COMAT_<FIELD>`` (``COMAT_HTTP_PORT=9000``,
+``COMAT_BATCHING=false``) and from the command line (``--http-port 9000``, ``--no-batching``); the command
+line wins. The model's own hyperparameters travel with its weights and are never set here.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING, Literal
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+if TYPE_CHECKING:  # imported when used: comat_core.planning loads torch, and --help should not wait for it
+    from comat_core.planning import ServiceConfig
+
+LogLevel = Literal["debug", "info", "warning", "error"]
+
+
+class Settings(BaseSettings):
+    """What ``comat-serve`` needs to run; see ``comat-serve --help``."""
+
+    model_config = SettingsConfigDict(env_prefix="COMAT_", extra="ignore", frozen=True)
+
+    host: str = Field("127.0.0.1", description="interface both servers listen on (0.0.0.0: every interface)")
+    http_port: int = Field(8000, ge=0, le=65535, description="REST port (0: pick a free one)")
+    grpc_port: int = Field(50051, ge=-1, le=65535, description="gRPC port (0: pick a free one; -1: no gRPC)")
+    home: Path | None = Field(None, description="registry home (default: $COMAT_HOME, else ~/.comat)")
+    device: str = Field("cpu", description="torch device the planners run on (cpu, cuda, cuda:N)")
+    threads: int = Field(0, ge=0, description="torch CPU threads (0: torch's default)")
+    max_batch: int = Field(16, ge=1, description="most requests planned in one planner call")
+    max_wait_ms: float = Field(2.0, ge=0, description="how long a batch waits to fill, milliseconds")
+    max_queue: int = Field(256, ge=1, description="queued requests per model version before 429 / RESOURCE_EXHAUSTED")
+    batching: bool = Field(True, description="gather concurrent requests into one planner call")
+    max_agents: int = Field(64, ge=1, description="largest number of agents in one request")
+    session_idle_s: float = Field(60.0, gt=0, description="gRPC streaming sessions idle this long are dropped")
+    max_body_bytes: int = Field(4 * 1024 * 1024, ge=1024, description="largest request body / gRPC message, bytes")
+    default_model: str = Field("halfcheetah-medium", description="model /readyz waits for and plans default to")
+    port_file: Path | None = Field(None, description="once ready, write {event, http_port, grpc_port} JSON here")
+    log_level: LogLevel = Field("info", description="log level of the JSON-line logs")
+    access_log: bool = Field(False, description="log every HTTP request")
+
+    def service_config(self) -> ServiceConfig:
+        """The planning service's knobs."""
+        from comat_core.planning import ServiceConfig
+
+        return ServiceConfig(
+            max_batch=self.max_batch,
+            max_wait_ms=self.max_wait_ms,
+            max_queue=self.max_queue,
+            batching=self.batching,
+            device=self.device,
+            max_agents=self.max_agents,
+        )
