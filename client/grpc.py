@@ -85,10 +85,11 @@ class AgentStream:
         return convert.reply_dict(reply)
 
     def close(self) -> None:
-        """End this agent's part of the episode (half-close) and wait for the server to finish the stream."""
+        """End this agent's part of the episode (``close``) and wait for the server to finish the stream."""
         if self._closed:
             return
         self._closed = True
+        self._requests.put(pb.StreamRequest(close=pb.StreamClose()))
         self._requests.put(_END)
         try:
             for _ in self._replies:
@@ -155,7 +156,7 @@ class PlannerGrpcClient:
         return [convert.summary_dict(m) for m in response.models]
 
     def model(self, name: str, timeout_s: float | None = 30.0) -> dict[str, Any]:
-        """One model name: ``{"name", "versions": [...newest first], "aliases"}``."""
+        """One model name: ``{"name", "versions": [...oldest first], "aliases"}``."""
         try:
             response = self.stub.GetModel(pb.GetModelRequest(name=name), timeout=timeout_s)
         except grpc.RpcError as err:

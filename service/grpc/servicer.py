@@ -54,7 +54,7 @@ class PlannerServicer(pb_grpc.PlannerServicer):
     ) -> AsyncIterator[pb.StreamReply]:
         """One agent's stream of an episode session: ``open`` first, then one reply per ``step``."""
         handle: AgentHandle | None = None
-        clean = False
+        clean = False  # only an explicit close ends a stream cleanly: a cancelled call reads as a plain EOF
         try:
             async for req in request_iterator:
                 kind = req.WhichOneof("kind")
@@ -62,15 +62,17 @@ class PlannerServicer(pb_grpc.PlannerServicer):
                     if kind != "open":
                         raise InvalidRequest("open: the first message of a stream must be open", "open")
                     handle = await self.sessions.open(convert.open_spec(req.open))
-                    continue
-                if kind != "step":
-                    raise InvalidRequest("step: every message after open must be a step", "step")
-                out = await handle.step(convert.step_input(req.step), deadline_of(context))
-                yield convert.stream_reply(out)
-            clean = True
+                elif kind == "close":
+                    clean = True
+                    break
+                elif kind == "step":
+                    out = await handle.step(convert.step_input(req.step), deadline_of(context))
+                    yield convert.stream_reply(out)
+                else:
+                    raise InvalidRequest("step: after open, every message is a step or the final close", "step")
         except ComatError as exc:
             await abort(context, exc)
-        finally:  # cancelled, failed or done: the session must know this agent has gone
+        finally:  # closed, cancelled, failed or abandoned: the session must know this agent has gone
             if handle is not None:
                 handle.detach(clean)
 
@@ -81,12 +83,11 @@ class PlannerServicer(pb_grpc.PlannerServicer):
         return pb.ListModelsResponse(models=[convert.model_summary(s) for s in summaries])
 
     async def GetModel(self, request: pb.GetModelRequest, context: grpc.aio.ServicerContext) -> pb.GetModelResponse:
-        """One model name's versions (newest first) and aliases; NOT_FOUND if it has none."""
+        """One model name's versions (oldest first) and aliases, like REST; NOT_FOUND if it has none."""
         try:
             versions = await asyncio.to_thread(self.service.registry.versions, request.name)
         except ComatError as exc:
             await abort(context, exc)
         aliases = {a: v.version for v in versions for a in v.aliases}
-        ordered = sorted(versions, key=lambda v: -v.version)
-        return pb.GetModelResponse(name=request.name, versions=[convert.model_version(v) for v in ordered],
+        return pb.GetModelResponse(name=request.name, versions=[convert.model_version(v) for v in versions],
                                    aliases=aliases)

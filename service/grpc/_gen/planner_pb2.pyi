@@ -121,12 +121,18 @@ class Timings(_message.Message):
     def __init__(self, queue_ms: _Optional[float] = ..., plan_ms: _Optional[float] = ..., total_ms: _Optional[float] = ..., batch_size: _Optional[int] = ...) -> None: ...
 
 class StreamRequest(_message.Message):
-    __slots__ = ("open", "step")
+    __slots__ = ("open", "step", "close")
     OPEN_FIELD_NUMBER: _ClassVar[int]
     STEP_FIELD_NUMBER: _ClassVar[int]
+    CLOSE_FIELD_NUMBER: _ClassVar[int]
     open: StreamOpen
     step: StreamStep
-    def __init__(self, open: _Optional[_Union[StreamOpen, _Mapping]] = ..., step: _Optional[_Union[StreamStep, _Mapping]] = ...) -> None: ...
+    close: StreamClose
+    def __init__(self, open: _Optional[_Union[StreamOpen, _Mapping]] = ..., step: _Optional[_Union[StreamStep, _Mapping]] = ..., close: _Optional[_Union[StreamClose, _Mapping]] = ...) -> None: ...
+
+class StreamClose(_message.Message):
+    __slots__ = ()
+    def __init__(self) -> None: ...
 
 class StreamOpen(_message.Message):
     __slots__ = ("session_id", "model", "agent", "n_agents", "planner", "seed")

@@ -72,9 +72,11 @@ class PlannerServicer:
         raise NotImplementedError('Method not implemented!')
 
     def PlanStream(self, request_iterator, context):
-        """One stream per agent of an episode. The first message must be `open`, every later one a `step`; the
-        server sends one `StreamReply` per `step`, in order. Half-closing the stream ends this agent's part of the
-        episode; the session ends when every attached agent has ended.
+        """One stream per agent of an episode. The first message must be `open`, then one `step` per time step, and
+        finally `close`; the server sends one `StreamReply` per `step`, in order, and ends the stream (OK) after
+        `close`. The session ends when every attached agent has closed. A stream that ends without `close`
+        (cancelled, disconnected, a bare half-close, or failed) abandons the episode: the whole session is closed
+        and its other streams end with ABORTED.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
@@ -88,7 +90,7 @@ class PlannerServicer:
         raise NotImplementedError('Method not implemented!')
 
     def GetModel(self, request, context):
-        """One model name: every version, newest first, and its aliases.
+        """One model name: every version, oldest first, and its aliases.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
