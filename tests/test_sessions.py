@@ -16,16 +16,8 @@ from comat_core.errors import DeadlineExceeded, InvalidRequest, ModelNotFound
 from comat_core.planning import PlanningService, ServiceConfig, step_seed
 from comat_core.registry import open_registry
 from comat_core.request import AgentState
-from service.grpc.sessions import (
-    OpenSpec,
-    Session,
-    SessionAborted,
-    SessionManager,
-    SessionModel,
-    SessionsFull,
-    StepInput,
-    check_step,
-)
+from service.grpc.sessions import Session, SessionAborted, SessionManager, SessionsFull
+from service.grpc.steps import OpenSpec, SessionModel, StepInput, check_step
 
 CONT = SessionModel("m", 1, n_agents=4, obs_dim=3, act_dim=2, discrete=False, n_actions=0, context_len=2,
                     neighbours=((1, 3), (0, 2), (1, 3), (0, 2)))

@@ -19,7 +19,7 @@ from comat_core.planning import PlanResult
 from comat_core.registry import ModelSummary, ModelVersion
 from comat_core.request import AgentState
 from service.grpc._gen import planner_pb2 as pb
-from service.grpc.sessions import OpenSpec, StepInput, StepOutput
+from service.grpc.steps import OpenSpec, StepInput, StepOutput
 
 PLANNER_FIELDS = (
     "beam_width", "horizon", "n_expand", "cdf_act", "discount", "mode", "precision", "seed", "return_trajectory",
@@ -108,7 +108,7 @@ def step_input(msg: pb.StreamStep) -> StepInput:
 # -- server side: messages out --
 
 
-def timings(values: Mapping[str, float], wait_s: float | None = None) -> pb.Timings:
+def timings(values: Mapping[str, float]) -> pb.Timings:
     """The service's timings (seconds) in milliseconds."""
     return pb.Timings(
         queue_ms=1e3 * float(values.get("queue_s", 0.0)),
