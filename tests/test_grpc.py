@@ -170,6 +170,42 @@ def test_list_and_get_models(client: PlannerGrpcClient, registry: Registry) -> N
         client.model("nope")
 
 
+def test_a_burst_of_concurrent_plans_loses_nothing(server: GrpcTestServer, client: PlannerGrpcClient) -> None:
+    from concurrent.futures import ThreadPoolExecutor
+
+    def plan(k: int) -> list[Any]:
+        return actions(client.plan("tiny", make_agents(2, h=1, seed=k % 4), {**PLANNER, "seed": k % 4}))
+
+    with ThreadPoolExecutor(16) as pool:
+        got = list(pool.map(plan, range(48)))
+    assert len(got) == 48
+    for k, acts in enumerate(got):  # the same seeded request gives the same plan, whatever it was batched with
+        assert acts == got[k % 4]
+
+
+def test_discrete_models_with_legal_masks(start: Callable[..., GrpcTestServer], registry: Registry,
+                                          tmp_path: Path) -> None:
+    publish_tiny(registry, tmp_path, name="disc", discrete=True)
+    server = start()
+    legal = np.array([[False, True, False, True, False], [True, False, False, False, False]])
+    with PlannerGrpcClient(server.target) as c:
+        agents = [AgentState(np.full(3, 0.1 * i, np.float32), np.zeros((1, 3), np.float32), np.array([i + 1]),
+                             np.zeros(1, np.float32), legal[i]) for i in range(2)]
+        got = c.plan("disc", agents, {**PLANNER, "seed": 4})
+        want = server.service.plan("disc", agents, {**PLANNER, "seed": 4})
+        assert actions(got) == [int(a.action) for a in want.agents]
+        assert all(legal[i, a] for i, a in enumerate(actions(got)))
+        streams = [c.agent_stream("disc-ep", "disc", i, 2, planner=PLANNER, seed=4) for i in range(2)]
+        for t in range(3):
+            for i, st in enumerate(streams):
+                reply = st.step(np.full(3, 0.1 * t, np.float32), None if t == 0 else 1.0, legal=legal[i])
+                assert isinstance(reply["action"], int) and legal[i, reply["action"]]
+        with pytest.raises(InvalidRequest) as err:
+            streams[0].step(np.zeros(3), 1.0, legal=np.ones(4, bool))
+        assert err.value.field == "step.legal"
+        streams[1].close()
+
+
 # -- errors --
 
 
