@@ -21,8 +21,6 @@ from service.grpc._gen import planner_pb2 as pb
 from service.grpc._gen import planner_pb2_grpc as pb_grpc
 from service.grpc.errors import error_from_rpc
 
-_END = object()
-
 
 class AgentStream:
     """One agent's stream of an episode session; use :meth:`PlannerGrpcClient.agent_stream` to open one.
@@ -31,7 +29,7 @@ class AgentStream:
     """
 
     def __init__(self, stub: pb_grpc.PlannerStub, open_msg: pb.StreamOpen, timeout_s: float | None = None) -> None:
-        self._requests: queue.Queue[object] = queue.Queue()
+        self._requests: queue.Queue[pb.StreamRequest | None] = queue.Queue()  # None: end the requests
         self._requests.put(pb.StreamRequest(open=open_msg))
         self._call = stub.PlanStream(self._iterate(), timeout=timeout_s)
         self._replies: Iterator[pb.StreamReply] = iter(self._call)
@@ -41,11 +39,17 @@ class AgentStream:
         self._closed = False
 
     def _iterate(self) -> Iterator[pb.StreamRequest]:
+        """The request side of the call, fed by :meth:`step`; ends on close, cancel, or once the call is over."""
         while True:
-            item = self._requests.get()
-            if item is _END:
+            try:
+                item = self._requests.get(timeout=1.0)
+            except queue.Empty:
+                call = getattr(self, "_call", None)
+                if call is not None and not call.is_active():  # abandoned without close: do not block forever
+                    return
+                continue
+            if item is None:
                 return
-            assert isinstance(item, pb.StreamRequest)
             yield item
 
     def step(
@@ -90,7 +94,7 @@ class AgentStream:
             return
         self._closed = True
         self._requests.put(pb.StreamRequest(close=pb.StreamClose()))
-        self._requests.put(_END)
+        self._requests.put(None)
         try:
             for _ in self._replies:
                 pass
@@ -102,7 +106,7 @@ class AgentStream:
         """Abandon the stream at once (the server closes the whole session, like a vanished client)."""
         self._closed = True
         self._call.cancel()
-        self._requests.put(_END)
+        self._requests.put(None)
 
     def __enter__(self) -> AgentStream:
         return self
