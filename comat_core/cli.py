@@ -18,6 +18,7 @@ SUBCOMMAND_MODULES = (
     "comat_core.registry_cli",
     "comat_core.data.cli",
     "comat_core.demo",
+    "comat_core.experiment_cli",
 )
 
 

@@ -1,0 +1,177 @@
+"""comat-eval in-process: a tiny model trained on real 2-halfcheetah data plays short real MuJoCo episodes."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from client.evaluate import evaluate, latency_summary, main
+from client.transports import LocalTransport, open_transport, resolve_remote
+from comat_core.config import ModelConfig, TrainConfig
+from comat_core.errors import ComatError, InvalidRequest, ModelNotFound
+from comat_core.planner import Planner, PlannerConfig
+from comat_core.planning import step_seed
+from comat_core.registry import open_registry
+from comat_core.rollout import AgentHistory
+
+pytestmark = pytest.mark.mujoco
+
+RESULT_FIELDS = {
+    "env", "model", "transport", "planner", "planner_resolved", "planner_seed", "max_steps", "episode_limit",
+    "episodes", "n_episodes", "return_mean", "return_std", "normalized_mean", "normalized_std", "normalization",
+    "win_rate", "latency_ms", "wall_s",
+}
+EPISODE_FIELDS = {"seed", "session_seed", "return", "length", "capped", "normalized_score", "win"}
+
+
+def train_tiny_halfcheetah(out: Path) -> Path:
+    """A 1-layer, 16-wide COMAT trained 3 steps on 2 real medium episodes (seconds); returns its artifact dir."""
+    from comat_core.data.build import build_dataset
+    from comat_core.train import train
+
+    dataset = build_dataset("2-halfcheetah", "medium", episodes=2, seed=0)
+    model_cfg = ModelConfig.for_env(dataset.env_spec(), n_embd=16, n_layer=1, n_head=2, n_bins=11,
+                                    context_len=2, horizon=1, dropout=0.0)
+    train_cfg = TrainConfig(batch_size=8, max_steps=3, eval_every=3, checkpoint_every=3, eval_batches=1)
+    return train(dataset, model_cfg, train_cfg, out, progress=False, resume=False).artifact_dir
+
+
+@pytest.fixture(scope="module")
+def artifact(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return train_tiny_halfcheetah(tmp_path_factory.mktemp("tiny-halfcheetah"))
+
+
+@pytest.fixture
+def model(artifact: Path) -> str:
+    """The tiny model published into this test's own registry; its reference."""
+    return str(open_registry().publish(artifact, "tiny-hc", aliases=("default",)).ref)
+
+
+PLANNER = {"beam_width": 4, "horizon": 1, "n_expand": 2}
+
+
+def test_a_short_episode_writes_the_documented_json_and_plot(model: str, tmp_path: Path,
+                                                               capsys: pytest.CaptureFixture[str]) -> None:
+    out, plot = tmp_path / "r.json", tmp_path / "returns.png"
+    code = main(["--local", "--model", "tiny-hc", "--episodes", "2", "--max-steps", "6", "--beam-width", "4",
+                 "--horizon", "1", "--out", str(out), "--plot", str(plot), "--no-progress"])
+    assert code == 0
+    result = json.loads(out.read_text())
+    assert json.loads(capsys.readouterr().out) == result
+    assert set(result) >= RESULT_FIELDS
+    assert (result["env"], result["transport"], result["model"]) == ("2-halfcheetah", "local",
+                                                                     {"name": "tiny-hc", "version": 1})
+    assert result["planner"] == {"beam_width": 4, "horizon": 1}
+    assert result["planner_resolved"]["beam_width"] == 4 and result["planner_resolved"]["mode"] == "beam"
+    assert [set(e) for e in result["episodes"]] == [EPISODE_FIELDS] * 2
+    assert [(e["seed"], e["length"], e["capped"], e["win"]) for e in result["episodes"]] == [
+        (0, 6, True, None), (1, 6, True, None)]
+    returns = [e["return"] for e in result["episodes"]]
+    assert result["return_mean"] == pytest.approx(np.mean(returns))
+    assert result["return_std"] == pytest.approx(np.std(returns))
+    assert all(np.isfinite(e["normalized_score"]) for e in result["episodes"])
+    assert result["win_rate"] is None  # continuous task: no wins
+    assert result["latency_ms"]["n"] == 2 * 6 * 2  # one decision per agent per step
+    assert 0 < result["latency_ms"]["p50"] <= result["latency_ms"]["p90"] <= result["latency_ms"]["p99"]
+    assert plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_the_same_seeds_give_the_same_returns(model: str) -> None:
+    def returns(seed: int = 0) -> list[float]:
+        with LocalTransport(model, PLANNER) as transport:
+            result = evaluate(transport, "2-halfcheetah", [3, 4], planner_seed=seed, max_steps=5, progress=False)
+        return [e["return"] for e in result["episodes"]]
+
+    first = returns()
+    assert returns() == first
+    assert first[0] != first[1]  # different environment seeds are different episodes
+
+
+def test_step_t_is_planned_with_step_seed_of_the_episode(model: str) -> None:
+    """The seeded protocol: replaying an episode by hand with seeds step_seed(s, t) gives the same return."""
+    from comat_core.envs import make_env
+
+    with LocalTransport(model, PLANNER) as transport:
+        result = evaluate(transport, "2-halfcheetah", [7], max_steps=4, progress=False)
+    loaded = open_registry().load(model)
+    planner, cfg = Planner(loaded), PlannerConfig(beam_width=4, horizon=1, n_expand=2)
+    histories = [AgentHistory(loaded.config.context_len) for _ in range(2)]
+    total = 0.0
+    with make_env("2-halfcheetah") as env:
+        obs = env.reset(seed=7)
+        for t in range(4):
+            agents = [h.state(obs[i], (3,), None) for i, h in enumerate(histories)]
+            plan = planner.plan([agents], cfg, seeds=[step_seed(7, t)])[0]
+            actions = np.array([a.action for a in plan.agents])
+            step = env.step(actions)
+            for i, h in enumerate(histories):
+                h.push(obs[i], actions[i], step.reward)
+            total, obs = total + step.reward, step.observations
+    assert result["episodes"][0]["session_seed"] == step_seed(0, 7) == 7
+    assert result["episodes"][0]["return"] == pytest.approx(total, abs=1e-9)
+
+
+def test_greedy_mode_is_the_bc_variant(model: str) -> None:
+    with LocalTransport(model, {"mode": "greedy"}) as transport:
+        result = evaluate(transport, "2-halfcheetah", [0], max_steps=3, progress=False)
+    assert result["planner_resolved"]["mode"] == "greedy"
+    assert result["episodes"][0]["length"] == 3
+
+
+def test_clear_errors(model: str) -> None:
+    with pytest.raises(ModelNotFound):
+        LocalTransport("no-such-model")
+    for planner, field in (({"beam_width": 0}, "planner.beam_width"), ({"seed": 3}, "planner.seed")):
+        with pytest.raises(InvalidRequest) as bad:
+            LocalTransport(model, planner)
+        assert bad.value.field == field
+    with pytest.raises(InvalidRequest) as bad:
+        open_transport("rest", model)
+    assert bad.value.field == "url"
+    with LocalTransport(model) as transport, pytest.raises(ComatError, match="2 agents"):
+        evaluate(transport, "4-ant", [0], max_steps=2, progress=False)
+    assert main(["--local", "--model", "no-such-model", "--episodes", "1", "--no-progress"]) == 2
+
+
+def test_remote_references_resolve_like_the_registry() -> None:
+    doc = {"name": "m", "aliases": {"prod": 2}, "versions": [{"version": 1}, {"version": 2}, {"version": 3}]}
+    assert resolve_remote(doc, "m") == 3
+    assert resolve_remote({**doc, "aliases": {"default": 1}}, "m") == 1
+    assert resolve_remote(doc, "m@prod") == 2
+    assert resolve_remote(doc, "m:1") == 1
+    for missing in ("m:9", "m@nope"):
+        with pytest.raises(ModelNotFound):
+            resolve_remote(doc, missing)
+
+
+def test_latency_percentiles() -> None:
+    summary = latency_summary([float(x) for x in range(1, 101)])
+    assert (summary["p50"], summary["n"]) == (50.5, 100)
+    assert summary["p90"] == pytest.approx(90.1) and summary["p99"] == pytest.approx(99.01)
+    assert latency_summary([])["n"] == 0
+
+
+def test_frames_are_rendered_offscreen_or_refused_clearly(artifact: Path, tmp_path: Path) -> None:
+    """Rendering needs EGL or OSMesa; without them comat-eval says so and exits, writing no frames."""
+    home = tmp_path / "home"
+    open_registry(home).publish(artifact, "tiny-hc")
+    frames = tmp_path / "frames"
+    env = {**os.environ, "COMAT_HOME": str(home), "OMP_WAIT_POLICY": "PASSIVE", "OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-m", "client.evaluate", "--local", "--model", "tiny-hc", "--episodes", "1",
+           "--max-steps", "4", "--beam-width", "2", "--horizon", "1", "--frames", str(frames), "--no-progress"]
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=120)
+    if proc.returncode == 0:
+        result = json.loads(proc.stdout)
+        pngs = sorted(frames.glob("frame_*.png"))
+        assert [p.name for p in pngs] == [f"frame_{t:05d}.png" for t in range(4)]
+        assert result["frames"]["count"] == 4 and all(p.read_bytes()[:4] == b"\x89PNG" for p in pngs)
+    else:
+        assert proc.returncode == 2, proc.stderr
+        assert "offscreen rendering is not available" in proc.stderr
+        assert not list(frames.glob("*.png"))

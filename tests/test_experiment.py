@@ -1,0 +1,114 @@
+"""``comat experiment`` at the tiny scale: the whole grid on real MuJoCo data, results, resuming, the registry."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from comat_core.cli import main as comat_main
+from comat_core.errors import ComatError
+from comat_core.experiment import PRESETS, VARIANTS, Experiment, Options, Scale, grid, scale_with
+from comat_core.registry import open_registry
+
+pytestmark = pytest.mark.mujoco
+
+TINY = PRESETS["tiny"]
+
+
+def run(out: Path, scale: Scale = TINY) -> tuple[dict[str, Any], list[str]]:
+    logs: list[str] = []
+    doc = Experiment(out, scale, Options(progress=False, log=logs.append)).run()
+    return doc, logs
+
+
+def test_the_grid_orders_trained_variants_before_the_reused_model() -> None:
+    scale = replace(TINY, variants=("COMAT-BC", "MAT", "COMAT"), seeds=(0, 1))
+    keys = [c.key for c in grid(scale)]
+    assert keys == [f"2-halfcheetah/medium/{v}/s{s}" for s in (0, 1) for v in ("COMAT", "MAT", "COMAT-BC")]
+    assert {v: (VARIANTS[v].context, VARIANTS[v].mode) for v in VARIANTS} == {
+        "COMAT": ("attention", "beam"), "COMAT-MLP": ("mlp", "beam"), "MAT": ("none", "beam"),
+        "COMAT-BC": ("attention", "greedy")}
+    with pytest.raises(ComatError, match="unknown variant"):
+        grid(replace(TINY, variants=("COMAT-XL",)))
+
+
+def test_tiny_grid_writes_results_publishes_models_and_resumes(tmp_path: Path) -> None:
+    out = tmp_path / "exp"
+    doc, logs = run(out)
+    assert doc["complete"] and (doc["cells_done"], doc["cells_total"]) == (3, 3)
+    assert json.loads((out / "results.json").read_text()) == doc
+    row = doc["table"]["2-halfcheetah/medium"]
+    assert row["dataset"]["transitions"] == 2 * 1000 and "behaviour_capped_mean" in row["dataset"]
+    for variant in ("COMAT", "MAT", "COMAT-BC"):
+        assert row[variant]["seeds"] == 1 and row[variant]["return"]["n"] == 1
+    md = (out / "results.md").read_text()
+    assert "| Task | Dataset | Behaviour | COMAT | MAT | COMAT-BC |" in md and "(complete)" in md
+    assert "| 2-halfcheetah | medium |" in md
+
+    # COMAT-BC plans the COMAT model greedily: two trainings for three variants, the same weights
+    assert sorted(doc["trained"]) == ["2-halfcheetah/medium/attention/s0", "2-halfcheetah/medium/none/s0"]
+    assert sum(m.startswith("training") for m in logs) == 2
+    registry = open_registry()
+    comat, bc, mat = (registry.resolve(f"exp-2-halfcheetah-medium-{v}-s0") for v in ("COMAT", "COMAT-BC", "MAT"))
+    assert comat.weights_sha256 == bc.weights_sha256 != mat.weights_sha256
+    for version in (comat, bc, mat):
+        assert {"val_loss", "eval_return_mean", "eval_return_std", "eval_normalized_mean"} <= set(version.metrics)
+        assert version.tags["variant"] in ("COMAT", "COMAT-BC", "MAT")
+    assert doc["cells"]["2-halfcheetah/medium/COMAT-BC/s0"]["eval"]["planner_resolved"]["mode"] == "greedy"
+    assert doc["cells"]["2-halfcheetah/medium/COMAT/s0"]["eval"]["planner_resolved"]["beam_width"] == 4
+
+    # a rerun skips every finished cell: nothing is trained, evaluated or published again
+    finished = {k: c["finished_at"] for k, c in doc["cells"].items()}
+    again, logs = run(out)
+    assert {k: c["finished_at"] for k, c in again["cells"].items()} == finished
+    assert "3 already done" in logs[0] and len(logs) == 1
+    assert [v.version for v in registry.versions("exp-2-halfcheetah-medium-COMAT-s0")] == [1]
+
+    # an interrupted run resumes at the first unfinished cell and reuses the trained models
+    state = json.loads((out / "state.json").read_text())
+    del state["cells"]["2-halfcheetah/medium/COMAT-BC/s0"]
+    (out / "state.json").write_text(json.dumps(state))
+    resumed, logs = run(out)
+    assert resumed["complete"] and logs[1] == "[3/3] 2-halfcheetah/medium/COMAT-BC/s0"
+    assert not any(m.startswith(("training", "building")) for m in logs)
+    assert resumed["cells"]["2-halfcheetah/medium/COMAT/s0"]["finished_at"] == finished["2-halfcheetah/medium/COMAT/s0"]
+
+
+def test_resuming_with_other_settings_is_refused(tmp_path: Path) -> None:
+    out = tmp_path / "exp"
+    run(out, replace(TINY, variants=("COMAT-BC",)))
+    with pytest.raises(ComatError, match="eval_episodes"):
+        Experiment(out, replace(TINY, variants=("COMAT-BC",), eval_episodes=2), Options(progress=False))
+
+
+def test_partial_results_are_marked(tmp_path: Path) -> None:
+    out = tmp_path / "exp"
+    experiment = Experiment(out, TINY, Options(progress=False, log=lambda _: None))
+    first = experiment.cells[0]
+    experiment.state.cells[first.key] = {**experiment.run_cell(first), "finished_at": 0.0}
+    doc = experiment.write_results()
+    assert not doc["complete"] and doc["cells_done"] == 1
+    md = (out / "results.md").read_text()
+    assert "PARTIAL: 1 of 3 cells" in md and "(pending)" in md
+
+
+def test_scale_overrides_are_recorded() -> None:
+    scale = scale_with("small", seeds=(0,), eval_episodes=None)
+    assert scale.seeds == (0,) and scale.eval_episodes == PRESETS["small"].eval_episodes
+    assert scale.notes[-1] == "overridden: seeds = (0,)"
+    with pytest.raises(ComatError, match="unknown scale"):
+        scale_with("huge")
+
+
+def test_cli_dry_run_and_help(capsys: pytest.CaptureFixture[str]) -> None:
+    assert comat_main(["experiment", "--scale", "small", "--dry-run", "--seeds", "3"]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert printed["cells"] == [f"2-halfcheetah/medium/{v}/s3" for v in ("COMAT", "MAT", "COMAT-BC")]
+    assert printed["scale"]["model"]["n_embd"] == 64
+    with pytest.raises(SystemExit):
+        comat_main(["experiment", "--help"])
+    assert "COMAT-BC" in capsys.readouterr().out
