@@ -14,9 +14,10 @@ agents' rows are empty, since the model routes context only between neighbours. 
 ``step_seed(session_seed, t)`` and plans agent i alone (``only=[i]``), which gives the same action as a joint
 plan of every agent with that seed.
 
-Cleanup: a session goes when every attached agent has ended its stream normally; when one stream ends
-abnormally (cancelled, an error, a deadline) the whole session is closed and its other agents get
-:class:`SessionAborted`; a background sweep closes sessions idle for ``idle_s``. Pure asyncio: no transport.
+Cleanup: a session goes when every attached agent has detached cleanly (the transport's explicit close); when
+one agent detaches any other way (cancelled, disconnected, an error, a deadline) the whole session is closed
+and its other agents get :class:`SessionAborted`; :meth:`SessionManager.sweep` closes sessions idle for
+``idle_s``. Pure asyncio, no transport; the messages and their checks are in :mod:`service.grpc.steps`.
 """
 
 from __future__ import annotations
