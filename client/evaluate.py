@@ -349,11 +349,16 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """The ``comat-eval`` entry point: prints a one-line summary and the result JSON."""
+    import httpx
+
     args = build_parser().parse_args(argv)
     try:
         result = run(args)
     except ComatError as exc:
         print(f"comat-eval: error: {exc}", file=sys.stderr)
+        return 2
+    except httpx.TransportError as exc:
+        print(f"comat-eval: error: cannot reach the REST server at {args.url}: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("comat-eval: interrupted", file=sys.stderr)

@@ -1,0 +1,113 @@
+"""End to end: train a tiny model on real data, publish it, serve it with ``comat-serve``, evaluate over the wire.
+
+The server is a real ``comat-serve`` process on free ports; ``comat-eval`` plays short 2-halfcheetah episodes
+over REST, over gRPC with one stream per agent (each in its own thread) and over gRPC unary, and the seeded
+protocol makes every transport, and the in-process planner, give the same returns for the same seeds.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+from test_evaluate import EPISODE_FIELDS, RESULT_FIELDS, train_tiny_halfcheetah
+
+from client.evaluate import main as eval_main
+from comat_core.registry import open_registry
+
+pytestmark = [pytest.mark.mujoco, pytest.mark.slow]
+
+REPO = Path(__file__).resolve().parents[1]
+EVAL_ARGS = ["--model", "tiny-hc", "--seeds", "5", "6", "--max-steps", "5", "--beam-width", "4", "--horizon", "1",
+             "--no-progress"]
+
+
+def _script(name: str, module: str) -> list[str]:
+    script = Path(sys.executable).with_name(name)
+    return [str(script)] if script.exists() else [sys.executable, "-m", module]
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
+    """``comat-serve`` on free ports over a registry holding the tiny trained model as tiny-hc@default."""
+    root = tmp_path_factory.mktemp("e2e")
+    home, port_file = root / "home", root / "ports.json"
+    open_registry(home).publish(train_tiny_halfcheetah(root / "run"), "tiny-hc", aliases=("default",))
+    env = {**os.environ, "OMP_WAIT_POLICY": "PASSIVE", "COMAT_HOME": str(home)}
+    cmd = [*_script("comat-serve", "service.main"), "--http-port", "0", "--grpc-port", "0", "--port-file",
+           str(port_file), "--home", str(home), "--threads", "1", "--default-model", "tiny-hc"]
+    proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    until = time.monotonic() + 60
+    while not port_file.exists():
+        if proc.poll() is not None or time.monotonic() > until:
+            proc.kill()
+            raise AssertionError(f"comat-serve did not get ready:\n{proc.communicate()[0]}")
+        time.sleep(0.05)
+    try:
+        yield {"home": home, "port_file": port_file, "ports": json.loads(port_file.read_text())}
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        out = proc.communicate(timeout=30)[0]
+        assert proc.returncode == 0, out
+
+
+def evaluate_over(transport: str, server: dict[str, Any], out: Path) -> dict[str, Any]:
+    code = eval_main(["--transport", transport, "--port-file", str(server["port_file"]), *EVAL_ARGS,
+                      "--out", str(out)])
+    assert code == 0
+    result: dict[str, Any] = json.loads(out.read_text())
+    return result
+
+
+def returns(result: dict[str, Any]) -> list[float]:
+    return [e["return"] for e in result["episodes"]]
+
+
+def test_rest_and_grpc_streams_play_complete_episodes_with_equal_returns(
+    server: dict[str, Any], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    results = {t: evaluate_over(t, server, tmp_path / f"{t}.json") for t in ("rest", "grpc", "grpc-unary")}
+    for transport, result in results.items():
+        assert set(result) >= RESULT_FIELDS
+        assert (result["transport"], result["model"]) == (transport, {"name": "tiny-hc", "version": 1})
+        assert [set(e) for e in result["episodes"]] == [EPISODE_FIELDS] * 2
+        assert [(e["seed"], e["length"]) for e in result["episodes"]] == [(5, 5), (6, 5)]
+        assert result["latency_ms"]["n"] == 2 * 5 * 2 and result["latency_ms"]["p50"] > 0
+    assert returns(results["rest"]) == returns(results["grpc"]) == returns(results["grpc-unary"])
+
+    again = evaluate_over("grpc", server, tmp_path / "again.json")  # the same seeds twice: the same returns
+    assert returns(again) == returns(results["grpc"])
+
+    monkeypatch.setenv("COMAT_HOME", str(server["home"]))  # in-process, on the server's registry
+    local = evaluate_over("local", server, tmp_path / "local.json")
+    assert returns(local) == returns(results["rest"])
+
+
+def test_the_comat_eval_command_over_grpc_streams(server: dict[str, Any], tmp_path: Path) -> None:
+    """The installed entry point, as ``make demo`` runs it: one gRPC stream per agent, JSON on stdout."""
+    env = {**os.environ, "OMP_WAIT_POLICY": "PASSIVE", "OMP_NUM_THREADS": "1"}
+    cmd = [*_script("comat-eval", "client.evaluate"), "--transport", "grpc", "--port-file",
+           str(server["port_file"]), *EVAL_ARGS, "--plot", str(tmp_path / "returns.png")]
+    proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    result = json.loads(proc.stdout)
+    assert result["transport"] == "grpc" and result["n_episodes"] == 2
+    assert "tiny-hc:1 via grpc: return" in proc.stderr
+    assert (tmp_path / "returns.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_an_unknown_model_on_the_server_is_a_clear_error(server: dict[str, Any],
+                                                          capsys: pytest.CaptureFixture[str]) -> None:
+    for transport in ("rest", "grpc"):
+        code = eval_main(["--transport", transport, "--port-file", str(server["port_file"]), "--model", "nope",
+                          "--episodes", "1", "--no-progress"])
+        assert code == 2
+        assert "nope" in capsys.readouterr().err
