@@ -319,7 +319,10 @@ class GrpcStreamTransport(Transport):
         for worker, state in zip(self.workers, agents, strict=True):
             reward = float(state.history_rewards[-1]) if t > 0 else None
             worker.inbox.put({"observation": state.observation, "reward": reward, "legal": state.legal})
-        replies = [worker.outbox.get(timeout=self.timeout) for worker in self.workers]  # every agent answers
+        try:
+            replies = [worker.outbox.get(timeout=self.timeout) for worker in self.workers]  # every agent answers
+        except queue.Empty:
+            raise ComatError(f"step {t}: an agent's stream gave no answer within {self.timeout:.0f} s") from None
         for reply, _, error in replies:
             if error is not None:
                 raise error
