@@ -157,6 +157,7 @@ def test_latency_percentiles() -> None:
     assert latency_summary([])["n"] == 0
 
 
+@pytest.mark.slow
 def test_frames_are_rendered_offscreen_or_refused_clearly(artifact: Path, tmp_path: Path) -> None:
     """Rendering needs EGL or OSMesa; without them comat-eval says so and exits, writing no frames."""
     home = tmp_path / "home"
