@@ -23,8 +23,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--workdir", type=Path, required=True, help="dataset and training run (checkpoints: resumable)")
     p.add_argument("--dest", type=Path, default=DEST, help="where the bundled artifact is written")
-    p.add_argument("--episodes", type=int, default=12, help="behaviour episodes of the medium dataset")
-    p.add_argument("--steps", type=int, default=3000, help="optimizer steps")
+    p.add_argument("--episodes", type=int, default=30, help="behaviour episodes of the medium dataset")
+    p.add_argument("--steps", type=int, default=4000, help="optimizer steps")
     p.add_argument("--batch-size", type=int, default=32, help="windows per optimizer step")
     p.add_argument("--n-embd", type=int, default=64)
     p.add_argument("--n-layer", type=int, default=2)
@@ -63,28 +63,36 @@ def main(argv: list[str] | None = None) -> int:
         dataset.env_spec(), n_embd=args.n_embd, n_layer=args.n_layer, n_head=args.n_head, dropout=0.0
     )
     train_cfg = TrainConfig(
-        batch_size=args.batch_size, max_steps=args.steps, eval_every=250, checkpoint_every=250,
-        precision=args.precision, val_fraction=0.15,
+        batch_size=args.batch_size,
+        max_steps=args.steps,
+        eval_every=250,
+        checkpoint_every=250,
+        precision=args.precision,
+        val_fraction=0.1,
     )
     run = args.workdir / "run"
     result = train(dataset, model_cfg, train_cfg, run, progress=False, on_log=lambda r: print(json.dumps(r)))
-    loaded = load_artifact(run)
-    episode = run_planned_episode(
-        make_env("2-halfcheetah"), Planner(loaded), PlannerConfig(beam_width=16, horizon=1, seed=0), seed=1,
-        max_steps=args.eval_steps,
-    )
-    behaviour = float(dataset.rewards[: args.eval_steps].sum())
+    planner = Planner(load_artifact(run))
+    n = args.eval_steps
+    checks = {"greedy": PlannerConfig(mode="greedy"), "beam16_h1": PlannerConfig(beam_width=16, horizon=1, seed=0)}
+    returns = {
+        f"return_{n}_steps_{name}": run_planned_episode(make_env("2-halfcheetah"), planner, cfg, 1, n).episode_return
+        for name, cfg in checks.items()
+    }
+    returns[f"behaviour_return_{n}_steps"] = float(dataset.rewards[:n].sum())
+    print(json.dumps(returns))
     args.dest.mkdir(parents=True, exist_ok=True)
     shutil.copyfile(run / WEIGHTS_FILE, args.dest / WEIGHTS_FILE)
     manifest = json.loads((run / MANIFEST_FILE).read_text())
-    manifest["metrics"].update({
-        f"return_{args.eval_steps}_steps": episode.episode_return,
-        f"behaviour_return_{args.eval_steps}_steps": behaviour,
-    })
+    manifest["metrics"].update(returns)
     (args.dest / MANIFEST_FILE).write_text(json.dumps(manifest, indent=1, sort_keys=True) + "\n")
     load_artifact(args.dest)  # the bundled copy verifies (weights hash) and rebuilds
-    summary = {"metrics": manifest["metrics"], "weights_bytes": (args.dest / WEIGHTS_FILE).stat().st_size,
-               "steps": result.steps, "wall_s": round(time.perf_counter() - t0, 1)}
+    summary = {
+        "metrics": manifest["metrics"],
+        "weights_bytes": (args.dest / WEIGHTS_FILE).stat().st_size,
+        "steps": result.steps,
+        "wall_s": round(time.perf_counter() - t0, 1),
+    }
     print(json.dumps(summary))
     return 0
 
