@@ -222,9 +222,15 @@ class _VersionWorker:
     """One model version's queue and the thread that drains it into planner batches."""
 
     def __init__(
-        self, version: ModelVersion, loaded: LoadedModel, config: ServiceConfig, observe: Callable[[BatchReport], None]
+        self,
+        version: ModelVersion,
+        loaded: LoadedModel,
+        config: ServiceConfig,
+        observe: Callable[[BatchReport], None],
+        retired: Callable[[_VersionWorker], None],
     ) -> None:
         self.version, self.loaded, self.config, self.observe = version, loaded, config, observe
+        self.retired = retired
         self.planner = Planner(loaded, device=config.device)
         self.queue: deque[_Request] = deque()
         self.cond = threading.Condition()
@@ -263,6 +269,7 @@ class _VersionWorker:
         while True:
             batch = self._next_batch()
             if batch is None:
+                self.retired(self)
                 return
             if batch:
                 self._plan(batch)
@@ -477,9 +484,16 @@ class PlanningService:
             worker = self._workers.get(key)
             if worker is None or worker is retired or worker.closed:
                 loaded = self.registry.load(version.ref, device=self.config.device)
-                worker = _VersionWorker(version, loaded, self.config, self._observe)
+                worker = _VersionWorker(version, loaded, self.config, self._observe, self._forget)
                 self._workers[key] = worker
             return worker
+
+    def _forget(self, worker: _VersionWorker) -> None:
+        """Drop a retired worker (its planner and model) unless a fresh one already took its place."""
+        with self._lock:
+            key = (worker.version.name, worker.version.version)
+            if self._workers.get(key) is worker:
+                del self._workers[key]
 
     def _observe(self, report: BatchReport) -> None:
         for fn in list(self.observers):

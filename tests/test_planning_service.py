@@ -179,6 +179,7 @@ def test_idle_workers_retire_and_come_back(registry: Registry) -> None:
         svc.plan("tiny", make_agents(), FAST)
         time.sleep(0.3)
         assert svc.stats()["models"] == {}
+        assert svc._workers == {}  # retired workers let go of their planner
         assert len(svc.plan("tiny", make_agents(), FAST).agents) == 2
 
 
