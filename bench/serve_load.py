@@ -1,0 +1,226 @@
+"""Load on a running ``comat-serve``: agent plans per second and p50/p99 latency by concurrency and transport.
+
+N concurrent agents = N closed-loop clients, each planning one agent of a 2-halfcheetah joint step per request
+(``plan_agents=[i % 2]``; the other agent's history is context), sending its next request as soon as the last
+is answered, for ``--seconds`` after a warm-up. REST goes through ``client.http.AsyncPlannerHttpClient`` (one
+event loop), gRPC through ``client.grpc.PlannerGrpcClient`` (one channel, one thread per client). By default
+the script starts ``comat-serve`` itself twice (batching on, then ``--no-batching``) on free ports with a fresh
+registry holding the bundled model; ``--http-url``/``--grpc-target`` measure an already running server instead
+(one pass, batching as that server was started).
+
+    python bench/serve_load.py [--concurrency 1 4 16 64] [--seconds 4] [--beam-width 16] [--horizon 1]
+                               [--max-batch 64] [--server-threads 1] [--out bench/results/serve_load.json]
+
+Client and server share the machine's cores, so on a small machine the numbers are a lower bound.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import platform
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import numpy as np
+
+from client.http import AsyncPlannerHttpClient, PlannerHttpClient
+from comat_core.request import AgentState
+
+REPO = Path(__file__).resolve().parents[1]
+MODEL = "halfcheetah-medium@default"
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--concurrency", type=int, nargs="+", default=[1, 4, 16, 64], help="concurrent agents")
+    p.add_argument("--seconds", type=float, default=4.0, help="measured seconds per cell (after a 1 s warm-up)")
+    p.add_argument("--beam-width", type=int, default=16, help="planner beam width of every request")
+    p.add_argument("--horizon", type=int, default=1, help="planner horizon of every request")
+    p.add_argument("--max-batch", type=int, default=64, help="--max-batch of the started servers")
+    p.add_argument("--max-wait-ms", type=float, default=2.0, help="--max-wait-ms of the started servers")
+    p.add_argument("--server-threads", type=int, default=1, help="torch threads of the started servers")
+    p.add_argument("--transports", nargs="+", default=["rest", "grpc"], choices=["rest", "grpc"])
+    p.add_argument("--http-url", default=None, help="measure this running server instead (e.g. http://host:8000)")
+    p.add_argument("--grpc-target", default=None, help="gRPC target of that server (e.g. host:50051)")
+    p.add_argument("--out", type=Path, default=REPO / "bench" / "results" / "serve_load.json")
+    return p.parse_args(argv)
+
+
+def request_agents(version: dict[str, Any], seed: int = 0) -> list[AgentState]:
+    """A mid-episode joint step for the model: every agent with a full T_p-step history."""
+    spec, cfg = version["env_spec"], version["config"]
+    rng = np.random.default_rng(seed)
+    h, obs_dim, act_dim = cfg["context_len"], spec["obs_dim"], spec["act_dim"]
+    return [
+        AgentState(
+            rng.normal(0, 0.1, obs_dim),
+            rng.normal(0, 0.1, (h, obs_dim)),
+            rng.uniform(-1, 1, (h, act_dim)),
+            rng.uniform(0, 2, h),
+        )
+        for _ in range(spec["n_agents"])
+    ]
+
+
+def summarise(latencies: list[float], errors: int, seconds: float) -> dict[str, Any]:
+    ms = np.array(latencies) * 1e3
+    return {
+        "plans": len(latencies),
+        "errors": errors,
+        "plans_per_s": len(latencies) / seconds,
+        "p50_ms": float(np.percentile(ms, 50)) if len(ms) else None,
+        "p99_ms": float(np.percentile(ms, 99)) if len(ms) else None,
+    }
+
+
+async def _rest_cell(url: str, agents: list[AgentState], planner: dict[str, Any], n: int, seconds: float) -> Any:
+    latencies: list[float] = []
+    errors = 0
+    start = time.monotonic()
+    warm_until, stop_at = start + 1.0, start + 1.0 + seconds
+
+    async def client_loop(client: AsyncPlannerHttpClient, i: int) -> None:
+        nonlocal errors
+        while (now := time.monotonic()) < stop_at:
+            try:
+                await client.plan(MODEL, agents, {**planner, "seed": i}, plan_agents=[i % len(agents)])
+            except Exception:
+                errors += now >= warm_until
+                continue
+            if now >= warm_until:
+                latencies.append(time.monotonic() - now)
+
+    async with AsyncPlannerHttpClient(url, max_connections=max(n, 1)) as client:
+        await asyncio.gather(*(client_loop(client, i) for i in range(n)))
+    return summarise(latencies, errors, seconds)
+
+
+def rest_cell(url: str, agents: list[AgentState], planner: dict[str, Any], n: int, seconds: float) -> Any:
+    return asyncio.run(_rest_cell(url, agents, planner, n, seconds))
+
+
+def grpc_cell(target: str, agents: list[AgentState], planner: dict[str, Any], n: int, seconds: float) -> Any:
+    from client.grpc import PlannerGrpcClient
+
+    latencies: list[float] = []
+    errors = [0]
+    lock = threading.Lock()
+    start = time.monotonic()
+    warm_until, stop_at = start + 1.0, start + 1.0 + seconds
+    with PlannerGrpcClient(target) as client:
+
+        def client_loop(i: int) -> None:
+            while (now := time.monotonic()) < stop_at:
+                try:
+                    client.plan(MODEL, agents, {**planner, "seed": i}, plan_agents=[i % len(agents)], timeout_s=30)
+                except Exception:
+                    with lock:
+                        errors[0] += now >= warm_until
+                    continue
+                if now >= warm_until:
+                    with lock:
+                        latencies.append(time.monotonic() - now)
+
+        threads = [threading.Thread(target=client_loop, args=(i,)) for i in range(n)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+    return summarise(latencies, errors[0], seconds)
+
+
+@contextmanager
+def started_server(args: argparse.Namespace, batching: bool) -> Iterator[tuple[str, str | None]]:
+    """``comat-serve`` on free ports with a fresh registry (the bundled model), stopped with SIGTERM."""
+    with tempfile.TemporaryDirectory(prefix="comat-serve-load-") as tmp:
+        port_file = Path(tmp) / "ports.json"
+        cmd = [sys.executable, "-m", "service.main", "--home", str(Path(tmp) / "home"), "--http-port", "0",
+               "--grpc-port", "0", "--port-file", str(port_file), "--threads", str(args.server_threads),
+               "--max-batch", str(args.max_batch), "--max-wait-ms", str(args.max_wait_ms), "--log-level", "warning",
+               "--batching" if batching else "--no-batching"]  # fmt: skip
+        proc = subprocess.Popen(cmd, cwd=REPO, env={**os.environ, "OMP_WAIT_POLICY": "PASSIVE"})
+        try:
+            until = time.monotonic() + 120
+            while not port_file.exists():
+                if proc.poll() is not None or time.monotonic() > until:
+                    raise SystemExit(f"comat-serve did not start (exit {proc.poll()})")
+                time.sleep(0.1)
+            ports = json.loads(port_file.read_text())
+            grpc = f"127.0.0.1:{ports['grpc_port']}" if ports["grpc_port"] else None
+            yield f"http://127.0.0.1:{ports['http_port']}", grpc
+        finally:
+            proc.send_signal(signal.SIGTERM)
+            proc.wait(30)
+
+
+def grpc_available() -> bool:
+    try:
+        import client.grpc  # noqa: F401
+    except ImportError as exc:
+        print(f"note: gRPC skipped, client.grpc is not importable ({exc})")
+        return False
+    return True
+
+
+def run_pass(args: argparse.Namespace, url: str, target: str | None, label: str) -> list[dict[str, Any]]:
+    with PlannerHttpClient(url) as client:
+        ref = client.model("halfcheetah-medium")["aliases"]["default"]
+        version = client.version("halfcheetah-medium", ref)
+    agents = request_agents(version)
+    planner = {"beam_width": args.beam_width, "horizon": args.horizon}
+    cells: dict[str, Callable[..., Any]] = {"rest": lambda n: rest_cell(url, agents, planner, n, args.seconds)}
+    if "grpc" in args.transports and target is not None and grpc_available():
+        cells["grpc"] = lambda n: grpc_cell(target, agents, planner, n, args.seconds)
+    rows = []
+    for transport in [t for t in args.transports if t in cells]:
+        for n in args.concurrency:
+            row = {"batching": label, "transport": transport, "concurrency": n, **cells[transport](n)}
+            print_row(row)
+            rows.append(row)
+    return rows
+
+
+def print_row(row: dict[str, Any]) -> None:
+    def fmt(v: float | None) -> str:
+        return "-" if v is None else f"{v:.1f}"
+
+    print(f"{row['batching']:>8} {row['transport']:>5} {row['concurrency']:>5} {row['plans_per_s']:>9.1f} "
+          f"{fmt(row['p50_ms']):>8} {fmt(row['p99_ms']):>8} {row['errors']:>6}", flush=True)  # fmt: skip
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    print(f"{'batching':>8} {'proto':>5} {'conc':>5} {'plans/s':>9} {'p50 ms':>8} {'p99 ms':>8} {'errors':>6}")
+    rows: list[dict[str, Any]] = []
+    if args.http_url:
+        rows += run_pass(args, args.http_url, args.grpc_target, "server")
+    else:
+        for batching in (True, False):
+            with started_server(args, batching) as (url, target):
+                rows += run_pass(args, url, target, "on" if batching else "off")
+    result = {
+        "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
+        "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "platform": platform.platform()},
+        "rows": rows,
+    }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=1) + "\n")
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
