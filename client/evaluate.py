@@ -297,6 +297,7 @@ def build_parser() -> argparse.ArgumentParser:
     out.add_argument("--frame-every", type=int, default=1, help="with --frames: keep every k-th step")
     out.add_argument("--no-progress", action="store_true", help="no progress bars")
     out.add_argument("--threads", type=int, default=1, help="torch threads for --local")
+    out.add_argument("--device", default="cpu", help="where --local plans: cpu, cuda or cuda:N")
     return p
 
 
@@ -336,7 +337,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         args.url = "http://127.0.0.1:8000"
     seeds = list(args.seeds) if args.seeds else list(range(args.episodes))
     with open_transport(args.transport, args.model, planner_overrides(args), url=args.url or "", target=args.target,
-                        timeout=args.timeout) as transport:
+                        timeout=args.timeout, device=args.device) as transport:
         result = evaluate(transport, args.env, seeds, planner_seed=args.seed, max_steps=args.max_steps,
                           progress=not args.no_progress, frames_dir=args.frames, frame_every=args.frame_every)
     if args.out is not None:

@@ -352,14 +352,14 @@ class GrpcStreamTransport(Transport):
 
 
 def open_transport(kind: str, model: str, planner: Mapping[str, Any] | None = None, *, url: str = "",
-                   target: str = "", timeout: float = 60.0) -> Transport:
+                   target: str = "", timeout: float = 60.0, device: str = "cpu") -> Transport:
     """Build the transport ``kind`` (one of :data:`TRANSPORTS`) for ``model``.
 
     ``url`` is the REST base URL (needed by ``rest`` and ``grpc-unary``; optional for ``grpc``, where it only
-    adds the model's shape to the results), ``target`` the gRPC ``host:port``.
+    adds the model's shape to the results), ``target`` the gRPC ``host:port``, ``device`` where ``local`` plans.
     """
     if kind == "local":
-        return LocalTransport(model, planner)
+        return LocalTransport(model, planner, device=device)
     if kind == "rest":
         if not url:
             raise InvalidRequest("--url: the REST transport needs the server's base URL", "url")

@@ -244,7 +244,7 @@ class Experiment:
         planner = {**self.scale.planner, "mode": VARIANTS[cell.variant].mode}
         seeds = [EVAL_SEED_BASE + k for k in range(self.scale.eval_episodes)]
         o = self.options
-        with open_transport(o.transport, ref, planner, url=o.url, target=o.target) as transport:
+        with open_transport(o.transport, ref, planner, url=o.url, target=o.target, device=o.device) as transport:
             return evaluate(transport, cell.env, seeds, max_steps=self.scale.eval_max_steps, progress=o.progress)
 
     def run_cell(self, cell: Cell) -> dict[str, Any]:
