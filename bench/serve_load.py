@@ -2,11 +2,11 @@
 
 N concurrent agents = N closed-loop clients, each planning one agent of a 2-halfcheetah joint step per request
 (``plan_agents=[i % 2]``; the other agent's history is context), sending its next request as soon as the last
-is answered, for ``--seconds`` after a warm-up. REST goes through ``client.http.AsyncPlannerHttpClient`` (one
-event loop), gRPC through ``client.grpc.PlannerGrpcClient`` (one channel, one thread per client). By default
-the script starts ``comat-serve`` itself twice (batching on, then ``--no-batching``) on free ports with a fresh
-registry holding the bundled model; ``--http-url``/``--grpc-target`` measure an already running server instead
-(one pass, batching as that server was started).
+is answered, for ``--seconds`` after a 1 s warm-up; each client is a thread. REST goes through
+``client.http.PlannerHttpClient`` (one connection per client), gRPC through ``client.grpc.PlannerGrpcClient``
+(one channel shared by the clients). By default the script starts ``comat-serve`` itself twice (batching on,
+then ``--no-batching``) on free ports with a fresh registry holding the bundled model; ``--http-url`` and
+``--grpc-target`` measure an already running server instead (one pass, batching as that server was started).
 
     python bench/serve_load.py [--concurrency 1 4 16 64] [--seconds 4] [--beam-width 16] [--horizon 1]
                                [--max-batch 64] [--server-threads 1] [--out bench/results/serve_load.json]
@@ -17,7 +17,6 @@ Client and server share the machine's cores, so on a small machine the numbers a
 from __future__ import annotations
 
 import argparse
-import asyncio
 import json
 import os
 import platform
@@ -36,7 +35,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import numpy as np
 
-from client.http import AsyncPlannerHttpClient, PlannerHttpClient
+from client.http import PlannerHttpClient
 from comat_core.request import AgentState
 
 REPO = Path(__file__).resolve().parents[1]
@@ -86,60 +85,58 @@ def summarise(latencies: list[float], errors: int, seconds: float) -> dict[str, 
     }
 
 
-async def _rest_cell(url: str, agents: list[AgentState], planner: dict[str, Any], n: int, seconds: float) -> Any:
-    latencies: list[float] = []
-    errors = 0
-    start = time.monotonic()
-    warm_until, stop_at = start + 1.0, start + 1.0 + seconds
-
-    async def client_loop(client: AsyncPlannerHttpClient, i: int) -> None:
-        nonlocal errors
-        while (now := time.monotonic()) < stop_at:
-            try:
-                await client.plan(MODEL, agents, {**planner, "seed": i}, plan_agents=[i % len(agents)])
-            except Exception:
-                errors += now >= warm_until
-                continue
-            if now >= warm_until:
-                latencies.append(time.monotonic() - now)
-
-    async with AsyncPlannerHttpClient(url, max_connections=max(n, 1)) as client:
-        await asyncio.gather(*(client_loop(client, i) for i in range(n)))
-    return summarise(latencies, errors, seconds)
-
-
-def rest_cell(url: str, agents: list[AgentState], planner: dict[str, Any], n: int, seconds: float) -> Any:
-    return asyncio.run(_rest_cell(url, agents, planner, n, seconds))
-
-
-def grpc_cell(target: str, agents: list[AgentState], planner: dict[str, Any], n: int, seconds: float) -> Any:
-    from client.grpc import PlannerGrpcClient
-
+def closed_loop(call: Callable[[int], Any], n: int, seconds: float) -> dict[str, Any]:
+    """``n`` threads each calling ``call(i)`` back to back for 1 s of warm-up plus ``seconds``; the summary."""
     latencies: list[float] = []
     errors = [0]
     lock = threading.Lock()
     start = time.monotonic()
     warm_until, stop_at = start + 1.0, start + 1.0 + seconds
-    with PlannerGrpcClient(target) as client:
 
-        def client_loop(i: int) -> None:
-            while (now := time.monotonic()) < stop_at:
-                try:
-                    client.plan(MODEL, agents, {**planner, "seed": i}, plan_agents=[i % len(agents)], timeout_s=30)
-                except Exception:
-                    with lock:
-                        errors[0] += now >= warm_until
-                    continue
-                if now >= warm_until:
-                    with lock:
-                        latencies.append(time.monotonic() - now)
+    def client_loop(i: int) -> None:
+        while (now := time.monotonic()) < stop_at:
+            try:
+                call(i)
+            except Exception:
+                with lock:
+                    errors[0] += now >= warm_until
+                continue
+            if now >= warm_until:
+                with lock:
+                    latencies.append(time.monotonic() - now)
 
-        threads = [threading.Thread(target=client_loop, args=(i,)) for i in range(n)]
-        for t in threads:
-            t.start()
-        for t in threads:
-            t.join()
+    threads = [threading.Thread(target=client_loop, args=(i,)) for i in range(n)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
     return summarise(latencies, errors[0], seconds)
+
+
+def rest_cell(url: str, agents: list[AgentState], planner: dict[str, Any], n: int, seconds: float) -> Any:
+    """One connection (a PlannerHttpClient) per client thread."""
+    clients = [PlannerHttpClient(url) for _ in range(n)]
+    try:
+        return closed_loop(
+            lambda i: clients[i].plan(MODEL, agents, {**planner, "seed": i}, plan_agents=[i % len(agents)]),
+            n,
+            seconds,
+        )
+    finally:
+        for c in clients:
+            c.close()
+
+
+def grpc_cell(target: str, agents: list[AgentState], planner: dict[str, Any], n: int, seconds: float) -> Any:
+    """One channel (a PlannerGrpcClient) shared by every client thread."""
+    from client.grpc import PlannerGrpcClient
+
+    with PlannerGrpcClient(target) as client:
+        return closed_loop(
+            lambda i: client.plan(MODEL, agents, {**planner, "seed": i}, plan_agents=[i % len(agents)], timeout_s=30),
+            n,
+            seconds,
+        )
 
 
 @contextmanager
