@@ -177,19 +177,19 @@ async def _start_grpc(service: PlanningService, settings: Settings) -> tuple[Any
     if settings.grpc_port < 0:
         return None, None
     try:
-        from service.grpc.server import start_grpc_server
+        from service.grpc.server import serve_grpc
     except ImportError as exc:
         raise SystemExit(
             f"comat-serve: the gRPC server is not available ({exc}); run with --grpc-port -1 to serve REST only"
         ) from exc
-    server, port = await start_grpc_server(
+    started = await serve_grpc(
         service,
         settings.host,
         settings.grpc_port,
         session_idle_s=settings.session_idle_s,
         max_message_bytes=settings.max_body_bytes,
     )
-    return server, port
+    return started, started.port  # its stop() reports NOT_SERVING and closes the sessions before stopping
 
 
 async def _start_http(service: PlanningService, settings: Settings) -> tuple[_UvicornServer, asyncio.Task[None], int]:

@@ -209,6 +209,17 @@ def test_discrete_models_with_legal_masks(start: Callable[..., GrpcTestServer], 
 # -- errors --
 
 
+def test_grpc_calls_land_in_the_shared_metrics(server: GrpcTestServer, client: PlannerGrpcClient) -> None:
+    from service.metrics import metrics_for
+
+    client.plan("tiny", make_agents(2), PLANNER)
+    with pytest.raises(ModelNotFound):
+        client.plan("nope", make_agents(2))
+    text = metrics_for(server.service).render()[0].decode()
+    assert 'comat_request_duration_seconds_count{code="OK",route="Plan",transport="grpc"} 1.0' in text
+    assert 'comat_errors_total{code="NOT_FOUND",transport="grpc"} 1.0' in text
+
+
 def test_unknown_model_is_not_found(client: PlannerGrpcClient) -> None:
     with pytest.raises(ModelNotFound, match="nope"):
         client.plan("nope", make_agents(2))

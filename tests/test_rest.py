@@ -112,15 +112,15 @@ def _nan_body() -> str:
 @pytest.mark.parametrize(
     ("change", "field"),
     [
-        (lambda b: b["agents"][0].update(observation=[1.0, 2.0]), "agents.0.observation"),
-        (lambda b: b["agents"][1]["history"].update(actions=[[1.0, 2.0, 3.0]]), "agents.1.history.actions"),
-        (lambda b: b["agents"][0].pop("observation"), "agents.0.observation"),
-        (lambda b: b["agents"][0].update(observation=["x", 1, 2]), "agents.0.observation.0"),
+        (lambda b: b["agents"][0].update(observation=[1.0, 2.0]), "agents[0].observation"),
+        (lambda b: b["agents"][1]["history"].update(actions=[[1.0, 2.0, 3.0]]), "agents[1].history.actions"),
+        (lambda b: b["agents"][0].pop("observation"), "agents[0].observation"),
+        (lambda b: b["agents"][0].update(observation=["x", 1, 2]), "agents[0].observation[0]"),
         (
             lambda b: b["agents"][0]["history"].update(
                 observations=[[0.0] * 3] * 3, actions=[[0.0] * 2] * 3, rewards=[0.0] * 3
             ),
-            "agents.0.history",
+            "agents[0].history",
         ),
         (lambda b: b["planner"].update(beam_widht=3), "planner.beam_widht"),
         (lambda b: b["planner"].update(beam_width=0), "planner.beam_width"),
@@ -145,7 +145,7 @@ def test_malformed_requests_are_422_naming_the_field(http: httpx.Client, change:
 def test_nan_is_422_naming_the_field(http: httpx.Client) -> None:
     response = http.post("/v1/plan", content=_nan_body(), headers={"content-type": "application/json"})
     assert response.status_code == 422
-    assert error_of(response)["field"].startswith("agents.0.observation")
+    assert error_of(response)["field"].startswith("agents[0].observation")
 
 
 def test_not_json_is_422(http: httpx.Client) -> None:
@@ -251,7 +251,7 @@ def test_http_client_maps_errors(server: RestServer) -> None:
             client.plan("nope", make_agents())
         with pytest.raises(InvalidRequest) as err:
             client.plan("tiny", make_agents(obs_dim=4))
-        assert err.value.field == "agents.0.observation"
+        assert err.value.field == "agents[0].observation"
 
 
 def test_burst_of_concurrent_requests_all_answered(server: RestServer, service: PlanningService) -> None:

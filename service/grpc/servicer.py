@@ -17,8 +17,9 @@ from comat_core.planning import PlanningService
 from service.grpc import convert
 from service.grpc._gen import planner_pb2 as pb
 from service.grpc._gen import planner_pb2_grpc as pb_grpc
-from service.grpc.errors import abort
+from service.grpc.errors import abort, status_of
 from service.grpc.sessions import AgentHandle, SessionManager
+from service.metrics import metrics_for
 
 
 def deadline_of(context: grpc.aio.ServicerContext) -> float | None:
@@ -33,10 +34,18 @@ class PlannerServicer(pb_grpc.PlannerServicer):
     def __init__(self, service: PlanningService, sessions: SessionManager) -> None:
         self.service = service
         self.sessions = sessions
+        self.metrics = metrics_for(service)  # the same collectors as REST: one /metrics for both transports
+
+    def _observe(self, route: str, started: float, exc: ComatError | None = None) -> None:
+        code = grpc.StatusCode.OK if exc is None else status_of(exc)[0]
+        self.metrics.observe_request("grpc", route, code.name, time.monotonic() - started)
+        if exc is not None:
+            self.metrics.error("grpc", code.name)
 
     async def Plan(self, request: pb.PlanRequest, context: grpc.aio.ServicerContext) -> pb.PlanResponse:
         """Unary plan: the same request and answer as REST ``POST /v1/plan``."""
         deadline = deadline_of(context)
+        started = time.monotonic()
         try:
             # Resolve once (off the loop: a first use loads the model) and plan that exact version.
             version, loaded = await asyncio.to_thread(self.service.loaded, request.model)
@@ -46,7 +55,9 @@ class PlannerServicer(pb_grpc.PlannerServicer):
                 only=list(request.plan_agents) or None,
             )
         except ComatError as exc:
+            self._observe("Plan", started, exc)
             await abort(context, exc)
+        self._observe("Plan", started)
         return convert.plan_response(result)
 
     async def PlanStream(
@@ -66,7 +77,13 @@ class PlannerServicer(pb_grpc.PlannerServicer):
                     clean = True
                     break
                 elif kind == "step":
-                    out = await handle.step(convert.step_input(req.step), deadline_of(context))
+                    started = time.monotonic()
+                    try:
+                        out = await handle.step(convert.step_input(req.step), deadline_of(context))
+                    except ComatError as exc:
+                        self._observe("PlanStream.step", started, exc)
+                        raise
+                    self._observe("PlanStream.step", started)
                     yield convert.stream_reply(out)
                 else:
                     raise InvalidRequest("step: after open, every message is a step or the final close", "step")

@@ -13,7 +13,7 @@ from service.rest.middleware import RequestGuard
 DESCRIPTION = """Plans the next action of every agent of a multi-agent team with a COMAT model from the registry.
 
 Errors are JSON bodies `{"error": {"code", "message", "field"}}`: unknown model 404, malformed request 422
-(naming the field, e.g. `agents.0.observation`), body too large 413, queue full 429, deadline passed 504.
+(naming the field, e.g. `agents[0].observation`), body too large 413, queue full 429, deadline passed 504.
 """
 
 

@@ -14,13 +14,13 @@ RegistryError             409     conflict
 any other error           500     internal
 ========================  ======  =====================
 
-Field paths are dotted, the way pydantic writes them: ``agents.0.observation``, ``planner.beam_width``.
+Field paths are written the way the planning service and the gRPC transport write them:
+``agents[0].observation``, ``agents[1].history.actions``, ``planner.beam_width``.
 """
 
 from __future__ import annotations
 
 import logging
-import re
 from typing import Any
 
 from fastapi import FastAPI, Request
@@ -62,11 +62,6 @@ def status_of(exc: BaseException) -> tuple[int, str]:
     return 500, "internal"
 
 
-def dotted(field: str | None) -> str | None:
-    """``agents[1].history.actions`` -> ``agents.1.history.actions`` (pydantic's path style)."""
-    return None if field is None else re.sub(r"\[(\d+)\]", r".\1", field)
-
-
 def error_response(status: int, code: str, message: str, field: str | None = None) -> JSONResponse:
     """A JSON error body."""
     return JSONResponse({"error": {"code": code, "message": message, "field": field}}, status_code=status)
@@ -75,7 +70,13 @@ def error_response(status: int, code: str, message: str, field: str | None = Non
 def _location(loc: tuple[Any, ...]) -> str:
     parts = list(loc[1:]) if loc and loc[0] in ("body", "path", "query") else list(loc)
     # pydantic names union branches in the path (e.g. 'list[list[float]]'); they are not fields
-    return ".".join(str(p) for p in parts if not (isinstance(p, str) and ("[" in p or p in ("int", "float"))))
+    out = ""
+    for part in parts:
+        if isinstance(part, int):
+            out += f"[{part}]"
+        elif not ("[" in part or part in ("int", "float")):
+            out += f".{part}" if out else str(part)
+    return out
 
 
 def validation_message(exc: RequestValidationError) -> tuple[str, str | None]:
@@ -105,7 +106,7 @@ def install(app: FastAPI) -> None:
         _count(request, code)
         if status >= 500 and code != "unavailable":
             log.error("request failed: %s", exc)
-        return error_response(status, code, str(exc), dotted(getattr(exc, "field", None)))
+        return error_response(status, code, str(exc), getattr(exc, "field", None))
 
     async def on_validation_error(request: Request, exc: Exception) -> JSONResponse:
         assert isinstance(exc, RequestValidationError)

@@ -1,7 +1,7 @@
 """Request and response bodies of the REST API (pydantic v2); shapes are checked against the model's env spec.
 
-Types and finiteness are checked here (a bad one is a 422 naming its path, e.g. ``agents.0.observation.2``);
-shapes depend on the model and are checked by the planning service (``agents.0.observation``).
+Types and finiteness are checked here (a bad one is a 422 naming its path, e.g. ``agents[0].observation[2]``);
+shapes depend on the model and are checked by the planning service (``agents[0].observation``).
 """
 
 from __future__ import annotations
