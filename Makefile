@@ -1,4 +1,4 @@
-# Two commands on a fresh machine: `make demo` (the whole loop on the local registry) and `make test`.
+# Two commands on a fresh machine: `make demo` (serve the bundled model, drive an episode over gRPC) and `make test`.
 PY ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
@@ -15,7 +15,7 @@ $(VENV)/.installed: pyproject.toml
 setup: $(VENV)/.installed
 
 demo: setup
-	$(BIN)/comat demo
+	$(BIN)/python -m client.demo
 
 lint: setup
 	$(BIN)/ruff check .

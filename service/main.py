@@ -31,8 +31,6 @@ if TYPE_CHECKING:
     from comat_core.registry import Registry
 
 log = logging.getLogger("comat.serve")
-BUNDLED_NAME = "halfcheetah-medium"
-BUNDLED_DIR = ("assets", "models", "halfcheetah-medium")
 SHUTDOWN_GRACE_S = 10.0
 
 DESCRIPTION = """\
@@ -140,25 +138,16 @@ def setup_logging(level: str) -> None:
 # -- first start --
 
 
-@contextlib.contextmanager
-def bundled_model_dir() -> Iterator[Path | None]:
-    """The bundled artifact directory inside the installed package (None when it is not shipped)."""
-    from importlib.resources import as_file, files
-
-    resource = files("comat_core").joinpath(*BUNDLED_DIR)
-    with as_file(resource) as path:
-        yield path if (path / "manifest.json").is_file() else None
-
-
 def ensure_bundled_model(registry: Registry) -> None:
     """Publish the bundled model as ``halfcheetah-medium@default`` when the registry holds no model at all."""
+    from comat_core.bundled import BUNDLED_NAME, publish_bundled
+
     if registry.list_models():
         return
-    with bundled_model_dir() as path:
-        if path is None:
-            log.warning("empty registry and no bundled model in this installation", extra={"model": BUNDLED_NAME})
-            return
-        version = registry.publish(path, BUNDLED_NAME, aliases=("default",), tags={"source": "bundled"})
+    version = publish_bundled(registry)
+    if version is None:
+        log.warning("empty registry and no bundled model in this installation", extra={"model": BUNDLED_NAME})
+        return
     log.info("published the bundled model", extra={"model": version.ref, "aliases": list(version.aliases)})
 
 

@@ -1,0 +1,103 @@
+"""The demo of ``make demo``: serve the bundled model and drive a short 2-halfcheetah episode through it.
+
+1. Opens the local registry (``COMAT_HOME``, default ``~/.comat``) and publishes the bundled model as
+   ``halfcheetah-medium@default`` if no model of that name is there yet.
+2. Starts ``comat-serve`` on free ports of 127.0.0.1 over that registry.
+3. Runs ``comat-eval`` over gRPC, one ``PlanStream`` per agent (each agent a client of its own), for one
+   short episode of 2-halfcheetah in real MuJoCo.
+4. Prints the return next to the shipped medium behaviour policy's over the same steps, stops the server.
+
+    python -m client.demo [--steps 100] [--beam-width 32] [--seed 0]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def behaviour_return(steps: int, seed: int) -> float:
+    """The shipped medium behaviour policy's return over the first ``steps`` steps of the episode ``seed``."""
+    from comat_core.data.build import policy_actor
+    from comat_core.envs import make_env
+    from comat_core.envs.policies import load_shipped_policy
+
+    env = make_env("2-halfcheetah")
+    act = policy_actor(load_shipped_policy("2-halfcheetah-medium"), stochastic=False)
+    env.reset(seed=seed)
+    total = 0.0
+    for _ in range(steps):
+        out = env.step(act(env, np.random.default_rng(seed)))
+        total += out.reward
+        if out.terminated or out.truncated:
+            break
+    env.close()
+    return total
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``python -m client.demo``."""
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--steps", type=int, default=100, help="environment steps of the episode")
+    p.add_argument("--beam-width", type=int, default=32, help="beam width of the planner")
+    p.add_argument("--seed", type=int, default=0, help="environment and planner seed")
+    p.add_argument("--home", type=Path, default=None, help="registry home (default: $COMAT_HOME or ~/.comat)")
+    args = p.parse_args(argv)
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+    from comat_core.bundled import BUNDLED_NAME, publish_bundled
+    from comat_core.registry import open_registry
+    from comat_core.registry.registry import default_home
+
+    home = args.home or default_home()
+    if publish_bundled(open_registry(home), only_if_empty=False) is not None:
+        print(f"published the bundled model as {BUNDLED_NAME}@default in {home}")
+    work = Path(tempfile.mkdtemp(prefix="comat-demo-"))
+    port_file, out = work / "ports.json", work / "eval.json"
+    server = subprocess.Popen(
+        [sys.executable, "-m", "service.main", "--http-port", "0", "--grpc-port", "0", "--port-file", str(port_file),
+         "--home", str(home), "--log-level", "warning"]
+    )
+    started = time.perf_counter()
+    try:
+        print(f"comat-serve started (pid {server.pid}); evaluating {args.steps} steps over gRPC, one stream per agent")
+        evaluation = subprocess.run(
+            [sys.executable, "-m", "client.evaluate", "--transport", "grpc", "--port-file", str(port_file),
+             "--model", f"{BUNDLED_NAME}@default", "--env", "2-halfcheetah", "--seeds", str(args.seed),
+             "--max-steps", str(args.steps), "--beam-width", str(args.beam_width), "--seed", str(args.seed),
+             "--timeout", "120", "--out", str(out)],
+            check=False,
+            stdout=subprocess.DEVNULL,  # the full result JSON; the summary below is printed instead
+        )
+        if evaluation.returncode != 0:
+            print("comat-eval failed; see its message above", file=sys.stderr)
+            return evaluation.returncode
+    finally:
+        server.send_signal(signal.SIGTERM)
+        server.wait(timeout=60)
+    result = json.loads(out.read_text())
+    episode = result["episodes"][0]
+    summary = {
+        "model": f"{result['model']['name']}:{result['model']['version']}",
+        "transport": result["transport"],
+        "steps": episode["length"],
+        "return": round(episode["return"], 2),
+        "behaviour_return_same_steps": round(behaviour_return(episode["length"], args.seed), 2),
+        "plan_ms_p50": round(result["latency_ms"]["p50"], 1),
+        "wall_s": round(time.perf_counter() - started, 1),
+    }
+    print(json.dumps(summary))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
