@@ -3,6 +3,11 @@
 The server is a real ``comat-serve`` process on free ports; ``comat-eval`` plays short 2-halfcheetah episodes
 over REST, over gRPC with one stream per agent (each in its own thread) and over gRPC unary, and the seeded
 protocol makes every transport, and the in-process planner, give the same returns for the same seeds.
+
+The server runs with ``--no-batching``: the planner's results are not bitwise independent of how many requests
+share a planner call (float rounding differs with the batch shape and can flip a near-tie in the beam), and the
+two agents' streamed requests are usually batched together while a joint request is planned alone. With one
+request per planner call every transport performs the same arithmetic, so equal seeds give equal returns.
 """
 
 from __future__ import annotations
@@ -43,7 +48,7 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]
     open_registry(home).publish(train_tiny_halfcheetah(root / "run"), "tiny-hc", aliases=("default",))
     env = {**os.environ, "OMP_WAIT_POLICY": "PASSIVE", "COMAT_HOME": str(home)}
     cmd = [*_script("comat-serve", "service.main"), "--http-port", "0", "--grpc-port", "0", "--port-file",
-           str(port_file), "--home", str(home), "--threads", "1", "--default-model", "tiny-hc"]
+           str(port_file), "--home", str(home), "--threads", "1", "--default-model", "tiny-hc", "--no-batching"]
     proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     until = time.monotonic() + 60
     while not port_file.exists():
