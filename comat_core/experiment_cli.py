@@ -21,8 +21,9 @@ COMAT-BC (the COMAT model of the same seed planned greedily: it is not trained a
 
 Scales:
   tiny   seconds; a smoke test of the machinery (tests use it)
-  small  2-halfcheetah medium, COMAT / MAT / COMAT-BC, 2 seeds: about an hour on 2 CPU cores, evaluation
-         included (n_embd 64 x 2 layers, 900 training steps, beam 32 / horizon 2, 4 episodes of 250 steps)
+  small  2-halfcheetah medium, COMAT / MAT / COMAT-BC, 2 seeds: within an hour on 2 CPU cores, evaluation
+         included: 33 minutes measured on a shared 2-core machine (docs/results.md); n_embd 64 x 2 layers,
+         900 training steps, beam 32 / horizon 2, 4 episodes of 250 steps
   full   the paper's protocol (both MuJoCo tasks, 4 datasets, 4 variants, 3 seeds x 32 full episodes,
          128 x 4 model, 100 bins): for a GPU (--device cuda)
 Every flag below that is given overrides the scale's value and is recorded in the results."""
