@@ -5,7 +5,10 @@ beam 64, n_expand 2, for 2-halfcheetah's shape (2 agents, 12-dim obs, 3-dim acti
 fp32 and bf16, 1 and 2 threads. Also: achieved GFLOP/s of the planner (FLOPs counted by torch's
 FlopCounterMode) against a plain (8192x128)@(128x512) matmul measured in the same run.
 
-    python bench/plan_latency.py [--repeats 7] [--naive-repeats 1] [--skip-naive] [--out FILE]
+    python bench/plan_latency.py [--repeats 7] [--naive-repeats 1] [--skip-naive] [--naive-shapes ...]
+                                 [--shapes ...] [--out FILE]
+
+Rows "1x2 beam-2-workers": torch at 1 thread, the agents searched in 2 threads (Planner(workers=2)).
 """
 
 from __future__ import annotations
@@ -34,7 +37,7 @@ from comat_core.tokenizer import Tokenizer
 SHAPES = {"2-halfcheetah": (2, 12, 3), "4-ant": (4, 42, 2)}
 
 
-def make(shape: tuple[int, int, int]) -> tuple[Planner, list[AgentState]]:
+def make(shape: tuple[int, int, int], workers: int = 1) -> tuple[Planner, list[AgentState]]:
     n_agents, obs_dim, act_dim = shape
     torch.manual_seed(0)
     spec = EnvSpec(name="bench", n_agents=n_agents, obs_dim=obs_dim, act_dim=act_dim)
@@ -50,7 +53,7 @@ def make(shape: tuple[int, int, int]) -> tuple[Planner, list[AgentState]]:
         )
         for _ in range(n_agents)
     ]
-    return Planner(LoadedModel(COMAT(cfg).eval(), tok, spec, {})), agents
+    return Planner(LoadedModel(COMAT(cfg).eval(), tok, spec, {}), workers=workers), agents
 
 
 def time_plans(planner: Planner, agents: list[AgentState], cfg: PlannerConfig, repeats: int) -> list[float]:
@@ -87,6 +90,9 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=7)
     p.add_argument("--naive-repeats", type=int, default=1)
     p.add_argument("--skip-naive", action="store_true")
+    p.add_argument("--naive-shapes", nargs="+", default=["2-halfcheetah"], choices=list(SHAPES),
+                   help="shapes to time the naive reference on (4-ant's takes tens of minutes here)")
+    p.add_argument("--shapes", nargs="+", default=list(SHAPES), choices=list(SHAPES))
     p.add_argument("--out", type=Path, default=Path("bench/results/plan_latency.json"))
     args = p.parse_args()
     results: dict[str, object] = {
@@ -97,7 +103,8 @@ def main() -> None:
         "rows": [],
     }
     rows: list[dict[str, object]] = results["rows"]  # type: ignore[assignment]
-    for name, shape in SHAPES.items():
+    for name in args.shapes:
+        shape = SHAPES[name]
         planner, agents = make(shape)
         for threads in (1, 2):
             torch.set_num_threads(threads)
@@ -118,7 +125,7 @@ def main() -> None:
                 }
                 rows.append(row)
                 print(json.dumps(row), flush=True)
-            if threads == 2 and not args.skip_naive:
+            if threads == 2 and not args.skip_naive and name in args.naive_shapes:
                 cfg = PlannerConfig(seed=0, mode="naive")
                 naive = summary(time_plans(planner, agents, cfg, args.naive_repeats))
                 beam = next(r for r in rows if r["shape"] == name and r["threads"] == 2 and r["precision"] == "fp32")
@@ -132,13 +139,22 @@ def main() -> None:
                 }  # type: ignore[arg-type]
                 rows.append(row)
                 print(json.dumps(row), flush=True)
+        # Both cores for one plan without intra-op threads: the agents searched in 2 threads of 1 torch thread.
+        torch.set_num_threads(1)
+        parallel, _ = make(shape, workers=2)
+        for precision in ("fp32", "bf16"):
+            cfg = PlannerConfig(seed=0, precision=precision)  # type: ignore[arg-type]
+            row = {"shape": name, "threads": "1x2", "precision": precision, "mode": "beam-2-workers",
+                   **summary(time_plans(parallel, agents, cfg, args.repeats))}
+            rows.append(row)
+            print(json.dumps(row), flush=True)
     print(
-        f"\n{'shape':15} {'thr':>3} {'prec':>5} {'mode':>6} {'median ms':>10} {'p90 ms':>9} "
+        f"\n{'shape':15} {'thr':>3} {'prec':>5} {'mode':>14} {'median ms':>10} {'p90 ms':>9} "
         f"{'GFLOP/s':>8} {'mm GFLOP/s':>10}"
     )
     for r in rows:
         print(
-            f"{r['shape']:15} {r['threads']:>3} {r['precision']:>5} {r['mode']:>6} {r['median_ms']:>10.1f} "
+            f"{r['shape']:15} {r['threads']:>3} {r['precision']:>5} {r['mode']:>14} {r['median_ms']:>10.1f} "
             f"{r['p90_ms']:>9.1f} {r.get('gflops', float('nan')):>8.1f} {r.get('matmul_gflops', float('nan')):>10.1f}"
         )
     results["load_average_at_end"] = os.getloadavg()

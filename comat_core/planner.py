@@ -14,6 +14,7 @@ from __future__ import annotations
 import copy
 import time
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -105,7 +106,13 @@ class JointPlan:
 class Planner:
     """Plans with one loaded model. Thread-compatible: one search at a time per instance."""
 
-    def __init__(self, loaded: LoadedModel, device: str | torch.device | None = None) -> None:
+    def __init__(self, loaded: LoadedModel, device: str | torch.device | None = None, workers: int = 1) -> None:
+        """``workers`` > 1 searches the agents of a call in that many threads (on CPU, with one torch thread
+        each, this uses several cores better than intra-op threads do on these small products)."""
+        if workers < 1:
+            raise ValueError(f"workers must be >= 1, got {workers}")
+        self.workers = workers
+        self._pool = ThreadPoolExecutor(workers, thread_name_prefix="comat-search") if workers > 1 else None
         self.loaded = loaded
         self.device = torch.device(device) if device is not None else next(loaded.model.parameters()).device
         self.model = loaded.model.to(self.device).eval().requires_grad_(False)  # serving never needs gradients
@@ -156,12 +163,27 @@ class Planner:
         legal = rows.legal[planned].to(self.device) if rows.legal is not None else None
         uniforms = self._uniforms(config, requests, planned, rows.n_agents, seeds)
         t1 = time.perf_counter()
-        search = _Search(model, self.centers, prefix, agent, step_valid, (emb, cache), ctx, legal, config, uniforms)
-        actions, returns, traj = search.run()
+        part = _Part(model, self.centers, prefix, agent, step_valid, emb, cache, ctx, legal, config, uniforms)
+        actions, returns, traj = self._search(part)
         t2 = time.perf_counter()
         plans = self._package(actions, returns, traj, agent, [p // rows.n_agents for p in planned], len(requests))
         timings = {"prepare_s": t1 - t0, "search_s": t2 - t1, "total_s": time.perf_counter() - t0}
         return [JointPlan(agents=p, timings=timings) for p in plans]
+
+    def _search(self, part: _Part) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """Run the search, split by agent over ``workers`` threads when there are several (agents are independent)."""
+        groups = part.prefix.shape[0]
+        if self._pool is None or groups < 2:
+            return part.run(None)
+        chunks = [c for c in torch.arange(groups, device=self.device).chunk(self.workers) if c.numel()]
+
+        def run(index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+            with torch.inference_mode():  # thread-local: each worker thread enters it itself
+                return part.run(index)
+
+        outs = list(self._pool.map(run, chunks))
+        traj = torch.cat([o[2] for o in outs]) if outs[0][2] is not None else None  # type: ignore[misc]
+        return torch.cat([o[0] for o in outs]), torch.cat([o[1] for o in outs]), traj
 
     def _uniforms(
         self,
@@ -236,6 +258,40 @@ class Planner:
             "rewards": values[:, a].tolist(),
             "values": values[:, a + 1].tolist(),
         }
+
+
+@dataclass
+class _Part:
+    """Everything a search needs, per group; ``run(index)`` searches the groups ``index`` (None: all)."""
+
+    model: COMAT
+    centers: torch.Tensor
+    prefix: torch.Tensor
+    agent: torch.Tensor
+    step_valid: torch.Tensor
+    emb: torch.Tensor
+    cache: KVCache
+    ctx: ContextKV | None
+    legal: torch.Tensor | None
+    config: PlannerConfig
+    uniforms: torch.Tensor | None
+
+    def run(self, index: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        if index is None:
+            search = _Search(self.model, self.centers, self.prefix, self.agent, self.step_valid,
+                             (self.emb, self.cache), self.ctx, self.legal, self.config, self.uniforms)
+            return search.run()
+        cache = KVCache([k[index] for k in self.cache.k], [v[index] for v in self.cache.v], self.cache.key_ok[index])
+        uniforms = None
+        if self.uniforms is not None:  # (draws, G * W * E): this part's groups' columns
+            draws = self.uniforms.view(self.uniforms.shape[0], self.prefix.shape[0], -1)
+            uniforms = draws[:, index].reshape(draws.shape[0], -1)
+        search = _Search(
+            self.model, self.centers, self.prefix[index], self.agent[index], self.step_valid[index],
+            (self.emb[index], cache), self.ctx.select(index) if self.ctx is not None else None,
+            self.legal[index] if self.legal is not None else None, self.config, uniforms,
+        )
+        return search.run()
 
 
 class _Search:

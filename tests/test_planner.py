@@ -168,6 +168,22 @@ def test_a_seeded_plan_does_not_depend_on_its_batch() -> None:
     np.testing.assert_allclose(alone[1], together[1], atol=1e-5)
 
 
+def test_search_workers_give_the_same_plans() -> None:
+    planner = make_planner(4)
+    parallel = Planner(planner.loaded, workers=3)
+    requests = [make_agents(planner, 2, seed=10), make_agents(planner, 3, seed=11)]
+    cfg = PlannerConfig(beam_width=4, horizon=2, seed=4, return_trajectory=True)
+    one, three = planner.plan(requests, cfg), parallel.plan(requests, cfg)
+    np.testing.assert_allclose(actions_and_returns(one)[0], actions_and_returns(three)[0])
+    np.testing.assert_allclose(actions_and_returns(one)[1], actions_and_returns(three)[1], atol=1e-5)
+    traj_one, traj_three = one[1].agents[3].trajectory, three[1].agents[3].trajectory
+    assert traj_one is not None and traj_three is not None
+    for key, values in traj_one.items():
+        np.testing.assert_allclose(values, traj_three[key], atol=1e-5)
+    with pytest.raises(ValueError, match="workers"):
+        Planner(planner.loaded, workers=0)
+
+
 def test_plan_agents_out_of_range_is_refused() -> None:
     planner = make_planner(2)
     with pytest.raises(InvalidRequest) as err:
