@@ -67,6 +67,7 @@ def main(argv: list[str] | None = None) -> int:
     server = subprocess.Popen(
         [sys.executable, "-m", "service.main", "--http-port", "0", "--grpc-port", "0", "--port-file", str(port_file),
          "--home", str(home), "--log-level", "warning",
+         "--threads", "1",  # intra-op threads slow these small products down (docs/planner.md)
          "--no-batching"]  # a seeded episode repeats exactly only when no two plans share a planner call
     )
     started = time.perf_counter()
