@@ -5,7 +5,7 @@ COMAT on it (resumable: the run's checkpoints live under ``--workdir``), checks 
 short episode, and writes ``manifest.json`` + ``model.safetensors`` to ``--dest`` with the validation loss and
 the short episode's return in the manifest's metrics.
 
-    OMP_WAIT_POLICY=PASSIVE python scripts/train_bundled_model.py --workdir /tmp/comat-bundled
+    OMP_WAIT_POLICY=PASSIVE python scripts/train_bundled_model.py --workdir runs/bundled
 """
 
 from __future__ import annotations

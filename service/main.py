@@ -47,7 +47,7 @@ every flag can also come from the environment: COMAT_<FLAG> with dashes as under
 examples:
   comat-serve                                   # REST on 127.0.0.1:8000, gRPC on :50051, registry ~/.comat
   comat-serve --host 0.0.0.0 --threads 4        # serve every interface with 4 torch threads
-  comat-serve --http-port 0 --grpc-port 0 --port-file /tmp/ports.json   # free ports, written once ready
+  comat-serve --http-port 0 --grpc-port 0 --port-file ports.json   # free ports, written once ready
   comat-serve --grpc-port -1 --no-batching      # REST only, one request per planner call
 
 endpoints: POST /v1/plan, GET /v1/models, GET /healthz, GET /readyz, GET /metrics, GET /docs (OpenAPI);
