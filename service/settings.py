@@ -29,7 +29,11 @@ class Settings(BaseSettings):
     grpc_port: int = Field(50051, ge=-1, le=65535, description="gRPC port (0: pick a free one; -1: no gRPC)")
     home: Path | None = Field(None, description="registry home (default: $COMAT_HOME, else ~/.comat)")
     device: str = Field("cpu", description="torch device the planners run on (cpu, cuda, cuda:N)")
-    threads: int = Field(0, ge=0, description="torch CPU threads (0: torch's default)")
+    threads: int = Field(
+        1, ge=0,
+        description="torch CPU threads (0: torch's default); planning runs many small products, which one "
+        "thread does faster than several",
+    )
     max_batch: int = Field(16, ge=1, description="most requests planned in one planner call")
     max_wait_ms: float = Field(2.0, ge=0, description="how long a batch waits to fill, milliseconds")
     max_queue: int = Field(256, ge=1, description="queued requests per model version before 429 / RESOURCE_EXHAUSTED")
