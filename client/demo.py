@@ -2,8 +2,7 @@
 
 1. Opens the local registry (``COMAT_HOME``, default ``~/.comat``) and publishes the bundled model as
    ``halfcheetah-medium@default`` if no model of that name is there yet.
-2. Starts ``comat-serve`` on free ports of 127.0.0.1 over that registry, without micro-batching: a batch's
-   float rounding differs from a single request's, so only unbatched seeded plans repeat bit for bit.
+2. Starts ``comat-serve`` on free ports of 127.0.0.1 over that registry.
 3. Runs ``comat-eval`` over gRPC, one ``PlanStream`` per agent (each agent a client of its own), for one
    short episode of 2-halfcheetah in real MuJoCo.
 4. Prints the return next to the shipped medium behaviour policy's over the same steps, stops the server.
@@ -67,8 +66,7 @@ def main(argv: list[str] | None = None) -> int:
     server = subprocess.Popen(
         [sys.executable, "-m", "service.main", "--http-port", "0", "--grpc-port", "0", "--port-file", str(port_file),
          "--home", str(home), "--log-level", "warning",
-         "--threads", "1",  # intra-op threads slow these small products down (docs/planner.md)
-         "--no-batching"]  # a seeded episode repeats exactly only when no two plans share a planner call
+         "--threads", "1"]  # intra-op threads slow these small products down (docs/planner.md)
     )
     started = time.perf_counter()
     try:

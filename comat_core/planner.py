@@ -31,6 +31,9 @@ from comat_core.steppers import CachedStepper, NaiveStepper
 
 Mode = Literal["beam", "greedy", "naive"]
 
+_MIN_ROWS = 16
+"""Below this many rows a CPU matrix product's rounding can change with the row count (above, it does not)."""
+
 
 def agent_seed(seed: int, agent: int) -> int:
     """The seed of one agent's generator in a plan seeded with ``seed`` (a 64-bit mix of both)."""
@@ -212,14 +215,22 @@ class Planner:
         """Every agent's outgoing context from its own history, delivered to its neighbours within its request.
 
         ``emb`` are the prefix embeddings; by causality their history part is what the history alone gives.
+        The requests are repeated up to at least ``_MIN_ROWS`` agents first: the context modules' products run
+        over a handful of rows per agent, and over so few rows their rounding changes with the row count, which
+        would make a plan depend on what shares its batch.
         """
         if model.aggregator is None:
             return None
         cfg = model.config
-        msg, ok = model.send_context(emb, step_valid)
-        return model.receive_context(
-            msg.view(n_requests, cfg.n_agents, *msg.shape[1:]), ok.view(n_requests, cfg.n_agents, -1)
+        n = emb.shape[0]
+        reps = -(-_MIN_ROWS // n)  # ceil
+        hist = emb[:, : cfg.context_len * cfg.transition_dim].repeat(reps, 1, 1)  # only the history is read
+        msg, ok = model.send_context(hist, step_valid.repeat(reps, 1))
+        ctx = model.receive_context(
+            msg.view(n_requests * reps, cfg.n_agents, *msg.shape[1:]), ok.view(n_requests * reps, cfg.n_agents, -1)
         )
+        assert ctx is not None  # the model has an aggregator
+        return ContextKV(ctx.k[:n], ctx.v[:n], ctx.ok[:n])
 
     def _package(
         self,
@@ -362,7 +373,7 @@ class _Search:
         discounts = self.config.discount ** torch.arange(
             self.n_steps + 1, device=self.agent.device, dtype=torch.float32
         )
-        logits = self.stepper.first_logits().repeat_interleave(w * e, dim=0)  # (G*W*E, V)
+        logits = self.stepper.first_logits(w * e)  # (G*W*E, V)
         rewards = torch.zeros(self.groups * w * e, self.n_steps + 1, device=logits.device)
         history: list[torch.Tensor] = []  # generated tokens per row, reordered with the beams
         ctx = self.ctx  # one per group: the aggregator shares it among the group's consecutive rows

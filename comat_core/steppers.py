@@ -75,9 +75,13 @@ class CachedStepper:
         values = torch.empty(cfg.n_layer, cfg.n_head, rows, capacity, self.hd, device=device, dtype=dtype)
         return keys, values  # never read past what was written: no need to clear
 
-    def first_logits(self) -> torch.Tensor:
-        """Logits after the prefix, one row per group (G, V)."""
-        return self.model.decode(self.last_emb, self.t0 - 1, self.ctx_groups)[:, 0]
+    def first_logits(self, rows: int) -> torch.Tensor:
+        """Logits after the prefix, ``rows`` identical rows per group (G * rows, V).
+
+        Decoded on every row rather than once per group: a product over so few rows as there are groups rounds
+        differently with their number, and a plan must not depend on what shares its batch.
+        """
+        return self.model.decode(self.last_emb.repeat_interleave(rows, dim=0), self.t0 - 1, self.ctx_groups)[:, 0]
 
     def select(self, index: torch.Tensor) -> None:
         """Keep expansions ``index`` (flat rows, W per group, groups in order) as the beams of the next step."""
@@ -176,15 +180,15 @@ class NaiveStepper:
         self.generated = torch.zeros(self.groups * rows, 0, dtype=torch.long, device=prefix.device)
         self.rows = rows
 
-    def _forward(self, seq: torch.Tensor, group: torch.Tensor, ctx: ContextKV | None) -> torch.Tensor:
+    def _forward(self, seq: torch.Tensor, group: torch.Tensor, ctx: ContextKV | None, rows: int = 1) -> torch.Tensor:
         model = self.model
         valid = model.token_valid(self.step_valid.index_select(0, group), seq.shape[1])
         emb = model.trunk(seq, self.agent_g.index_select(0, group), valid)
-        return model.decode(emb[:, -1:], seq.shape[1] - 1, ctx)[:, 0]
+        return model.decode(emb[:, -1:].repeat_interleave(rows, dim=0), seq.shape[1] - 1, ctx)[:, 0]
 
-    def first_logits(self) -> torch.Tensor:
+    def first_logits(self, rows: int) -> torch.Tensor:
         group = torch.arange(self.groups, device=self.prefix.device)
-        return self._forward(self.prefix, group, self.ctx_groups)
+        return self._forward(self.prefix, group, self.ctx_groups, rows)
 
     def select(self, index: torch.Tensor) -> None:
         self.generated = self.generated.index_select(0, index)

@@ -4,10 +4,10 @@ The server is a real ``comat-serve`` process on free ports; ``comat-eval`` plays
 over REST, over gRPC with one stream per agent (each in its own thread) and over gRPC unary, and the seeded
 protocol makes every transport, and the in-process planner, give the same returns for the same seeds.
 
-The server runs with ``--no-batching``: the planner's results are not bitwise independent of how many requests
-share a planner call (float rounding differs with the batch shape and can flip a near-tie in the beam), and the
-two agents' streamed requests are usually batched together while a joint request is planned alone. With one
-request per planner call every transport performs the same arithmetic, so equal seeds give equal returns.
+The server runs with ``--no-batching``. The planner keeps its products at least 16 rows tall so their rounding
+does not depend on what shares a planner call, but this test's beam of 4 searches fewer rows than that, and
+CPU kernels elsewhere may round differently. With one request per planner call every transport performs the
+same arithmetic, so equal seeds give equal returns on any machine.
 """
 
 from __future__ import annotations
