@@ -10,6 +10,7 @@ import numpy as np
 
 from comat_core.envs.base import MultiAgentEnv
 from comat_core.planner import Planner, PlannerConfig
+from comat_core.planning import step_seed
 from comat_core.request import AgentState
 
 
@@ -52,7 +53,8 @@ def run_planned_episode(env: MultiAgentEnv, planner: Planner, config: PlannerCon
     for t in range(limit):
         legal = env.legal_actions()
         agents = [h.state(obs[i], act_shape, None if legal is None else legal[i]) for i, h in enumerate(histories)]
-        step_cfg = config if config.seed is None else config.replace(seed=config.seed + t)
+        # The same per-step seeds as comat-eval's protocol, so both replay an episode alike.
+        step_cfg = config if config.seed is None else config.replace(seed=step_seed(config.seed, t))
         start = time.perf_counter()
         plan = planner.plan([agents], step_cfg)[0]
         result.plan_ms.append((time.perf_counter() - start) * 1e3)
