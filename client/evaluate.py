@@ -275,8 +275,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="grpc: one PlanStream per agent, each in its own thread; grpc-unary: one joint Plan per "
                      "step; rest: POST /v1/plan per step; local: in-process (default: grpc)")
     net.add_argument("--local", action="store_const", const="local", dest="transport", help="= --transport local")
-    net.add_argument("--url", help="REST base URL (rest, grpc-unary; default http://127.0.0.1:8000); with grpc "
-                     "it only adds the model's shape to the results")
+    net.add_argument("--url", help="REST base URL (rest; default http://127.0.0.1:8000); the gRPC transports read "
+                     "the model's shape from GetModel and need no REST")
     net.add_argument("--target", default="127.0.0.1:50051", help="gRPC host:port")
     net.add_argument("--port-file", type=Path, help="read the ports from comat-serve's --port-file (waits for it)")
     net.add_argument("--host", default="127.0.0.1", help="host for --port-file")
@@ -333,7 +333,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
         torch.set_num_threads(max(1, args.threads))
     resolve_endpoints(args)
-    if args.url is None and args.transport in ("rest", "grpc-unary"):
+    if args.url is None and args.transport == "rest":
         args.url = "http://127.0.0.1:8000"
     seeds = list(args.seeds) if args.seeds else list(range(args.episodes))
     with open_transport(args.transport, args.model, planner_overrides(args), url=args.url or "", target=args.target,

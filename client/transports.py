@@ -179,16 +179,22 @@ def describe_http(client: Any, ref: str) -> ModelInfo:
 
 
 def _describe_grpc(client: Any, ref: str, url: str, timeout: float) -> ModelInfo:
-    """Through REST when ``url`` is given (the config is there); else only name and version from gRPC."""
+    """Pin ``ref`` and read its shape from gRPC ``GetModel`` (from REST at ``url`` if the server sends none)."""
+    from comat_core.registry import parse_ref
+
+    name = parse_ref(ref).name
+    doc = client.model(name)
+    version = resolve_remote(doc, ref)
+    shape = next((v.get("shape") for v in doc["versions"] if int(v["version"]) == version), None)
+    if shape:
+        return ModelInfo(name, version, int(shape["n_agents"]), int(shape["context_len"]), int(shape["horizon"]),
+                         bool(shape["discrete"]))
     if url:
         from client.http import PlannerHttpClient
 
         with PlannerHttpClient(url, timeout=timeout) as http:
-            return describe_http(http, ref)
-    from comat_core.registry import parse_ref
-
-    name = parse_ref(ref).name
-    return ModelInfo(name, resolve_remote(client.model(name), ref))
+            return describe_http(http, f"{name}:{version}")
+    return ModelInfo(name, version)
 
 
 class _JointRemote(Transport):
@@ -237,8 +243,8 @@ class HttpTransport(_JointRemote):
 class GrpcUnaryTransport(_JointRemote):
     """The unary ``Plan`` RPC per step through :class:`client.grpc.PlannerGrpcClient`.
 
-    A joint request carries each agent's history, so this transport needs the model's ``context_len``: it
-    reads it through the same server's REST endpoint (``url``).
+    A joint request carries each agent's history, so this transport needs the model's ``context_len``: it reads
+    it from ``GetModel`` (or from the REST model endpoint when ``url`` is given).
     """
 
     name = "grpc-unary"
@@ -248,8 +254,6 @@ class GrpcUnaryTransport(_JointRemote):
         super().__init__(model, planner)
         from client.grpc import PlannerGrpcClient
 
-        if not url:
-            raise InvalidRequest("--url: grpc-unary reads the model's context_len from the server's REST API", "url")
         self.timeout = timeout
         self.client = PlannerGrpcClient(target)
         self.info = _describe_grpc(self.client, model, url, timeout)

@@ -165,9 +165,21 @@ def test_list_and_get_models(client: PlannerGrpcClient, registry: Registry) -> N
     assert models["tiny"]["latest_version"] == 1 and models["tiny"]["aliases"] == {"default": 1}
     detail = client.model("tiny4")
     assert [v["version"] for v in detail["versions"]] == [1]
+    shape = detail["versions"][0].pop("shape")
     assert detail["versions"][0] == registry.resolve("tiny4:1").to_dict()
+    cfg = registry.load("tiny4:1").config
+    assert shape == {"n_agents": 4, "obs_dim": cfg.obs_dim, "act_dim": cfg.act_dim, "n_actions": 0,
+                     "discrete": False, "context_len": cfg.context_len, "horizon": cfg.horizon}
     with pytest.raises(ModelNotFound):
         client.model("nope")
+
+
+def test_a_grpc_client_learns_the_model_shape_without_rest(client: PlannerGrpcClient, registry: Registry) -> None:
+    from client.transports import _describe_grpc
+
+    info = _describe_grpc(client, "tiny", "", 5.0)
+    cfg = registry.load("tiny:1").config
+    assert (info.ref, info.n_agents, info.context_len, info.horizon) == ("tiny:1", 2, cfg.context_len, cfg.horizon)
 
 
 def test_a_burst_of_concurrent_plans_loses_nothing(server: GrpcTestServer, client: PlannerGrpcClient) -> None:

@@ -172,8 +172,17 @@ def model_summary(summary: ModelSummary) -> pb.ModelSummary:
     )
 
 
-def model_version(version: ModelVersion) -> pb.ModelVersionInfo:
-    return pb.ModelVersionInfo(**version.to_dict())
+def model_version(version: ModelVersion, manifest: Mapping[str, Any] | None = None) -> pb.ModelVersionInfo:
+    """A version as a message; with its ``manifest``, the shapes a client builds requests with."""
+    msg = pb.ModelVersionInfo(**version.to_dict())
+    if manifest is not None:
+        cfg, spec = manifest["model_config"], manifest["env_spec"]
+        msg.shape.CopyFrom(pb.ModelShape(
+            n_agents=int(cfg["n_agents"]), obs_dim=int(cfg["obs_dim"]), act_dim=int(cfg["act_dim"]),
+            n_actions=int(cfg.get("n_actions") or 0), discrete=spec.get("action_kind") == "discrete",
+            context_len=int(cfg["context_len"]), horizon=int(cfg["horizon"]),
+        ))
+    return msg
 
 
 # -- client side: arguments in, dicts out --
@@ -298,4 +307,9 @@ def version_dict(msg: pb.ModelVersionInfo) -> dict[str, Any]:
         "aliases": list(msg.aliases),
         "tags": dict(msg.tags),
         "metrics": dict(msg.metrics),
+        "shape": {
+            "n_agents": msg.shape.n_agents, "obs_dim": msg.shape.obs_dim, "act_dim": msg.shape.act_dim,
+            "n_actions": msg.shape.n_actions, "discrete": msg.shape.discrete,
+            "context_len": msg.shape.context_len, "horizon": msg.shape.horizon,
+        } if msg.HasField("shape") else None,
     }

@@ -101,10 +101,14 @@ class PlannerServicer(pb_grpc.PlannerServicer):
 
     async def GetModel(self, request: pb.GetModelRequest, context: grpc.aio.ServicerContext) -> pb.GetModelResponse:
         """One model name's versions (oldest first) and aliases, like REST; NOT_FOUND if it has none."""
+        registry = self.service.registry
+
+        def read() -> list[pb.ModelVersionInfo]:
+            return [convert.model_version(v, registry.manifest(v.ref)) for v in registry.versions(request.name)]
+
         try:
-            versions = await asyncio.to_thread(self.service.registry.versions, request.name)
+            versions = await asyncio.to_thread(read)
         except ComatError as exc:
             await abort(context, exc)
         aliases = {a: v.version for v in versions for a in v.aliases}
-        return pb.GetModelResponse(name=request.name, versions=[convert.model_version(v) for v in versions],
-                                   aliases=aliases)
+        return pb.GetModelResponse(name=request.name, versions=versions, aliases=aliases)

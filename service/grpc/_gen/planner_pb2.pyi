@@ -241,7 +241,7 @@ class GetModelResponse(_message.Message):
     def __init__(self, name: _Optional[str] = ..., versions: _Optional[_Iterable[_Union[ModelVersionInfo, _Mapping]]] = ..., aliases: _Optional[_Mapping[str, int]] = ...) -> None: ...
 
 class ModelVersionInfo(_message.Message):
-    __slots__ = ("name", "version", "weights_sha256", "manifest_sha256", "weights_size", "created_at", "aliases", "tags", "metrics")
+    __slots__ = ("name", "version", "weights_sha256", "manifest_sha256", "weights_size", "created_at", "aliases", "tags", "metrics", "shape")
     class TagsEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -265,6 +265,7 @@ class ModelVersionInfo(_message.Message):
     ALIASES_FIELD_NUMBER: _ClassVar[int]
     TAGS_FIELD_NUMBER: _ClassVar[int]
     METRICS_FIELD_NUMBER: _ClassVar[int]
+    SHAPE_FIELD_NUMBER: _ClassVar[int]
     name: str
     version: int
     weights_sha256: str
@@ -274,4 +275,23 @@ class ModelVersionInfo(_message.Message):
     aliases: _containers.RepeatedScalarFieldContainer[str]
     tags: _containers.ScalarMap[str, str]
     metrics: _containers.ScalarMap[str, float]
-    def __init__(self, name: _Optional[str] = ..., version: _Optional[int] = ..., weights_sha256: _Optional[str] = ..., manifest_sha256: _Optional[str] = ..., weights_size: _Optional[int] = ..., created_at: _Optional[float] = ..., aliases: _Optional[_Iterable[str]] = ..., tags: _Optional[_Mapping[str, str]] = ..., metrics: _Optional[_Mapping[str, float]] = ...) -> None: ...
+    shape: ModelShape
+    def __init__(self, name: _Optional[str] = ..., version: _Optional[int] = ..., weights_sha256: _Optional[str] = ..., manifest_sha256: _Optional[str] = ..., weights_size: _Optional[int] = ..., created_at: _Optional[float] = ..., aliases: _Optional[_Iterable[str]] = ..., tags: _Optional[_Mapping[str, str]] = ..., metrics: _Optional[_Mapping[str, float]] = ..., shape: _Optional[_Union[ModelShape, _Mapping]] = ...) -> None: ...
+
+class ModelShape(_message.Message):
+    __slots__ = ("n_agents", "obs_dim", "act_dim", "n_actions", "discrete", "context_len", "horizon")
+    N_AGENTS_FIELD_NUMBER: _ClassVar[int]
+    OBS_DIM_FIELD_NUMBER: _ClassVar[int]
+    ACT_DIM_FIELD_NUMBER: _ClassVar[int]
+    N_ACTIONS_FIELD_NUMBER: _ClassVar[int]
+    DISCRETE_FIELD_NUMBER: _ClassVar[int]
+    CONTEXT_LEN_FIELD_NUMBER: _ClassVar[int]
+    HORIZON_FIELD_NUMBER: _ClassVar[int]
+    n_agents: int
+    obs_dim: int
+    act_dim: int
+    n_actions: int
+    discrete: bool
+    context_len: int
+    horizon: int
+    def __init__(self, n_agents: _Optional[int] = ..., obs_dim: _Optional[int] = ..., act_dim: _Optional[int] = ..., n_actions: _Optional[int] = ..., discrete: _Optional[bool] = ..., context_len: _Optional[int] = ..., horizon: _Optional[int] = ...) -> None: ...
