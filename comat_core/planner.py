@@ -157,19 +157,16 @@ class Planner:
         step_valid = rows.step_valid.to(self.device)
         agent = rows.agent.to(self.device)
         emb, cache = model.prefix(prefix, agent, step_valid, capacity=prefix.shape[1])
-        ctx = self._contexts(model, emb, step_valid, len(requests))
-        sel = torch.as_tensor(planned, device=self.device)
+        ctx = self._contexts(model, emb, step_valid, len(requests))  # from every agent, planned or not
+        legal = rows.legal.to(self.device) if rows.legal is not None else None
+        part = _Part(model, self.centers, prefix, agent, step_valid, emb, cache, ctx, legal, config, None)
         if len(planned) < prefix.shape[0]:
-            prefix, agent, step_valid = prefix[sel], agent[sel], step_valid[sel]
-            emb, cache = emb[sel], KVCache([k[sel] for k in cache.k], [v[sel] for v in cache.v], cache.key_ok[sel])
-            ctx = ctx.select(sel) if ctx is not None else None
-        legal = rows.legal[planned].to(self.device) if rows.legal is not None else None
-        uniforms = self._uniforms(config, requests, planned, rows.n_agents, seeds)
+            part = part.select(torch.as_tensor(planned, device=self.device))
+        part.uniforms = self._uniforms(config, requests, planned, rows.n_agents, seeds)
         t1 = time.perf_counter()
-        part = _Part(model, self.centers, prefix, agent, step_valid, emb, cache, ctx, legal, config, uniforms)
         actions, returns, traj = self._search(part)
         t2 = time.perf_counter()
-        plans = self._package(actions, returns, traj, agent, [p // rows.n_agents for p in planned], len(requests))
+        plans = self._package(actions, returns, traj, part.agent, [p // rows.n_agents for p in planned], len(requests))
         timings = {"prepare_s": t1 - t0, "search_s": t2 - t1, "total_s": time.perf_counter() - t0}
         return [JointPlan(agents=p, timings=timings) for p in plans]
 
@@ -287,21 +284,22 @@ class _Part:
     config: PlannerConfig
     uniforms: torch.Tensor | None
 
-    def run(self, index: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
-        if index is None:
-            search = _Search(self.model, self.centers, self.prefix, self.agent, self.step_valid,
-                             (self.emb, self.cache), self.ctx, self.legal, self.config, self.uniforms)
-            return search.run()
-        cache = KVCache([k[index] for k in self.cache.k], [v[index] for v in self.cache.v], self.cache.key_ok[index])
+    def select(self, index: torch.Tensor) -> _Part:
+        """The part of groups ``index``."""
         uniforms = None
-        if self.uniforms is not None:  # (draws, G * W * E): this part's groups' columns
+        if self.uniforms is not None:  # (draws, G * W * E): these groups' columns
             draws = self.uniforms.view(self.uniforms.shape[0], self.prefix.shape[0], -1)
             uniforms = draws[:, index].reshape(draws.shape[0], -1)
-        search = _Search(
+        return _Part(
             self.model, self.centers, self.prefix[index], self.agent[index], self.step_valid[index],
-            (self.emb[index], cache), self.ctx.select(index) if self.ctx is not None else None,
+            self.emb[index], self.cache.select(index), self.ctx.select(index) if self.ctx is not None else None,
             self.legal[index] if self.legal is not None else None, self.config, uniforms,
         )
+
+    def run(self, index: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        part = self if index is None else self.select(index)
+        search = _Search(part.model, part.centers, part.prefix, part.agent, part.step_valid, (part.emb, part.cache),
+                         part.ctx, part.legal, part.config, part.uniforms)
         return search.run()
 
 

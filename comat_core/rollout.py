@@ -53,7 +53,7 @@ def run_planned_episode(env: MultiAgentEnv, planner: Planner, config: PlannerCon
     for t in range(limit):
         legal = env.legal_actions()
         agents = [h.state(obs[i], act_shape, None if legal is None else legal[i]) for i, h in enumerate(histories)]
-        # The same per-step seeds as comat-eval's protocol, so both replay an episode alike.
+        # Step t of a seeded episode is seeded step_seed(seed, t), as a streaming session's steps are.
         step_cfg = config if config.seed is None else config.replace(seed=step_seed(config.seed, t))
         start = time.perf_counter()
         plan = planner.plan([agents], step_cfg)[0]

@@ -52,6 +52,10 @@ class KVCache:
     def capacity(self) -> int:
         return int(self.key_ok.shape[1])
 
+    def select(self, index: torch.Tensor) -> KVCache:
+        """The cache of rows ``index`` (a copy), at the same length."""
+        return KVCache([k[index] for k in self.k], [v[index] for v in self.v], self.key_ok[index], self.length)
+
 
 class CausalSelfAttention(nn.Module):
     def __init__(self, config: ModelConfig) -> None:
