@@ -62,7 +62,7 @@ class CachedStepper:
         self.exp_keys, self.exp_values = self._buffers(self.beams * expand_by, cfg.act_dim + 2, dtype, dev)
         self.exp_ok = torch.zeros(cfg.act_dim + 2, dtype=torch.bool, device=dev)
         self.exp_len = 0
-        self.expanding = expand_by > 1 or rows > 0
+        self.expanding = True  # a search starts with its first step's action tokens
         self.agent_g = agent
         self.rows = rows
         self.scale = 1.0 / math.sqrt(self.hd)
@@ -87,13 +87,11 @@ class CachedStepper:
         """Keep expansions ``index`` (flat rows, W per group, groups in order) as the beams of the next step."""
         n, m = self.beam_len, self.exp_len
         parent = torch.div(index, self.e, rounding_mode="floor")  # the beam each kept expansion came from
-        for src, exp, dst in ((self.beam_keys, self.exp_keys, self.spare_keys),
-                              (self.beam_values, self.exp_values, self.spare_values)):
+        # The position axis: last for the transposed keys, second to last for the values.
+        for src, exp, dst, axis in ((self.beam_keys, self.exp_keys, self.spare_keys, -1),
+                                    (self.beam_values, self.exp_values, self.spare_values, -2)):
             if n:
-                dst.narrow(-1 if dst is self.spare_keys else -2, 0, n).copy_(
-                    src.narrow(-1 if src is self.beam_keys else -2, 0, n).index_select(2, parent)
-                )
-            axis = -1 if dst is self.spare_keys else -2
+                dst.narrow(axis, 0, n).copy_(src.narrow(axis, 0, n).index_select(2, parent))
             dst.narrow(axis, n, m).copy_(exp.narrow(axis, 0, m).index_select(2, index))
         self.beam_keys, self.spare_keys = self.spare_keys, self.beam_keys
         self.beam_values, self.spare_values = self.spare_values, self.beam_values
