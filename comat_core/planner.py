@@ -27,7 +27,8 @@ from comat_core.errors import InvalidRequest
 from comat_core.model import COMAT, ContextKV, KVCache
 from comat_core.request import AgentState, encode_rows
 from comat_core.sampling import expectation, sample
-from comat_core.steppers import CachedStepper, NaiveStepper
+from comat_core import kernels
+from comat_core.steppers import CachedStepper, KernelStepper, NaiveStepper
 
 Mode = Literal["beam", "greedy", "naive"]
 
@@ -109,9 +110,19 @@ class JointPlan:
 class Planner:
     """Plans with one loaded model. Thread-compatible: one search at a time per instance."""
 
-    def __init__(self, loaded: LoadedModel, device: str | torch.device | None = None, workers: int = 1) -> None:
+    def __init__(
+        self,
+        loaded: LoadedModel,
+        device: str | torch.device | None = None,
+        workers: int = 1,
+        native: bool | None = None,
+    ) -> None:
         """``workers`` > 1 searches the agents of a call in that many threads (on CPU, with one torch thread
-        each, this uses several cores better than intra-op threads do on these small products)."""
+        each, this uses several cores better than intra-op threads do on these small products).
+
+        ``native``: run the cached search's attention in the native CPU kernels (:mod:`comat_core.kernels`);
+        None uses them on CPU wherever they load, False never (the pure-torch stepper), True requires them.
+        """
         if workers < 1:
             raise ValueError(f"workers must be >= 1, got {workers}")
         self.workers = workers
@@ -121,6 +132,9 @@ class Planner:
         self.model = loaded.model.to(self.device).eval().requires_grad_(False)  # serving never needs gradients
         self._bf16: COMAT | None = None
         cfg = self.model.config
+        if native and (self.device.type != "cpu" or kernels.load() is None):
+            raise RuntimeError(f"native kernels requested but unavailable: {kernels.status()} on {self.device}")
+        self.native = self.device.type == "cpu" and native is not False and kernels.load() is not None
         centers = np.zeros((cfg.n_agents, cfg.transition_dim, cfg.vocab_size))
         centers[:, :, : loaded.tokenizer.n_bins] = loaded.tokenizer.centers
         self.centers = torch.as_tensor(centers, dtype=torch.float32, device=self.device)  # (A, C, V)
@@ -159,7 +173,7 @@ class Planner:
         emb, cache = model.prefix(prefix, agent, step_valid, capacity=prefix.shape[1])
         ctx = self._contexts(model, emb, step_valid, len(requests))  # from every agent, planned or not
         legal = rows.legal.to(self.device) if rows.legal is not None else None
-        part = _Part(model, self.centers, prefix, agent, step_valid, emb, cache, ctx, legal, config, None)
+        part = _Part(model, self.centers, prefix, agent, step_valid, emb, cache, ctx, legal, config, None, self.native)
         if len(planned) < prefix.shape[0]:
             part = part.select(torch.as_tensor(planned, device=self.device))
         part.uniforms = self._uniforms(config, requests, planned, rows.n_agents, seeds)
@@ -283,6 +297,7 @@ class _Part:
     legal: torch.Tensor | None
     config: PlannerConfig
     uniforms: torch.Tensor | None
+    native: bool = False
 
     def select(self, index: torch.Tensor) -> _Part:
         """The part of groups ``index``."""
@@ -293,13 +308,13 @@ class _Part:
         return _Part(
             self.model, self.centers, self.prefix[index], self.agent[index], self.step_valid[index],
             self.emb[index], self.cache.select(index), self.ctx.select(index) if self.ctx is not None else None,
-            self.legal[index] if self.legal is not None else None, self.config, uniforms,
+            self.legal[index] if self.legal is not None else None, self.config, uniforms, self.native,
         )
 
     def run(self, index: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
         part = self if index is None else self.select(index)
         search = _Search(part.model, part.centers, part.prefix, part.agent, part.step_valid, (part.emb, part.cache),
-                         part.ctx, part.legal, part.config, part.uniforms)
+                         part.ctx, part.legal, part.config, part.uniforms, part.native)
         return search.run()
 
 
@@ -318,6 +333,7 @@ class _Search:
         legal: torch.Tensor | None,
         config: PlannerConfig,
         uniforms: torch.Tensor | None,
+        native: bool = False,
     ) -> None:
         self.model, self.centers, self.agent, self.ctx, self.legal = model, centers, agent, ctx, legal
         self.config, self.uniforms, self.n_draws = config, uniforms, 0
@@ -328,7 +344,9 @@ class _Search:
         self.expand_by = 1 if greedy else config.n_expand
         self.n_steps = 1 if greedy else config.horizon + 1
         max_new = self.n_steps * self.cfg.transition_dim - self.cfg.obs_dim
-        stepper = NaiveStepper if config.mode == "naive" else CachedStepper
+        stepper: type[CachedStepper | KernelStepper | NaiveStepper] = (
+            NaiveStepper if config.mode == "naive" else KernelStepper if native else CachedStepper
+        )
         self.stepper = stepper(
             model, prefix, agent, step_valid, encoded, ctx, self.width * self.expand_by, max_new, self.expand_by
         )

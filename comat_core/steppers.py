@@ -13,7 +13,9 @@ import math
 from typing import cast
 
 import torch
+import torch.nn.functional as F
 
+from comat_core import kernels
 from comat_core.model import COMAT, ContextKV, KVCache
 from comat_core.model.transformer import Block
 
@@ -201,3 +203,205 @@ class NaiveStepper:
         group = torch.arange(self.groups, device=tokens.device).repeat_interleave(self.rows)
         seq = torch.cat([self.prefix.index_select(0, group), self.generated], dim=1)
         return self._forward(seq, group, ctx)
+
+
+class KernelStepper:
+    """The cached search with each layer's incremental attention in one native call (CPU, see ``kernels``).
+
+    Same cache levels as :class:`CachedStepper` (prefix per group, completed steps per beam, the current step per
+    expansion), in the kernel's layouts: prefix keys transposed and padded to the kernel's block, the rest
+    position-major, all fp32. Per token and layer the torch side is only the layer norms, the linear layers and
+    the residual adds; attention (and the context aggregator's attention) never leaves the kernel, which writes
+    the new keys/values itself. Results equal :class:`CachedStepper`'s up to float rounding.
+    """
+
+    _BLOCK = 16  # the kernel's position block (BLOCK in step_attention.c)
+
+    def __init__(
+        self,
+        model: COMAT,
+        prefix: torch.Tensor,
+        agent: torch.Tensor,
+        step_valid: torch.Tensor,
+        encoded: tuple[torch.Tensor, KVCache],
+        ctx: ContextKV | None,
+        rows: int,
+        max_new: int,
+        expand_by: int = 1,
+    ) -> None:
+        lib = kernels.load()
+        if lib is None or prefix.device.type != "cpu":
+            raise RuntimeError(f"native kernels unavailable ({kernels.status()}) or not on CPU")
+        self.lib = lib
+        cfg = model.config
+        self.model, self.ctx_groups = model, ctx
+        self.groups, self.t0 = prefix.shape
+        self.heads, self.hd, self.d = cfg.n_head, cfg.n_embd // cfg.n_head, cfg.n_embd
+        self.bf16 = int(model.pos_emb.dtype == torch.bfloat16)
+        if model.pos_emb.dtype not in (torch.float32, torch.bfloat16):
+            raise ValueError(f"native kernels take fp32 or bf16 models, got {model.pos_emb.dtype}")
+        self.scale = 1.0 / math.sqrt(self.hd)
+        emb, cache = encoded
+        self.last_emb = emb[:, -1:]  # (G, 1, D)
+        g, h, hd, t0 = self.groups, self.heads, self.hd, self.t0
+        self.cap_p = -(-t0 // self._BLOCK) * self._BLOCK
+        self.pk = torch.zeros(cfg.n_layer, g, h, hd, self.cap_p)  # transposed, padded
+        self.pv = torch.zeros(cfg.n_layer, g, h, self.cap_p, hd)
+        for i in range(cfg.n_layer):
+            self.pk[i, ..., :t0] = cache.k[i][:, :, :t0].transpose(-1, -2)
+            self.pv[i, :, :, :t0] = cache.v[i][:, :, :t0]
+        self.p_bias = torch.full((g, self.cap_p), float("-inf"))
+        self.p_bias[:, :t0].masked_fill_(cache.key_ok[:, :t0], 0.0)
+        # Generated tokens are valid; only reward-to-go positions are never attended. Window position p's bias.
+        cols = torch.arange(cfg.block_size + 1) % cfg.transition_dim
+        self.pos_bias = torch.zeros(cfg.block_size + 1).masked_fill_(model.is_rtg.cpu()[cols], float("-inf"))
+        self.bias_ptr = self.pos_bias.data_ptr()
+        self.e = expand_by
+        self.beams = g * rows // expand_by
+        self.cap_b, self.cap_e = max_new, cfg.act_dim + 2
+        self.beam_kv = self._buffers(self.beams, self.cap_b)
+        self.spare_kv = self._buffers(self.beams, self.cap_b)
+        self.exp_kv = self._buffers(self.beams * expand_by, self.cap_e)
+        self.beam_len = self.exp_len = 0
+        self.expanding = True  # a search starts with its first step's action tokens
+        self.agent_g = agent
+        self.rows = rows
+        self._out: dict[int, torch.Tensor] = {}
+        self._ids: dict[int, torch.Tensor] = {}
+        self._ctx = self._prepare_context(ctx)
+        self._weights = self._layer_weights()
+        self._ptrs()
+
+    def _buffers(self, rows: int, capacity: int) -> tuple[torch.Tensor, torch.Tensor]:
+        cfg = self.model.config
+        shape = (cfg.n_layer, rows, self.heads, capacity, self.hd)
+        return torch.empty(shape), torch.empty(shape)  # never read past what was written
+
+    def _prepare_context(self, ctx: ContextKV | None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, int] | None:
+        if ctx is None or self.model.aggregator is None:
+            return None
+        g, h, k, hd = ctx.k.shape
+        cap = max(1, -(-k // self._BLOCK)) * self._BLOCK
+        ck = torch.zeros(g, h, hd, cap)
+        ck[..., :k] = ctx.k.float().transpose(-1, -2)
+        cv = torch.zeros(g, h, cap, hd)
+        cv[:, :, :k] = ctx.v.float()
+        bias = torch.full((g, cap), float("-inf"))
+        bias[:, :k].masked_fill_(ctx.ok, 0.0)
+        return ck, cv, bias, k
+
+    def _layer_weights(self) -> list[tuple[torch.Tensor, ...]]:
+        out = []
+        for blk in self.model.blocks:
+            b = cast(Block, blk)
+            out.append((b.ln_1.weight, b.ln_1.bias, b.attn.qkv.weight, b.attn.qkv.bias, b.attn.proj.weight,
+                        b.attn.proj.bias, b.ln_2.weight, b.ln_2.bias, b.mlp.fc.weight, b.mlp.fc.bias,
+                        b.mlp.proj.weight, b.mlp.proj.bias))
+        return out
+
+    def _ptrs(self) -> None:
+        """Raw addresses of every layer's buffers (they change only when ``select`` swaps the beam buffers)."""
+        layer = range(self.model.config.n_layer)
+        self.p_ptr = [(self.pk[i].data_ptr(), self.pv[i].data_ptr()) for i in layer]
+        self.b_ptr = [(self.beam_kv[0][i].data_ptr(), self.beam_kv[1][i].data_ptr()) for i in layer]
+        self.e_ptr = [(self.exp_kv[0][i].data_ptr(), self.exp_kv[1][i].data_ptr()) for i in layer]
+
+    first_logits = CachedStepper.first_logits
+
+    def select(self, index: torch.Tensor) -> None:
+        """Keep expansions ``index`` (flat rows, W per group, groups in order) as the beams of the next step."""
+        n, m = self.beam_len, self.exp_len
+        index = index.contiguous()
+        parent = torch.div(index, self.e, rounding_mode="floor")  # the beam each kept expansion came from
+        cfg, k = self.model.config, index.numel()
+        for src, exp, dst in zip(self.beam_kv, self.exp_kv, self.spare_kv, strict=True):  # keys, then values
+            for rows_from, part, cap, at, length in ((parent, src, self.cap_b, 0, n), (index, exp, self.cap_e, n, m)):
+                if length and self.lib.gather(
+                    dst.data_ptr(), part.data_ptr(), rows_from.data_ptr(), k, cfg.n_layer, self.heads, self.hd,
+                    part.shape[1], cap, dst.shape[1], self.cap_b, at, length,
+                ):
+                    raise RuntimeError("gather rejected its sizes")
+        self.beam_kv, self.spare_kv = self.spare_kv, self.beam_kv
+        self.beam_len, self.exp_len = n + m, 0
+        self.expanding, self.rows = False, index.numel() // self.groups
+        self._ptrs()
+
+    def expand(self) -> None:
+        """Start a new step: every beam becomes E expansion rows (nothing is copied)."""
+        self.expanding, self.rows = True, self.rows * self.e
+
+    def _row_ids(self, n: int) -> torch.Tensor:
+        """(C, N): the embedding row of column c for each current row, before adding the token."""
+        ids = self._ids.get(n)
+        if ids is None:
+            cfg = self.model.config
+            agent = self.agent_g.repeat_interleave(n // self.groups)
+            cols = torch.arange(cfg.transition_dim)
+            ids = self._ids[n] = (agent[None, :] * cfg.transition_dim + cols[:, None]) * cfg.vocab_size
+        return ids
+
+    def _buffer(self, n: int) -> torch.Tensor:
+        out = self._out.get(n)
+        if out is None:
+            out = self._out[n] = torch.empty(n, self.d, dtype=self.model.pos_emb.dtype)
+        return out
+
+    def step(self, tokens: torch.Tensor, pos: int, ctx: ContextKV | None) -> torch.Tensor:
+        """Append one token per row (N,) at window position ``pos``; returns next-token logits (N, V)."""
+        model, cfg, d = self.model, self.model.config, self.d
+        n = tokens.shape[0]
+        col = pos % cfg.transition_dim
+        if col == cfg.transition_dim - 1:
+            tokens = torch.zeros_like(tokens)  # reward-to-go inputs are placeholders
+        x = F.embedding(self._row_ids(n)[col] + tokens, model.tok_emb.weight) + model.pos_emb[0, pos]  # (N, D)
+        if self.expanding:
+            self.exp_len += 1
+        else:
+            self.beam_len += 1
+        nb, ne = self.beam_len, self.exp_len if self.expanding else 0
+        e = self.e if self.expanding else 1
+        b_bias = self.bias_ptr + 4 * self.t0  # fp32 addresses: the biases of window positions t0.. and t0 + nb..
+        e_bias = self.bias_ptr + 4 * (self.t0 + nb)
+        y = self._buffer(n)
+        y_ptr = y.data_ptr()
+        for i, (ln1_w, ln1_b, qkv_w, qkv_b, pj_w, pj_b, ln2_w, ln2_b, fc_w, fc_b, fc2_w, fc2_b) in enumerate(
+            self._weights
+        ):
+            qkv = F.linear(F.layer_norm(x, (d,), ln1_w, ln1_b), qkv_w, qkv_b)  # (N, 3D)
+            rc = self.lib.step_attention(
+                n, self.heads, self.hd, self.rows, e, self.bf16, self.bf16, qkv.data_ptr(), y_ptr,
+                *self.p_ptr[i], self.p_bias.data_ptr(), self.t0, self.cap_p,
+                *self.b_ptr[i], b_bias, nb, self.cap_b, *self.e_ptr[i], e_bias, ne, self.cap_e,
+                int(self.expanding), self.scale,
+            )
+            if rc:
+                raise RuntimeError("step_attention rejected its sizes")
+            x = x + F.linear(y, pj_w, pj_b)
+            x = x + F.linear(F.gelu(F.linear(F.layer_norm(x, (d,), ln2_w, ln2_b), fc_w, fc_b)), fc2_w, fc2_b)
+        return self._decode(F.layer_norm(x, (d,), model.ln_f.weight, model.ln_f.bias), col)
+
+    def _decode(self, emb: torch.Tensor, col: int) -> torch.Tensor:
+        """``model.decode`` for one token per row (N, D) at column ``col`` -> logits (N, V)."""
+        model, d = self.model, self.d
+        agg = model.aggregator
+        if agg is not None and self._ctx is not None:
+            ck, cv, bias, k = self._ctx
+            n = emb.shape[0]
+            qkv = F.linear(F.layer_norm(emb, (d,), agg.ln.weight, agg.ln.bias), agg.qkv.weight, agg.qkv.bias)
+            y = self._buffer(n)
+            rc = self.lib.context_attention(
+                n, self.heads, self.hd, self.rows, self.bf16, self.bf16, qkv.data_ptr(), y.data_ptr(),
+                ck.data_ptr(), cv.data_ptr(), bias.data_ptr(), k, ck.shape[-1], self.scale,
+            )
+            if rc:
+                raise RuntimeError("context_attention rejected its sizes")
+            emb = emb + F.linear(y, agg.proj.weight, agg.proj.bias)
+        h = F.gelu(F.linear(F.layer_norm(emb, (d,), model.dec_ln.weight, model.dec_ln.bias),
+                            model.dec_fc.weight, model.dec_fc.bias))
+        return torch.addmm(self._head_bias(col), h, model.head_w[col])
+
+    def _head_bias(self, col: int) -> torch.Tensor:
+        """Head ``col``'s bias with the values it cannot predict at -inf (the decoder's mask, folded in)."""
+        if not hasattr(self, "_masked_bias"):
+            self._masked_bias = self.model.head_b.masked_fill(~self.model.head_mask, float("-inf"))
+        return self._masked_bias[col]

@@ -1,0 +1,125 @@
+"""Native CPU kernels of the planner, compiled on first use with the machine's C compiler.
+
+The beam search's attention is hundreds of tiny per-beam products per token; as torch ops each is a dispatch
+and a batched-matmul launch. ``step_attention.c`` does one layer's incremental attention (and the context
+aggregator's) for every row in one call, with no allocation and the GIL released, so the agents of a plan can
+be searched in parallel threads. The linear layers stay in torch (oneDNN, AMX for bf16 where the CPU has it).
+
+The library is built with ``$CC`` (default ``cc``) for this CPU (``-march=native``) into a cache directory
+(``$COMAT_KERNEL_CACHE``, else ``$XDG_CACHE_HOME/comat/kernels`` or ``~/.cache/comat/kernels``) named by a hash
+of the source, the flags and the CPU, so a second process loads it at once. Where there is no compiler, or with
+``COMAT_KERNELS=off``, :func:`load` returns None and the planner uses its pure-torch stepper (same results up to
+float rounding); :func:`status` says why.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+
+_SOURCE = Path(__file__).with_name("step_attention.c")
+_FLAGS = ["-O3", "-march=native", "-ffp-contract=fast", "-fopenmp-simd", "-fno-math-errno", "-fPIC", "-shared", "-std=c11"]
+_lock = threading.Lock()
+_state: dict[str, object] = {}
+
+_p, _i, _f = ctypes.c_void_p, ctypes.c_int, ctypes.c_float
+_STEP_ARGS = [_i] * 7 + [_p] * 5 + [_i, _i] + [_p] * 3 + [_i, _i] + [_p] * 3 + [_i, _i, _i, _f]
+_CONTEXT_ARGS = [_i] * 6 + [_p] * 5 + [_i, _i, _f]
+_GATHER_ARGS = [_p, _p, _p] + [_i] * 10
+
+
+@dataclass(frozen=True)
+class Kernels:
+    """The loaded library's entry points (ctypes functions; each releases the GIL while it runs)."""
+
+    step_attention: ctypes._CFuncPtr
+    context_attention: ctypes._CFuncPtr
+    gather: ctypes._CFuncPtr
+    path: Path
+
+
+def _cpu_id() -> str:
+    try:
+        info = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return platform.processor()
+    lines = [ln for ln in info.splitlines() if ln.startswith(("model name", "flags"))]
+    return "\n".join(sorted(set(lines)))
+
+
+def cache_dir() -> Path:
+    if os.environ.get("COMAT_KERNEL_CACHE"):
+        return Path(os.environ["COMAT_KERNEL_CACHE"])
+    root = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(root) / "comat" / "kernels"
+
+
+def _build(compiler: str) -> Path:
+    source = _SOURCE.read_bytes()
+    key = hashlib.sha256(b"\0".join([source, " ".join(_FLAGS).encode(), compiler.encode(), _cpu_id().encode()]))
+    out = cache_dir() / f"step_attention-{key.hexdigest()[:16]}.so"
+    if out.exists():
+        return out
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(suffix=".so", dir=out.parent)
+    os.close(fd)
+    try:
+        proc = subprocess.run([compiler, *_FLAGS, str(_SOURCE), "-o", tmp, "-lm"], capture_output=True, text=True)
+        if proc.returncode != 0:
+            raise RuntimeError(f"{compiler} failed: {proc.stderr.strip()[-2000:]}")
+        os.replace(tmp, out)  # atomic: a concurrent builder loads either file, never a partial one
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return out
+
+
+def _open(path: Path) -> Kernels:
+    lib = ctypes.CDLL(str(path))
+    step, context, gather = lib.comat_step_attention, lib.comat_context_attention, lib.comat_gather
+    step.argtypes, step.restype = _STEP_ARGS, ctypes.c_int
+    context.argtypes, context.restype = _CONTEXT_ARGS, ctypes.c_int
+    gather.argtypes, gather.restype = _GATHER_ARGS, ctypes.c_int
+    return Kernels(step, context, gather, path)
+
+
+def load() -> Kernels | None:
+    """The kernels, built if needed (once per process); None where they cannot be (see :func:`status`)."""
+    with _lock:
+        if "kernels" in _state:
+            return _state["kernels"]  # type: ignore[return-value]
+        kernels: Kernels | None = None
+        if os.environ.get("COMAT_KERNELS", "auto").lower() in ("0", "off", "false", "no"):
+            _state["reason"] = "disabled by COMAT_KERNELS"
+        else:
+            compiler = os.environ.get("CC", "cc")
+            if shutil.which(compiler) is None:
+                _state["reason"] = f"no C compiler ({compiler!r} not found; set CC)"
+            else:
+                try:
+                    kernels = _open(_build(compiler))
+                    _state["reason"] = f"loaded {kernels.path.name}"
+                except (OSError, RuntimeError) as exc:
+                    _state["reason"] = f"build failed: {exc}"
+        _state["kernels"] = kernels
+        return kernels
+
+
+def status() -> str:
+    """Why :func:`load` gave what it gave ('loaded …', 'disabled …', 'no C compiler …', 'build failed …')."""
+    load()
+    return str(_state["reason"])
+
+
+def reset() -> None:
+    """Forget the loaded state so that the next :func:`load` looks again (environment changes, tests)."""
+    with _lock:
+        _state.clear()
