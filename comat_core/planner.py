@@ -12,8 +12,9 @@ No printing, no I/O.
 from __future__ import annotations
 
 import copy
+import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any, Literal
@@ -28,12 +29,18 @@ from comat_core.model import COMAT, ContextKV, KVCache
 from comat_core.request import AgentState, encode_rows
 from comat_core.sampling import expectation, sample
 from comat_core import kernels
-from comat_core.steppers import CachedStepper, KernelStepper, NaiveStepper
+from comat_core.steppers import CachedStepper, KernelStepper, NaiveStepper, Workspace, supports
 
 Mode = Literal["beam", "greedy", "naive"]
 
 _MIN_ROWS = 16
 """Below this many rows a CPU matrix product's rounding can change with the row count (above, it does not)."""
+
+
+def _same_threads(n: int) -> None:
+    """Give a search thread the creating thread's intra-op thread count: OpenMP keeps it per thread, and a new
+    thread would otherwise run oneDNN's and MKL's products with one OpenMP thread per core."""
+    torch.set_num_threads(n)
 
 
 def agent_seed(seed: int, agent: int) -> int:
@@ -126,7 +133,11 @@ class Planner:
         if workers < 1:
             raise ValueError(f"workers must be >= 1, got {workers}")
         self.workers = workers
-        self._pool = ThreadPoolExecutor(workers, thread_name_prefix="comat-search") if workers > 1 else None
+        self._pool = (
+            ThreadPoolExecutor(workers, thread_name_prefix="comat-search", initializer=_same_threads,
+                               initargs=(torch.get_num_threads(),))
+            if workers > 1 else None
+        )
         self.loaded = loaded
         self.device = torch.device(device) if device is not None else next(loaded.model.parameters()).device
         self.model = loaded.model.to(self.device).eval().requires_grad_(False)  # serving never needs gradients
@@ -135,6 +146,7 @@ class Planner:
         if native and (self.device.type != "cpu" or kernels.load() is None):
             raise RuntimeError(f"native kernels requested but unavailable: {kernels.status()} on {self.device}")
         self.native = self.device.type == "cpu" and native is not False and kernels.load() is not None
+        self._local = threading.local()  # per thread: the native stepper's reusable buffers
         centers = np.zeros((cfg.n_agents, cfg.transition_dim, cfg.vocab_size))
         centers[:, :, : loaded.tokenizer.n_bins] = loaded.tokenizer.centers
         self.centers = torch.as_tensor(centers, dtype=torch.float32, device=self.device)  # (A, C, V)
@@ -173,7 +185,10 @@ class Planner:
         emb, cache = model.prefix(prefix, agent, step_valid, capacity=prefix.shape[1])
         ctx = self._contexts(model, emb, step_valid, len(requests))  # from every agent, planned or not
         legal = rows.legal.to(self.device) if rows.legal is not None else None
-        part = _Part(model, self.centers, prefix, agent, step_valid, emb, cache, ctx, legal, config, None, self.native)
+        part = _Part(
+            model, self.centers, prefix, agent, step_valid, emb, cache, ctx, legal, config, None,
+            self._workspace if self.native else None,
+        )
         if len(planned) < prefix.shape[0]:
             part = part.select(torch.as_tensor(planned, device=self.device))
         part.uniforms = self._uniforms(config, requests, planned, rows.n_agents, seeds)
@@ -198,6 +213,13 @@ class Planner:
         outs = list(self._pool.map(run, chunks))
         traj = torch.cat([o[2] for o in outs]) if outs[0][2] is not None else None  # type: ignore[misc]
         return torch.cat([o[0] for o in outs]), torch.cat([o[1] for o in outs]), traj
+
+    def _workspace(self) -> Workspace:
+        """The calling thread's workspace (each search thread reuses its own buffers)."""
+        ws = getattr(self._local, "workspace", None)
+        if ws is None:
+            ws = self._local.workspace = Workspace()
+        return ws
 
     def _uniforms(
         self,
@@ -297,7 +319,8 @@ class _Part:
     legal: torch.Tensor | None
     config: PlannerConfig
     uniforms: torch.Tensor | None
-    native: bool = False
+    workspace: Callable[[], Workspace] | None = None
+    """Where the native stepper takes its buffers (called in the searching thread); None: the torch stepper."""
 
     def select(self, index: torch.Tensor) -> _Part:
         """The part of groups ``index``."""
@@ -308,13 +331,14 @@ class _Part:
         return _Part(
             self.model, self.centers, self.prefix[index], self.agent[index], self.step_valid[index],
             self.emb[index], self.cache.select(index), self.ctx.select(index) if self.ctx is not None else None,
-            self.legal[index] if self.legal is not None else None, self.config, uniforms, self.native,
+            self.legal[index] if self.legal is not None else None, self.config, uniforms, self.workspace,
         )
 
     def run(self, index: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
         part = self if index is None else self.select(index)
         search = _Search(part.model, part.centers, part.prefix, part.agent, part.step_valid, (part.emb, part.cache),
-                         part.ctx, part.legal, part.config, part.uniforms, part.native)
+                         part.ctx, part.legal, part.config, part.uniforms,
+                         part.workspace() if part.workspace is not None else None)
         return search.run()
 
 
@@ -333,7 +357,7 @@ class _Search:
         legal: torch.Tensor | None,
         config: PlannerConfig,
         uniforms: torch.Tensor | None,
-        native: bool = False,
+        workspace: Workspace | None = None,
     ) -> None:
         self.model, self.centers, self.agent, self.ctx, self.legal = model, centers, agent, ctx, legal
         self.config, self.uniforms, self.n_draws = config, uniforms, 0
@@ -344,12 +368,14 @@ class _Search:
         self.expand_by = 1 if greedy else config.n_expand
         self.n_steps = 1 if greedy else config.horizon + 1
         max_new = self.n_steps * self.cfg.transition_dim - self.cfg.obs_dim
-        stepper: type[CachedStepper | KernelStepper | NaiveStepper] = (
-            NaiveStepper if config.mode == "naive" else KernelStepper if native else CachedStepper
-        )
-        self.stepper = stepper(
-            model, prefix, agent, step_valid, encoded, ctx, self.width * self.expand_by, max_new, self.expand_by
-        )
+        args = (model, prefix, agent, step_valid, encoded, ctx, self.width * self.expand_by, max_new, self.expand_by)
+        self.stepper: CachedStepper | KernelStepper | NaiveStepper
+        if config.mode == "naive":
+            self.stepper = NaiveStepper(*args)
+        elif workspace is not None and supports(model):
+            self.stepper = KernelStepper(*args, workspace=workspace)
+        else:
+            self.stepper = CachedStepper(*args)
         self.pos = self.t0  # window position of the next token
         self.current_obs = prefix[:, -self.cfg.obs_dim :]
 

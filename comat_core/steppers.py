@@ -205,17 +205,42 @@ class NaiveStepper:
         return self._forward(seq, group, ctx)
 
 
+def supports(model: COMAT) -> bool:
+    """Whether :class:`KernelStepper` can run ``model``: fp32 or bf16, head size a multiple of 16."""
+    cfg = model.config
+    return model.pos_emb.dtype in (torch.float32, torch.bfloat16) and (cfg.n_embd // cfg.n_head) % 16 == 0
+
+
+class Workspace:
+    """Buffers reused from one search to the next (one workspace per thread).
+
+    A search's caches are tens of MB; allocated afresh for every plan, each page is faulted in and zeroed by the
+    OS on first touch, which costs more than the search's own copies into it.
+    """
+
+    def __init__(self) -> None:
+        self._buffers: dict[str, torch.Tensor] = {}
+
+    def take(self, name: str, shape: tuple[int, ...], dtype: torch.dtype = torch.float32) -> torch.Tensor:
+        """A buffer of ``shape`` (uninitialised), the same memory as the last ``take`` of ``name``."""
+        numel = math.prod(shape)
+        buf = self._buffers.get(name)
+        if buf is None or buf.numel() < numel or buf.dtype != dtype:
+            buf = self._buffers[name] = torch.empty(numel, dtype=dtype)
+        return buf[:numel].view(shape)
+
+
 class KernelStepper:
     """The cached search with each layer's incremental attention in one native call (CPU, see ``kernels``).
 
     Same cache levels as :class:`CachedStepper` (prefix per group, completed steps per beam, the current step per
-    expansion), in the kernel's layouts: prefix keys transposed and padded to the kernel's block, the rest
-    position-major, all fp32. Per token and layer the torch side is only the layer norms, the linear layers and
+    expansion), in the kernel's layouts: prefix and beam keys in tiles of 16 positions, the rest position-major,
+    all in the model's dtype (a bf16 model's keys and values are bf16 already). Per token and layer the torch side is only the layer norms, the linear layers and
     the residual adds; attention (and the context aggregator's attention) never leaves the kernel, which writes
     the new keys/values itself. Results equal :class:`CachedStepper`'s up to float rounding.
     """
 
-    _BLOCK = 16  # the kernel's position block (BLOCK in step_attention.c)
+    _BLOCK = 16  # the kernel's key tile (BLOCK in step_attention.c)
 
     def __init__(
         self,
@@ -228,6 +253,7 @@ class KernelStepper:
         rows: int,
         max_new: int,
         expand_by: int = 1,
+        workspace: Workspace | None = None,
     ) -> None:
         lib = kernels.load()
         if lib is None or prefix.device.type != "cpu":
@@ -237,67 +263,58 @@ class KernelStepper:
         self.model, self.ctx_groups = model, ctx
         self.groups, self.t0 = prefix.shape
         self.heads, self.hd, self.d = cfg.n_head, cfg.n_embd // cfg.n_head, cfg.n_embd
-        self.bf16 = int(model.pos_emb.dtype == torch.bfloat16)
-        if model.pos_emb.dtype not in (torch.float32, torch.bfloat16):
-            raise ValueError(f"native kernels take fp32 or bf16 models, got {model.pos_emb.dtype}")
+        self.dtype = model.pos_emb.dtype
+        if not supports(model):
+            raise ValueError(f"native kernels take fp32 or bf16 models with head sizes of a multiple of 16, got "
+                             f"{self.dtype} and {cfg.n_embd} / {cfg.n_head}")
+        self.bf16 = int(self.dtype == torch.bfloat16)
         self.scale = 1.0 / math.sqrt(self.hd)
+        self.ws = workspace or Workspace()
         emb, cache = encoded
         self.last_emb = emb[:, -1:]  # (G, 1, D)
         g, h, hd, t0 = self.groups, self.heads, self.hd, self.t0
-        self.cap_p = -(-t0 // self._BLOCK) * self._BLOCK
-        self.pk = torch.zeros(cfg.n_layer, g, h, hd, self.cap_p)  # transposed, padded
-        self.pv = torch.zeros(cfg.n_layer, g, h, self.cap_p, hd)
+        tile = self._BLOCK
+        self.cap_p = -(-t0 // tile) * tile
+        self.pk = self.ws.take("prefix_k", (cfg.n_layer, g, h, self.cap_p, hd), self.dtype).zero_()
+        self.pv = self.ws.take("prefix_v", (cfg.n_layer, g, h, self.cap_p, hd), self.dtype).zero_()
         for i in range(cfg.n_layer):
-            self.pk[i, ..., :t0] = cache.k[i][:, :, :t0].transpose(-1, -2)
+            keys = self.pk[i].view(g, h, self.cap_p // tile, hd, tile)  # tiles: (position // 16, dim, position % 16)
+            keys.copy_(torch.nn.functional.pad(cache.k[i][:, :, :t0], (0, 0, 0, self.cap_p - t0))
+                       .view(g, h, self.cap_p // tile, tile, hd).transpose(-1, -2))
             self.pv[i, :, :, :t0] = cache.v[i][:, :, :t0]
         self.p_bias = torch.full((g, self.cap_p), float("-inf"))
         self.p_bias[:, :t0].masked_fill_(cache.key_ok[:, :t0], 0.0)
-        # Generated tokens are valid; only reward-to-go positions are never attended. Window position p's bias.
-        cols = torch.arange(cfg.block_size + 1) % cfg.transition_dim
-        self.pos_bias = torch.zeros(cfg.block_size + 1).masked_fill_(model.is_rtg.cpu()[cols], float("-inf"))
+        # Generated tokens are valid; only reward-to-go positions are never attended. Window position p's bias
+        # (with a tile's room past the window: beam scores are read by whole tiles).
+        cols = torch.arange(cfg.block_size + 2 * tile) % cfg.transition_dim
+        self.pos_bias = torch.zeros(cols.numel()).masked_fill_(model.is_rtg.cpu()[cols], float("-inf"))
         self.bias_ptr = self.pos_bias.data_ptr()
         self.e = expand_by
         self.beams = g * rows // expand_by
-        self.cap_b, self.cap_e = max_new, cfg.act_dim + 2
-        self.beam_kv = self._buffers(self.beams, self.cap_b)
-        self.spare_kv = self._buffers(self.beams, self.cap_b)
-        self.exp_kv = self._buffers(self.beams * expand_by, self.cap_e)
+        self.cap_b, self.cap_e = -(-max_new // tile) * tile, cfg.act_dim + 2
+        self.beam_kv = self._buffers("beam", self.beams, self.cap_b)
+        self.spare_kv = self._buffers("spare", self.beams, self.cap_b)
+        self.exp_kv = self._buffers("expansion", self.beams * expand_by, self.cap_e)
         self.beam_len = self.exp_len = 0
         self.expanding = True  # a search starts with its first step's action tokens
         self.agent_g = agent
         self.rows = rows
-        self._out: dict[int, torch.Tensor] = {}
+        self._out: dict[tuple[int, str], torch.Tensor] = {}
         self._ids: dict[int, torch.Tensor] = {}
         self._ctx = self._prepare_context(ctx)
-        self._weights = self._layer_weights()
         self._ptrs()
 
-    def _buffers(self, rows: int, capacity: int) -> tuple[torch.Tensor, torch.Tensor]:
-        cfg = self.model.config
-        shape = (cfg.n_layer, rows, self.heads, capacity, self.hd)
-        return torch.empty(shape), torch.empty(shape)  # never read past what was written
+    def _buffers(self, name: str, rows: int, capacity: int) -> tuple[torch.Tensor, torch.Tensor]:
+        shape = (self.model.config.n_layer, rows, self.heads, capacity, self.hd)
+        keys, values = self.ws.take(f"{name}_k", shape, self.dtype), self.ws.take(f"{name}_v", shape, self.dtype)
+        return keys, values  # never read past what is written
 
     def _prepare_context(self, ctx: ContextKV | None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, int] | None:
         if ctx is None or self.model.aggregator is None:
             return None
-        g, h, k, hd = ctx.k.shape
-        cap = max(1, -(-k // self._BLOCK)) * self._BLOCK
-        ck = torch.zeros(g, h, hd, cap)
-        ck[..., :k] = ctx.k.float().transpose(-1, -2)
-        cv = torch.zeros(g, h, cap, hd)
-        cv[:, :, :k] = ctx.v.float()
-        bias = torch.full((g, cap), float("-inf"))
-        bias[:, :k].masked_fill_(ctx.ok, 0.0)
-        return ck, cv, bias, k
-
-    def _layer_weights(self) -> list[tuple[torch.Tensor, ...]]:
-        out = []
-        for blk in self.model.blocks:
-            b = cast(Block, blk)
-            out.append((b.ln_1.weight, b.ln_1.bias, b.attn.qkv.weight, b.attn.qkv.bias, b.attn.proj.weight,
-                        b.attn.proj.bias, b.ln_2.weight, b.ln_2.bias, b.mlp.fc.weight, b.mlp.fc.bias,
-                        b.mlp.proj.weight, b.mlp.proj.bias))
-        return out
+        k = ctx.k.shape[2]
+        bias = torch.zeros(ctx.ok.shape).masked_fill_(~ctx.ok, float("-inf"))  # (G, K)
+        return ctx.k.to(self.dtype).contiguous(), ctx.v.to(self.dtype).contiguous(), bias, k
 
     def _ptrs(self) -> None:
         """Raw addresses of every layer's buffers (they change only when ``select`` swaps the beam buffers)."""
@@ -314,11 +331,14 @@ class KernelStepper:
         index = index.contiguous()
         parent = torch.div(index, self.e, rounding_mode="floor")  # the beam each kept expansion came from
         cfg, k = self.model.config, index.numel()
-        for src, exp, dst in zip(self.beam_kv, self.exp_kv, self.spare_kv, strict=True):  # keys, then values
-            for rows_from, part, cap, at, length in ((parent, src, self.cap_b, 0, n), (index, exp, self.cap_e, n, m)):
+        # Beam keys are tiled, expansion keys and all values position-major (see step_attention.c).
+        for tiled, src, exp, dst in zip((1, 0), self.beam_kv, self.exp_kv, self.spare_kv, strict=True):
+            for rows_from, part, cap, at, length, src_tiled in (
+                (parent, src, self.cap_b, 0, n, tiled), (index, exp, self.cap_e, n, m, 0)
+            ):
                 if length and self.lib.gather(
                     dst.data_ptr(), part.data_ptr(), rows_from.data_ptr(), k, cfg.n_layer, self.heads, self.hd,
-                    part.shape[1], cap, dst.shape[1], self.cap_b, at, length,
+                    dst.element_size(), part.shape[1], cap, dst.shape[1], self.cap_b, at, length, src_tiled, tiled,
                 ):
                     raise RuntimeError("gather rejected its sizes")
         self.beam_kv, self.spare_kv = self.spare_kv, self.beam_kv
@@ -340,15 +360,24 @@ class KernelStepper:
             ids = self._ids[n] = (agent[None, :] * cfg.transition_dim + cols[:, None]) * cfg.vocab_size
         return ids
 
-    def _buffer(self, n: int) -> torch.Tensor:
-        out = self._out.get(n)
+    def _buffer(self, n: int, name: str) -> torch.Tensor:
+        """A reusable (N, D) buffer of the model's dtype (each is consumed before it is written again)."""
+        out = self._out.get((n, name))
         if out is None:
-            out = self._out[n] = torch.empty(n, self.d, dtype=self.model.pos_emb.dtype)
+            out = self._out[n, name] = torch.empty(n, self.d, dtype=self.dtype)
         return out
+
+    def _add_norm(self, x: torch.Tensor, y: torch.Tensor | None, norm: torch.nn.LayerNorm, out: torch.Tensor) -> None:
+        """``x += y`` (when given), then ``out = norm(x)``: one native call instead of two torch ops."""
+        if self.lib.add_layer_norm(
+            x.shape[0], self.d, self.bf16, x.data_ptr(), y.data_ptr() if y is not None else None,
+            norm.weight.data_ptr(), norm.bias.data_ptr(), out.data_ptr(), norm.eps,
+        ):
+            raise RuntimeError("add_layer_norm rejected its sizes")
 
     def step(self, tokens: torch.Tensor, pos: int, ctx: ContextKV | None) -> torch.Tensor:
         """Append one token per row (N,) at window position ``pos``; returns next-token logits (N, V)."""
-        model, cfg, d = self.model, self.model.config, self.d
+        model, cfg = self.model, self.model.config
         n = tokens.shape[0]
         col = pos % cfg.transition_dim
         if col == cfg.transition_dim - 1:
@@ -362,43 +391,48 @@ class KernelStepper:
         e = self.e if self.expanding else 1
         b_bias = self.bias_ptr + 4 * self.t0  # fp32 addresses: the biases of window positions t0.. and t0 + nb..
         e_bias = self.bias_ptr + 4 * (self.t0 + nb)
-        y = self._buffer(n)
+        h, y = self._buffer(n, "normed"), self._buffer(n, "attended")
         y_ptr = y.data_ptr()
-        for i, (ln1_w, ln1_b, qkv_w, qkv_b, pj_w, pj_b, ln2_w, ln2_b, fc_w, fc_b, fc2_w, fc2_b) in enumerate(
-            self._weights
-        ):
-            qkv = F.linear(F.layer_norm(x, (d,), ln1_w, ln1_b), qkv_w, qkv_b)  # (N, 3D)
-            rc = self.lib.step_attention(
-                n, self.heads, self.hd, self.rows, e, self.bf16, self.bf16, qkv.data_ptr(), y_ptr,
+        residual: torch.Tensor | None = None  # the previous block's MLP output, added to x by the next norm
+        for i, blk in enumerate(model.blocks):
+            block = cast(Block, blk)
+            self._add_norm(x, residual, block.ln_1, h)
+            qkv = F.linear(h, block.attn.qkv.weight, block.attn.qkv.bias)  # (N, 3D)
+            if self.lib.step_attention(
+                n, self.heads, self.hd, self.rows, e, self.bf16, qkv.data_ptr(), y_ptr,
                 *self.p_ptr[i], self.p_bias.data_ptr(), self.t0, self.cap_p,
                 *self.b_ptr[i], b_bias, nb, self.cap_b, *self.e_ptr[i], e_bias, ne, self.cap_e,
                 int(self.expanding), self.scale,
-            )
-            if rc:
+            ):
                 raise RuntimeError("step_attention rejected its sizes")
-            x = x + F.linear(y, pj_w, pj_b)
-            x = x + F.linear(F.gelu(F.linear(F.layer_norm(x, (d,), ln2_w, ln2_b), fc_w, fc_b)), fc2_w, fc2_b)
-        return self._decode(F.layer_norm(x, (d,), model.ln_f.weight, model.ln_f.bias), col)
+            self._add_norm(x, F.linear(y, block.attn.proj.weight, block.attn.proj.bias), block.ln_2, h)
+            mlp = block.mlp
+            residual = F.linear(F.gelu(F.linear(h, mlp.fc.weight, mlp.fc.bias)), mlp.proj.weight, mlp.proj.bias)
+        emb = self._buffer(n, "embedded")
+        self._add_norm(x, residual, model.ln_f, emb)
+        return self._decode(emb, col)
 
     def _decode(self, emb: torch.Tensor, col: int) -> torch.Tensor:
-        """``model.decode`` for one token per row (N, D) at column ``col`` -> logits (N, V)."""
-        model, d = self.model, self.d
+        """``model.decode`` for one token per row (N, D) at column ``col`` -> logits (N, V); ``emb`` is reused."""
+        model = self.model
+        n = emb.shape[0]
+        h = self._buffer(n, "normed")
         agg = model.aggregator
         if agg is not None and self._ctx is not None:
             ck, cv, bias, k = self._ctx
-            n = emb.shape[0]
-            qkv = F.linear(F.layer_norm(emb, (d,), agg.ln.weight, agg.ln.bias), agg.qkv.weight, agg.qkv.bias)
-            y = self._buffer(n)
-            rc = self.lib.context_attention(
-                n, self.heads, self.hd, self.rows, self.bf16, self.bf16, qkv.data_ptr(), y.data_ptr(),
-                ck.data_ptr(), cv.data_ptr(), bias.data_ptr(), k, ck.shape[-1], self.scale,
-            )
-            if rc:
+            self._add_norm(emb, None, agg.ln, h)
+            qkv = F.linear(h, agg.qkv.weight, agg.qkv.bias)
+            y = self._buffer(n, "attended")
+            if self.lib.context_attention(
+                n, self.heads, self.hd, self.rows, self.bf16, qkv.data_ptr(), y.data_ptr(),
+                ck.data_ptr(), cv.data_ptr(), bias.data_ptr(), k, k, self.scale,
+            ):
                 raise RuntimeError("context_attention rejected its sizes")
-            emb = emb + F.linear(y, agg.proj.weight, agg.proj.bias)
-        h = F.gelu(F.linear(F.layer_norm(emb, (d,), model.dec_ln.weight, model.dec_ln.bias),
-                            model.dec_fc.weight, model.dec_fc.bias))
-        return torch.addmm(self._head_bias(col), h, model.head_w[col])
+            self._add_norm(emb, F.linear(y, agg.proj.weight, agg.proj.bias), model.dec_ln, h)
+        else:
+            self._add_norm(emb, None, model.dec_ln, h)
+        hidden = F.gelu(F.linear(h, model.dec_fc.weight, model.dec_fc.bias))
+        return torch.addmm(self._head_bias(col), hidden, model.head_w[col])
 
     def _head_bias(self, col: int) -> torch.Tensor:
         """Head ``col``'s bias with the values it cannot predict at -inf (the decoder's mask, folded in)."""

@@ -26,14 +26,15 @@ from dataclasses import dataclass
 from pathlib import Path
 
 _SOURCE = Path(__file__).with_name("step_attention.c")
-_FLAGS = ["-O3", "-march=native", "-ffp-contract=fast", "-fopenmp-simd", "-fno-math-errno", "-fPIC", "-shared", "-std=c11"]
+_FLAGS = ["-O3", "-march=native", "-ffp-contract=fast", "-fopenmp-simd", "-fno-math-errno", "-fPIC", "-shared", "-std=c11", "-g", "-DSKIP_BEAM", "-DSKIP_PREFIX"]
 _lock = threading.Lock()
 _state: dict[str, object] = {}
 
 _p, _i, _f = ctypes.c_void_p, ctypes.c_int, ctypes.c_float
-_STEP_ARGS = [_i] * 7 + [_p] * 5 + [_i, _i] + [_p] * 3 + [_i, _i] + [_p] * 3 + [_i, _i, _i, _f]
-_CONTEXT_ARGS = [_i] * 6 + [_p] * 5 + [_i, _i, _f]
-_GATHER_ARGS = [_p, _p, _p] + [_i] * 10
+_STEP_ARGS = [_i] * 6 + [_p] * 5 + [_i, _i] + [_p] * 3 + [_i, _i] + [_p] * 3 + [_i, _i, _i, _f]
+_CONTEXT_ARGS = [_i] * 5 + [_p] * 5 + [_i, _i, _f]
+_GATHER_ARGS = [_p, _p, _p] + [_i] * 13
+_NORM_ARGS = [_i, _i, _i, _p, _p, _p, _p, _p, _f]
 
 
 @dataclass(frozen=True)
@@ -43,6 +44,7 @@ class Kernels:
     step_attention: ctypes._CFuncPtr
     context_attention: ctypes._CFuncPtr
     gather: ctypes._CFuncPtr
+    add_layer_norm: ctypes._CFuncPtr
     path: Path
 
 
@@ -84,11 +86,13 @@ def _build(compiler: str) -> Path:
 
 def _open(path: Path) -> Kernels:
     lib = ctypes.CDLL(str(path))
-    step, context, gather = lib.comat_step_attention, lib.comat_context_attention, lib.comat_gather
-    step.argtypes, step.restype = _STEP_ARGS, ctypes.c_int
-    context.argtypes, context.restype = _CONTEXT_ARGS, ctypes.c_int
-    gather.argtypes, gather.restype = _GATHER_ARGS, ctypes.c_int
-    return Kernels(step, context, gather, path)
+    functions = []
+    for name, argtypes in (("comat_step_attention", _STEP_ARGS), ("comat_context_attention", _CONTEXT_ARGS),
+                           ("comat_gather", _GATHER_ARGS), ("comat_add_layer_norm", _NORM_ARGS)):
+        fn = getattr(lib, name)
+        fn.argtypes, fn.restype = argtypes, ctypes.c_int
+        functions.append(fn)
+    return Kernels(*functions, path=path)
 
 
 def load() -> Kernels | None:

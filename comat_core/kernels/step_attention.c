@@ -9,38 +9,74 @@
  *   - while expanding, its own tokens of the current step.
  * The new token's key and value are written first (a token attends to itself). Keys with bias -inf are masked.
  *
- * Layouts (fp32). The prefix keys, read by many rows, are stored transposed (hd before positions) so that a
- * block of BLOCK positions is scored for QUERIES rows at once, one vector per key dimension; their capacity is
- * a multiple of BLOCK and unused positions hold finite values. The per-beam and per-row parts, read by one or
- * E rows and written every token, are position-major, so a new token is one contiguous write.
- *   prefix:    pk (G, H, hd, cap_p), pv (G, H, cap_p, hd), pbias (G, cap_p), t0 <= cap_p positions
- *   beams:     bk, bv (rows / E, H, cap_b, hd), bbias (cap_b), nb positions
- *   expansion: ek, ev (rows, H, cap_e, hd), ebias (cap_e), ne positions
- *   qkv (rows, 3, H, hd) and out (rows, H, hd): fp32 or bf16 (bf16 rounded to nearest even).
+ * Every tensor but the biases holds the model's dtype, fp32 or bf16 (`bf16` = 1): keys and values come out of
+ * the model's qkv projection, so a bf16 cache loses nothing and halves the memory the search streams through.
+ * Arithmetic is fp32 (bf16 outputs rounded to nearest even). Head size: a multiple of 16, at most MAX_HEAD_DIM.
  *
- * Rows are computed in blocks of QUERIES rows of one group (the prefix is a small matrix product there), each
- * row's arithmetic in the same order whatever the block or batch: a row's result depends on its own inputs
- * only, so a plan does not depend on what shares its batch. No allocation, no global state, no threads: the
- * caller may run calls on disjoint buffers in parallel (ctypes releases the GIL).
+ * Layouts. Prefix and beam keys are stored in tiles of BLOCK positions (see tile_at): a tile is scored for
+ * several query rows at once (the group's rows for the prefix, a beam's expansions for its keys), one vector
+ * product per key dimension; capacities are multiples of BLOCK and scores past the filled positions are never
+ * used. Expansion keys (a few positions per row) and all values are position-major.
+ *   prefix:    pk, pv (G, H, cap_p, hd), pbias (G, cap_p) fp32, t0 <= cap_p positions
+ *   beams:     bk, bv (rows / E, H, cap_b, hd), bbias (cap_b) fp32, nb positions
+ *   expansion: ek, ev (rows, H, cap_e, hd), ebias (cap_e) fp32, ne positions
+ *   qkv (rows, 3, H, hd) and out (rows, H, hd)
+ *
+ * Each row's arithmetic runs in the same order whatever the block or the batch it is in: a row's result
+ * depends on its own inputs only, so a plan does not depend on what shares its batch. No allocation, no shared
+ * state, no threads: callers may run calls on disjoint buffers in parallel (ctypes releases the GIL).
  */
 
 #include <math.h>
 #include <stdint.h>
 #include <string.h>
 
-#define BLOCK 16       /* positions per score block */
-#define QUERIES 4      /* rows per prefix product */
-#define MAX_KEYS 1024  /* per part */
+#define BLOCK 16 /* positions per prefix score block */
+#define QUERIES 8 /* rows per prefix product */
+#define MAX_KEYS 1024 /* per part */
 #define MAX_HEAD_DIM 128
 
-static inline float bf16_load(const uint16_t *p) {
-    uint32_t bits = (uint32_t)(*p) << 16;
-    float f;
-    memcpy(&f, &bits, sizeof f);
+#define INLINE static inline __attribute__((always_inline))
+
+/* Eight floats: GCC/Clang vector extensions, one AVX register (two SSE or NEON registers elsewhere). */
+typedef float v8 __attribute__((vector_size(32)));
+typedef uint16_t u16x8 __attribute__((vector_size(16)));
+typedef uint32_t u32x8 __attribute__((vector_size(32)));
+
+/* Element i of a tensor of the model's dtype, as fp32 (bf16 widens exactly). */
+INLINE float ld1(const void *p, int64_t i, int bf16) {
+    if (bf16) {
+        uint32_t bits = (uint32_t)((const uint16_t *)p)[i] << 16;
+        float f;
+        memcpy(&f, &bits, sizeof f);
+        return f;
+    }
+    return ((const float *)p)[i];
+}
+
+/* Elements i .. i + 7. */
+INLINE v8 ld8(const void *p, int64_t i, int bf16) {
+    v8 f;
+    if (bf16) {
+        u16x8 h;
+        memcpy(&h, (const uint16_t *)p + i, sizeof h);
+        const u32x8 w = __builtin_convertvector(h, u32x8) << 16;
+        memcpy(&f, &w, sizeof f);
+    } else {
+        memcpy(&f, (const float *)p + i, sizeof f);
+    }
     return f;
 }
 
-static inline uint16_t bf16_round(float f) {
+INLINE v8 ldf8(const float *p) {
+    v8 f;
+    memcpy(&f, p, sizeof f);
+    return f;
+}
+
+INLINE void stf8(float *p, v8 v) { memcpy(p, &v, sizeof v); }
+
+INLINE uint16_t bf16_round(float f) {
     uint32_t bits;
     memcpy(&bits, &f, sizeof bits);
     if ((bits & 0x7fffffffu) > 0x7f800000u) return (uint16_t)((bits >> 16) | 0x40u); /* NaN stays NaN */
@@ -48,23 +84,21 @@ static inline uint16_t bf16_round(float f) {
     return (uint16_t)(bits >> 16);
 }
 
-static inline void load_vec(float *dst, const void *src, int64_t offset, int n, int bf16, float scale) {
+/* dst[0..n) = src[0..n) (fp32), stored in the model's dtype. */
+INLINE void store(void *dst, int64_t at, const float *src, int n, int bf16) {
     if (bf16) {
-        const uint16_t *s = (const uint16_t *)src + offset;
-        for (int i = 0; i < n; i++) dst[i] = bf16_load(s + i) * scale;
+        uint16_t *d = (uint16_t *)dst + at;
+#pragma omp simd
+        for (int i = 0; i < n; i++) d[i] = bf16_round(src[i]);
     } else {
-        const float *s = (const float *)src + offset;
-        for (int i = 0; i < n; i++) dst[i] = s[i] * scale;
+        memcpy((float *)dst + at, src, (size_t)n * sizeof(float));
     }
 }
 
-static inline void store_vec(void *dst, int64_t offset, const float *src, int n, int bf16) {
-    if (bf16) {
-        uint16_t *d = (uint16_t *)dst + offset;
-        for (int i = 0; i < n; i++) d[i] = bf16_round(src[i]);
-    } else {
-        memcpy((float *)dst + offset, src, (size_t)n * sizeof(float));
-    }
+/* Copy n elements of the model's dtype (a key or value into the cache): no conversion. */
+INLINE void copy_elems(void *dst, int64_t to, const void *src, int64_t from, int n, int bf16) {
+    const size_t size = bf16 ? 2 : 4;
+    memcpy((char *)dst + to * size, (const char *)src + from * size, (size_t)n * size);
 }
 
 /* exp(x) for x <= 0 (Cephes' single-precision polynomial, about 1 ulp); vectorizable, unlike libm's expf. */
@@ -87,80 +121,90 @@ static inline float exp_nonpositive(float x) {
     return p * s;
 }
 
-/* Eight floats: GCC/Clang vector extensions, one AVX register (or two SSE/NEON registers elsewhere). */
-typedef float v8 __attribute__((vector_size(32)));
+/* Sixteen floats: one AVX-512 register (two AVX registers where there is no AVX-512). */
+typedef float v16 __attribute__((vector_size(64)));
+typedef uint16_t u16x16 __attribute__((vector_size(32)));
+typedef uint32_t u32x16 __attribute__((vector_size(64)));
 
-static inline v8 ld8(const float *p) {
-    v8 v;
-    memcpy(&v, p, sizeof v);
-    return v;
+INLINE v16 ld16(const void *p, int64_t i, int bf16) {
+    v16 f;
+    if (bf16) {
+        u16x16 h;
+        memcpy(&h, (const uint16_t *)p + i, sizeof h);
+        const u32x16 w = __builtin_convertvector(h, u32x16) << 16;
+        memcpy(&f, &w, sizeof f);
+    } else {
+        memcpy(&f, (const float *)p + i, sizeof f);
+    }
+    return f;
 }
 
-static inline void st8(float *p, v8 v) { memcpy(p, &v, sizeof v); }
-
-static inline float hsum8(v8 v) {
-    return ((v[0] + v[4]) + (v[1] + v[5])) + ((v[2] + v[6]) + (v[3] + v[7]));
+INLINE v16 ldf16(const float *p) {
+    v16 f;
+    memcpy(&f, p, sizeof f);
+    return f;
 }
 
-/* s[j][0..n) = q[j] . keys + bias for QUERIES query rows over transposed keys kt (hd, cap), whole blocks. */
-static inline __attribute__((always_inline)) void scores_rows(float s[QUERIES][MAX_KEYS],
-                                                              float q[QUERIES][MAX_HEAD_DIM], const float *kt,
-                                                              const float *bias, int n, int cap, int hd) {
+INLINE void stf16(float *p, v16 v) { memcpy(p, &v, sizeof v); }
+
+INLINE float hsum8(v8 v) { return ((v[0] + v[4]) + (v[1] + v[5])) + ((v[2] + v[6]) + (v[3] + v[7])); }
+
+/*
+ * Keys are stored in tiles of BLOCK positions: within a (row, head) region of cap * hd elements, key dimension
+ * i of position t is at (t / BLOCK) * BLOCK * hd + i * BLOCK + t % BLOCK. Scoring a tile for a query is then
+ * hd vector products with no horizontal sum, and a new key is written into one tile.
+ */
+INLINE int64_t tile_at(int t, int i, int hd) { return (int64_t)(t / BLOCK) * BLOCK * hd + (int64_t)i * BLOCK + t % BLOCK; }
+
+/* s[j][0..n) = q[j] . key[t] + bias[t] for nq query rows over the tiled keys at `at`, whole tiles. */
+INLINE void score_tiles(const int nq, float (*s)[MAX_KEYS], float (*q)[MAX_HEAD_DIM], const void *keys,
+                        int64_t at, const float *bias, int n, const int hd, const int bf16) {
     for (int t = 0; t < n; t += BLOCK) {
-        v8 a[QUERIES][2];
-        for (int j = 0; j < QUERIES; j++) {
-            a[j][0] = ld8(bias + t);
-            a[j][1] = ld8(bias + t + 8);
-        }
+        v16 a[QUERIES];
+        const v16 b = ldf16(bias + t);
+        for (int j = 0; j < nq; j++) a[j] = b;
+        const int64_t tile = at + (int64_t)t * hd;
         for (int i = 0; i < hd; i++) {
-            const float *row = kt + (int64_t)i * cap + t;
-            const v8 k0 = ld8(row), k1 = ld8(row + 8);
-            for (int j = 0; j < QUERIES; j++) {
-                a[j][0] += q[j][i] * k0;
-                a[j][1] += q[j][i] * k1;
-            }
+            const v16 k = ld16(keys, tile + (int64_t)i * BLOCK, bf16);
+            for (int j = 0; j < nq; j++) a[j] += q[j][i] * k;
         }
-        for (int j = 0; j < QUERIES; j++) {
-            st8(&s[j][t], a[j][0]);
-            st8(&s[j][t + 8], a[j][1]);
-        }
+        for (int j = 0; j < nq; j++) stf16(&s[j][t], a[j]);
     }
 }
 
-/* s[0..n) = q . keys + bias for one query row over transposed keys kt (hd, cap), whole blocks (the context). */
-static inline __attribute__((always_inline)) void scores_row(float *s, const float *q, const float *kt, const float *bias, int n, int cap, int hd) {
-    for (int t = 0; t < n; t += BLOCK) {
-        float a[BLOCK];
-        for (int j = 0; j < BLOCK; j++) a[j] = bias[t + j];
-        for (int i = 0; i < hd; i++) {
-            const float *row = kt + (int64_t)i * cap + t;
-            const float x = q[i];
-#pragma omp simd
-            for (int j = 0; j < BLOCK; j++) a[j] += x * row[j];
-        }
-        memcpy(s + t, a, sizeof a);
-    }
+typedef float v4 __attribute__((vector_size(16)));
+
+INLINE float hsum16(v16 v) {
+    const v8 a = __builtin_shufflevector(v, v, 0, 1, 2, 3, 4, 5, 6, 7) +
+                 __builtin_shufflevector(v, v, 8, 9, 10, 11, 12, 13, 14, 15);
+    const v4 b = __builtin_shufflevector(a, a, 0, 1, 2, 3) + __builtin_shufflevector(a, a, 4, 5, 6, 7);
+    return (b[0] + b[2]) + (b[1] + b[3]);
 }
 
-/* s[0..n) = q . keys[t] + bias for one query row over keys (n, hd) stored position-major (hd % 8 == 0). */
-static inline __attribute__((always_inline)) void scores_dot(float *s, const float *q, const float *keys,
-                                                             const float *bias, int n, int hd) {
+/* s[j][0..n) = q[j] . keys[t] + bias[t] for nq query rows over position-major keys (n, hd) at `at`. */
+INLINE void score_positions(const int nq, float (*s)[MAX_KEYS], float (*q)[MAX_HEAD_DIM], const void *keys,
+                            int64_t at, const float *bias, int n, const int hd, const int bf16) {
     for (int t = 0; t < n; t++) {
-        const float *k = keys + (int64_t)t * hd;
-        v8 a = ld8(q) * ld8(k);
-        for (int c = 8; c < hd; c += 8) a += ld8(q + c) * ld8(k + c);
-        s[t] = hsum8(a) + bias[t];
+        const int64_t k = at + (int64_t)t * hd;
+        v16 a[QUERIES];
+        const v16 k0 = ld16(keys, k, bf16);
+        for (int j = 0; j < nq; j++) a[j] = ldf16(q[j]) * k0;
+        for (int c = 16; c < hd; c += 16) {
+            const v16 kc = ld16(keys, k + c, bf16);
+            for (int j = 0; j < nq; j++) a[j] += ldf16(q[j] + c) * kc;
+        }
+        for (int j = 0; j < nq; j++) s[j][t] = hsum16(a[j]) + bias[t];
     }
 }
 
-static inline float max_of(const float *s, int n, float m) {
+INLINE float max_of(const float *s, int n, float m) {
 #pragma omp simd reduction(max : m)
     for (int t = 0; t < n; t++) m = s[t] > m ? s[t] : m;
     return m;
 }
 
 /* Scores -> unnormalized weights exp(s - m) in place (masked: exactly 0); returns their sum. */
-static inline float exp_weights(float *s, int n, float m) {
+INLINE float exp_weights(float *s, int n, float m) {
     float sum = 0.0f;
 #pragma omp simd reduction(+ : sum)
     for (int t = 0; t < n; t++) {
@@ -172,118 +216,152 @@ static inline float exp_weights(float *s, int n, float m) {
     return sum;
 }
 
-/* acc += sum_t w[t] * values[t] over n positions of values (n, hd), hd % 8 == 0, in chunks of 32 floats. */
-static inline __attribute__((always_inline)) void add_values(float *acc, const float *w, const float *values, int n,
-                                                             int hd) {
-    for (int c0 = 0; c0 < hd; c0 += 32) {
-        const int nc = (hd - c0 < 32 ? hd - c0 : 32) / 8;
-        v8 a[4];
-        for (int c = 0; c < nc; c++) a[c] = ld8(acc + c0 + 8 * c);
+/* acc[j] += sum_t w[j][t] * values[t] for nq rows over n position-major values (n, hd) at `at`. */
+INLINE void add_values(const int nq, float (*acc)[MAX_HEAD_DIM], float (*w)[MAX_KEYS], const void *values,
+                       int64_t at, int n, const int hd, const int bf16) {
+    for (int c0 = 0; c0 < hd; c0 += 32) { /* two vectors of 16 per row at a time */
+        const int nc = hd - c0 >= 32 ? 2 : 1;
+        v16 a[QUERIES][2];
+        for (int j = 0; j < nq; j++)
+            for (int c = 0; c < nc; c++) a[j][c] = ldf16(acc[j] + c0 + 16 * c);
         for (int t = 0; t < n; t++) {
-            const float *v = values + (int64_t)t * hd + c0;
-            for (int c = 0; c < nc; c++) a[c] += w[t] * ld8(v + 8 * c);
-        }
-        for (int c = 0; c < nc; c++) st8(acc + c0 + 8 * c, a[c]);
-    }
-}
-
-/* The same for QUERIES rows sharing the values (the prefix): each value vector is loaded once for all rows. */
-static inline __attribute__((always_inline)) void add_values_rows(float acc[QUERIES][MAX_HEAD_DIM],
-                                                                  float w[QUERIES][MAX_KEYS], const float *values,
-                                                                  int n, int hd) {
-    for (int c0 = 0; c0 < hd; c0 += 32) {
-        const int nc = (hd - c0 < 32 ? hd - c0 : 32) / 8;
-        v8 a[QUERIES][4];
-        for (int j = 0; j < QUERIES; j++)
-            for (int c = 0; c < nc; c++) a[j][c] = ld8(acc[j] + c0 + 8 * c);
-        for (int t = 0; t < n; t++) {
-            const float *v = values + (int64_t)t * hd + c0;
+            const int64_t v = at + (int64_t)t * hd + c0;
             for (int c = 0; c < nc; c++) {
-                const v8 y = ld8(v + 8 * c);
-                for (int j = 0; j < QUERIES; j++) a[j][c] += w[j][t] * y;
+                const v16 y = ld16(values, v + 16 * c, bf16);
+                for (int j = 0; j < nq; j++) a[j][c] += w[j][t] * y;
             }
         }
-        for (int j = 0; j < QUERIES; j++)
-            for (int c = 0; c < nc; c++) st8(acc[j] + c0 + 8 * c, a[j][c]);
+        for (int j = 0; j < nq; j++)
+            for (int c = 0; c < nc; c++) stf16(acc[j] + c0 + 16 * c, a[j][c]);
     }
 }
 
-static int padded(int n) { return (n + BLOCK - 1) / BLOCK * BLOCK; }
+typedef struct {
+    int heads, hd, expand, bf16;
+    const void *qkv;
+    void *out;
+    const void *pk, *pv;
+    const float *pbias;
+    int t0, cap_p;
+    void *bk, *bv;
+    const float *bbias;
+    int nb, cap_b;
+    void *ek, *ev;
+    const float *ebias;
+    int ne, cap_e;
+    float scale;
+} Step;
 
-/* One block of up to QUERIES rows of group g (rows row[0..n_q), padded by repeating the last), one head. */
-static inline __attribute__((always_inline)) void attend_block(
-    const int hd, int heads, int h, int g, const int row[QUERIES], int n_q, int expand, int qkv_bf16, int out_bf16,
-    const void *qkv, void *out, const float *pk, const float *pv, const float *pbias, int t0, int cap_p,
-    const float *bk, const float *bv, const float *bbias, int nb, int cap_b, const float *ek, const float *ev,
-    const float *ebias, int ne, int cap_e, float scale) {
-    static _Thread_local float q[QUERIES][MAX_HEAD_DIM], acc[QUERIES][MAX_HEAD_DIM];
-    static _Thread_local float sp[QUERIES][MAX_KEYS], sb[QUERIES][MAX_KEYS], se[QUERIES][MAX_KEYS];
-    const int d = heads * hd;
+/* Scratch of one block of rows (per thread): queries, scores of the three parts, outputs. */
+static _Thread_local float q_[QUERIES][MAX_HEAD_DIM], acc_[QUERIES][MAX_HEAD_DIM];
+static _Thread_local float sp_[QUERIES][MAX_KEYS], sb_[QUERIES][MAX_KEYS], se_[QUERIES][MAX_KEYS];
+
+/* Row j's keys at offset at[j] (rows of one beam share them): s[j][0..n) = q[j] . key[t] + bias[t] over tiled
+ * keys, whole tiles; every row is its own dependency chain, so a block of rows keeps the FMA units busy. */
+INLINE void score_tiles_rows(float (*s)[MAX_KEYS], float (*q)[MAX_HEAD_DIM], const void *keys, const int64_t *at,
+                             const float *bias, int n, const int hd, const int bf16) {
+    for (int t = 0; t < n; t += BLOCK) {
+        v16 acc[QUERIES];
+        const v16 b = ldf16(bias + t);
+        for (int j = 0; j < QUERIES; j++) acc[j] = b;
+        for (int i = 0; i < hd; i++)
+            for (int j = 0; j < QUERIES; j++)
+                acc[j] += q[j][i] * ld16(keys, at[j] + (int64_t)t * hd + (int64_t)i * BLOCK, bf16);
+        for (int j = 0; j < QUERIES; j++) stf16(&s[j][t], acc[j]);
+    }
+}
+
+/* The same over position-major keys (n, hd) (the expansion part: a few positions). */
+INLINE void score_positions_rows(float (*s)[MAX_KEYS], float (*q)[MAX_HEAD_DIM], const void *keys,
+                                 const int64_t *at, const float *bias, int n, const int hd, const int bf16) {
+    for (int t = 0; t < n; t++)
+        for (int j = 0; j < QUERIES; j++) {
+            const int64_t k = at[j] + (int64_t)t * hd;
+            v16 acc = ldf16(q[j]) * ld16(keys, k, bf16);
+            for (int c = 16; c < hd; c += 16) acc += ldf16(q[j] + c) * ld16(keys, k + c, bf16);
+            s[j][t] = hsum16(acc) + bias[t];
+        }
+}
+
+/* acc[j] += sum_t w[j][t] * values_j[t], row j's position-major values (n, hd) at offset at[j]. */
+INLINE void add_values_rows(float (*acc)[MAX_HEAD_DIM], float (*w)[MAX_KEYS], const void *values,
+                            const int64_t *at, int n, const int hd, const int bf16) {
+    for (int c0 = 0; c0 < hd; c0 += 32) { /* two vectors of 16 per row at a time */
+        const int nc = hd - c0 >= 32 ? 2 : 1;
+        v16 a[QUERIES][2];
+        for (int j = 0; j < QUERIES; j++)
+            for (int c = 0; c < nc; c++) a[j][c] = ldf16(acc[j] + c0 + 16 * c);
+        for (int t = 0; t < n; t++)
+            for (int c = 0; c < nc; c++)
+                for (int j = 0; j < QUERIES; j++)
+                    a[j][c] += w[j][t] * ld16(values, at[j] + (int64_t)t * hd + c0 + 16 * c, bf16);
+        for (int j = 0; j < QUERIES; j++)
+            for (int c = 0; c < nc; c++) stf16(acc[j] + c0 + 16 * c, a[j][c]);
+    }
+}
+
+/* Rows r0 .. r0 + n_q - 1 of group g, head h. The block is always QUERIES rows wide (the last row repeated:
+ * computed like the others, never stored), so every loop has a constant trip count over the rows. */
+INLINE void attend_block(const Step *a, const int hd, const int bf16, int h, int g, int r0, int n_q) {
+    const int heads = a->heads, d = heads * hd, e = a->expand;
     const int64_t gh = (int64_t)g * heads + h;
-    for (int j = 0; j < QUERIES; j++) load_vec(q[j], qkv, (int64_t)row[j] * 3 * d + (int64_t)h * hd, hd, qkv_bf16, scale);
-    scores_rows(sp, q, pk + gh * hd * cap_p, pbias + (int64_t)g * cap_p, padded(t0), cap_p, hd);
+    int64_t beam_at[QUERIES], exp_at[QUERIES];
+    for (int j = 0; j < QUERIES; j++) {
+        const int r = r0 + (j < n_q ? j : n_q - 1);
+        const int64_t at = (int64_t)r * 3 * d + (int64_t)h * hd;
+        for (int i = 0; i < hd; i++) q_[j][i] = ld1(a->qkv, at + i, bf16) * a->scale;
+        beam_at[j] = ((int64_t)(r / e) * heads + h) * a->cap_b * hd;
+        exp_at[j] = ((int64_t)r * heads + h) * a->cap_e * hd;
+    }
+    score_tiles(QUERIES, sp_, q_, a->pk, gh * a->cap_p * hd, a->pbias + (int64_t)g * a->cap_p, a->t0, hd, bf16);
+    score_tiles_rows(sb_, q_, a->bk, beam_at, a->bbias, a->nb, hd, bf16);
+    if (a->ne) score_positions_rows(se_, q_, a->ek, exp_at, a->ebias, a->ne, hd, bf16);
     float sum[QUERIES];
     for (int j = 0; j < QUERIES; j++) {
-        const int64_t bh = (int64_t)(row[j] / expand) * heads + h, rh = (int64_t)row[j] * heads + h;
-        float m = max_of(sp[j], t0, -INFINITY);
-        if (j < n_q) {
-            scores_dot(sb[j], q[j], bk + bh * cap_b * hd, bbias, nb, hd);
-            m = max_of(sb[j], nb, m);
-            if (ne) {
-                scores_dot(se[j], q[j], ek + rh * cap_e * hd, ebias, ne, hd);
-                m = max_of(se[j], ne, m);
-            }
-            sum[j] = exp_weights(sp[j], t0, m) + exp_weights(sb[j], nb, m) + (ne ? exp_weights(se[j], ne, m) : 0);
-        } else {
-            sum[j] = exp_weights(sp[j], t0, m); /* a repeated row: its prefix product is shared, never stored */
-        }
-        for (int i = 0; i < hd; i++) acc[j][i] = 0.0f;
+        float m = max_of(sp_[j], a->t0, -INFINITY);
+        m = max_of(sb_[j], a->nb, m);
+        if (a->ne) m = max_of(se_[j], a->ne, m);
+        sum[j] = exp_weights(sp_[j], a->t0, m) + exp_weights(sb_[j], a->nb, m) +
+                 (a->ne ? exp_weights(se_[j], a->ne, m) : 0.0f);
+        for (int i = 0; i < hd; i++) acc_[j][i] = 0.0f;
     }
-    add_values_rows(acc, sp, pv + gh * cap_p * hd, t0, hd);
+    add_values(QUERIES, acc_, sp_, a->pv, gh * a->cap_p * hd, a->t0, hd, bf16);
+    add_values_rows(acc_, sb_, a->bv, beam_at, a->nb, hd, bf16);
+    if (a->ne) add_values_rows(acc_, se_, a->ev, exp_at, a->ne, hd, bf16);
     for (int j = 0; j < n_q; j++) {
-        const int64_t bh = (int64_t)(row[j] / expand) * heads + h, rh = (int64_t)row[j] * heads + h;
-        add_values(acc[j], sb[j], bv + bh * cap_b * hd, nb, hd);
-        if (ne) add_values(acc[j], se[j], ev + rh * cap_e * hd, ne, hd);
         const float inv = 1.0f / sum[j];
-        for (int i = 0; i < hd; i++) acc[j][i] *= inv;
-        store_vec(out, (int64_t)row[j] * d + (int64_t)h * hd, acc[j], hd, out_bf16);
+        for (int i = 0; i < hd; i++) acc_[j][i] *= inv;
+        store(a->out, (int64_t)(r0 + j) * d + (int64_t)h * hd, acc_[j], hd, bf16);
     }
 }
 
-/* Write the new token of row r: its key (transposed) and value at the end of the beam or expansion part. */
-static inline void write_token(int r, int heads, int hd, int expand, int qkv_bf16, const void *qkv, float *bk,
-                               float *bv, int nb, int cap_b, float *ek, float *ev, int ne, int cap_e, int write_exp) {
-    const int d = heads * hd;
+/* Write row r's new key and value at the end of its beam part (key into its tile), or of its expansion part. */
+INLINE void write_token(const Step *a, int r, const int hd, const int bf16, int write_exp) {
+    const int heads = a->heads, d = heads * hd;
+    const size_t size = bf16 ? 2 : 4;
     for (int h = 0; h < heads; h++) {
-        const int64_t k_at = (int64_t)r * 3 * d + d + (int64_t)h * hd, v_at = k_at + d;
+        const int64_t k_at = (int64_t)r * 3 * d + d + (int64_t)h * hd;
         if (write_exp) {
-            const int64_t head = (int64_t)r * heads + h;
-            load_vec(ek + (head * cap_e + (ne - 1)) * hd, qkv, k_at, hd, qkv_bf16, 1.0f);
-            load_vec(ev + (head * cap_e + (ne - 1)) * hd, qkv, v_at, hd, qkv_bf16, 1.0f);
-        } else {
-            const int64_t head = (int64_t)(r / expand) * heads + h;
-            load_vec(bk + (head * cap_b + (nb - 1)) * hd, qkv, k_at, hd, qkv_bf16, 1.0f);
-            load_vec(bv + (head * cap_b + (nb - 1)) * hd, qkv, v_at, hd, qkv_bf16, 1.0f);
+            const int64_t to = (((int64_t)r * heads + h) * a->cap_e + a->ne - 1) * hd;
+            copy_elems(a->ek, to, a->qkv, k_at, hd, bf16);
+            copy_elems(a->ev, to, a->qkv, k_at + d, hd, bf16);
+        } else { /* while writing beams, expand is 1 */
+            const int64_t region = ((int64_t)r * heads + h) * a->cap_b * hd;
+            for (int i = 0; i < hd; i++)
+                memcpy((char *)a->bk + (region + tile_at(a->nb - 1, i, hd)) * size,
+                       (const char *)a->qkv + (k_at + i) * size, size);
+            copy_elems(a->bv, region + (int64_t)(a->nb - 1) * hd, a->qkv, k_at + d, hd, bf16);
         }
     }
 }
 
-static inline __attribute__((always_inline)) void step_rows(
-    const int hd, int rows, int heads, int rows_per_group, int expand, int qkv_bf16, int out_bf16, const void *qkv,
-    void *out, const float *pk, const float *pv, const float *pbias, int t0, int cap_p, float *bk, float *bv,
-    const float *bbias, int nb, int cap_b, float *ek, float *ev, const float *ebias, int ne, int cap_e, int write_exp,
-    float scale) {
+INLINE void step_rows(const Step *a, int rows, int rows_per_group, int write_exp, const int hd, const int bf16) {
     for (int g = 0; g < rows / rows_per_group; g++) {
         const int group_end = (g + 1) * rows_per_group;
         for (int r0 = g * rows_per_group; r0 < group_end; r0 += QUERIES) {
             const int n_q = group_end - r0 < QUERIES ? group_end - r0 : QUERIES;
-            int row[QUERIES];
-            for (int j = 0; j < QUERIES; j++) row[j] = r0 + (j < n_q ? j : n_q - 1);
-            for (int j = 0; j < n_q; j++) /* each row writes only its own slots: no other row reads them here */
-                write_token(row[j], heads, hd, expand, qkv_bf16, qkv, bk, bv, nb, cap_b, ek, ev, ne, cap_e, write_exp);
-            for (int h = 0; h < heads; h++)
-                attend_block(hd, heads, h, g, row, n_q, expand, qkv_bf16, out_bf16, qkv, out, pk, pv, pbias, t0,
-                             cap_p, bk, bv, bbias, nb, cap_b, ek, ev, ebias, ne, cap_e, scale);
+            for (int j = 0; j < n_q; j++) write_token(a, r0 + j, hd, bf16, write_exp); /* only its own slots */
+            for (int h = 0; h < a->heads; h++) attend_block(a, hd, bf16, h, g, r0, n_q);
         }
     }
 }
@@ -293,82 +371,166 @@ static inline __attribute__((always_inline)) void step_rows(
  * of the beam part (write_exp = 0; then expand must be 1 and ne 0) or to position ne - 1 of the expansion part
  * (write_exp = 1). Returns 0, or -1 when a size is out of range (nothing is written then).
  */
-int comat_step_attention(int rows, int heads, int hd, int rows_per_group, int expand, int qkv_bf16, int out_bf16,
-                         const void *qkv, void *out, const float *pk, const float *pv, const float *pbias, int t0,
-                         int cap_p, float *bk, float *bv, const float *bbias, int nb, int cap_b, float *ek, float *ev,
-                         const float *ebias, int ne, int cap_e, int write_exp, float scale) {
-    if (hd < 8 || hd > MAX_HEAD_DIM || hd % 8 || rows_per_group < 1 || expand < 1 || rows % rows_per_group) return -1;
-    if (rows_per_group % expand || cap_p % BLOCK) return -1;
+int comat_step_attention(int rows, int heads, int hd, int rows_per_group, int expand, int bf16, const void *qkv,
+                         void *out, const void *pk, const void *pv, const float *pbias, int t0, int cap_p, void *bk,
+                         void *bv, const float *bbias, int nb, int cap_b, void *ek, void *ev, const float *ebias,
+                         int ne, int cap_e, int write_exp, float scale) {
+    if (hd < 16 || hd > MAX_HEAD_DIM || hd % 16 || heads < 1 || rows_per_group < 1 || expand < 1) return -1;
+    if (rows % rows_per_group || rows_per_group % expand || cap_p % BLOCK || cap_b % BLOCK) return -1;
     if (cap_p > MAX_KEYS || cap_b > MAX_KEYS || cap_e > MAX_KEYS) return -1;
     if (t0 < 1 || t0 > cap_p || nb < 0 || nb > cap_b || ne < 0 || ne > cap_e) return -1;
     if (write_exp ? ne < 1 : (nb < 1 || expand != 1 || ne != 0)) return -1;
-#define STEP(HD) step_rows(HD, rows, heads, rows_per_group, expand, qkv_bf16, out_bf16, qkv, out, pk, pv, pbias, t0, \
-                           cap_p, bk, bv, bbias, nb, cap_b, ek, ev, ebias, ne, cap_e, write_exp, scale)
-    switch (hd) { /* a constant head size lets the compiler keep the accumulators in registers */
-        case 16: STEP(16); break;
-        case 32: STEP(32); break;
-        case 64: STEP(64); break;
-        default: STEP(hd);
+    const Step a = {heads, hd, expand, bf16, qkv, out, pk, pv, pbias, t0, cap_p, bk, bv, bbias, nb, cap_b,
+                    ek, ev, ebias, ne, cap_e, scale};
+    /* Constant head sizes and dtypes let the compiler keep the accumulators in registers. */
+#define CASE(HD)                                                          \
+    case HD:                                                              \
+        if (bf16)                                                         \
+            step_rows(&a, rows, rows_per_group, write_exp, HD, 1);        \
+        else                                                              \
+            step_rows(&a, rows, rows_per_group, write_exp, HD, 0);        \
+        break;
+    switch (hd) {
+        CASE(16)
+        CASE(32)
+        CASE(64)
+        default:
+            if (bf16)
+                step_rows(&a, rows, rows_per_group, write_exp, hd, 1);
+            else
+                step_rows(&a, rows, rows_per_group, write_exp, hd, 0);
     }
-#undef STEP
+#undef CASE
     return 0;
+}
+
+/* One row and head of the context aggregator's attention. */
+INLINE void context_row(int r, int h, int heads, int hd, int rows_per_group, int bf16, const void *qkv, void *out,
+                        const void *ck, const void *cv, const float *cbias, int k, int cap_c, float scale) {
+    float q[1][MAX_HEAD_DIM], acc[1][MAX_HEAD_DIM], s[1][MAX_KEYS];
+    const int d = heads * hd, g = r / rows_per_group;
+    const int64_t base = (int64_t)r * 3 * d + (int64_t)h * hd, gh = (int64_t)g * heads + h;
+    for (int i = 0; i < hd; i++) q[0][i] = ld1(qkv, base + i, bf16) * scale;
+    float self = 0.0f;
+    for (int i = 0; i < hd; i++) self += q[0][i] * ld1(qkv, base + d + i, bf16);
+    score_positions(1, s, q, ck, gh * cap_c * hd, cbias + (int64_t)g * cap_c, k, hd, bf16);
+    const float m = max_of(s[0], k, self);
+    const float w_self = exp_nonpositive(self - m);
+    const float sum = w_self + exp_weights(s[0], k, m);
+    for (int i = 0; i < hd; i++) acc[0][i] = w_self * ld1(qkv, base + 2 * d + i, bf16);
+    add_values(1, acc, s, cv, gh * cap_c * hd, k, hd, bf16);
+    const float inv = 1.0f / sum;
+    for (int i = 0; i < hd; i++) acc[0][i] *= inv;
+    store(out, (int64_t)r * d + (int64_t)h * hd, acc[0], hd, bf16);
 }
 
 /*
  * The context aggregator's attention for one new token per row: the token's query over its own key plus the
- * k context keys its group received. ck (G, H, hd, cap_c) transposed, cv (G, H, cap_c, hd), cbias (G, cap_c);
- * qkv (rows, 3, H, hd), out (rows, H, hd) fp32 or bf16. Returns 0, or -1 when a size is out of range.
+ * k context keys its group received. ck, cv (G, H, cap_c, hd) position-major, cbias (G, cap_c) fp32; qkv
+ * (rows, 3, H, hd), out (rows, H, hd). Returns 0, or -1 when a size is out of range.
  */
-int comat_context_attention(int rows, int heads, int hd, int rows_per_group, int qkv_bf16, int out_bf16,
-                            const void *qkv, void *out, const float *ck, const float *cv, const float *cbias, int k,
-                            int cap_c, float scale) {
-    if (hd < 8 || hd > MAX_HEAD_DIM || hd % 8 || rows_per_group < 1 || rows % rows_per_group) return -1;
-    if (cap_c % BLOCK || cap_c > MAX_KEYS || k < 0 || k > cap_c) return -1;
-    const int d = heads * hd;
-    float q[MAX_HEAD_DIM], kself[MAX_HEAD_DIM], acc[MAX_HEAD_DIM];
-    float s[MAX_KEYS];
-    for (int r = 0; r < rows; r++) {
-        const int g = r / rows_per_group;
-        const int64_t base = (int64_t)r * 3 * d;
+int comat_context_attention(int rows, int heads, int hd, int rows_per_group, int bf16, const void *qkv, void *out,
+                            const void *ck, const void *cv, const float *cbias, int k, int cap_c, float scale) {
+    if (hd < 16 || hd > MAX_HEAD_DIM || hd % 16 || rows_per_group < 1 || rows % rows_per_group) return -1;
+    if (cap_c > MAX_KEYS || k < 0 || k > cap_c) return -1;
+    for (int r = 0; r < rows; r++)
         for (int h = 0; h < heads; h++) {
-            const int64_t gh = (int64_t)g * heads + h;
-            load_vec(q, qkv, base + (int64_t)h * hd, hd, qkv_bf16, scale);
-            load_vec(kself, qkv, base + d + (int64_t)h * hd, hd, qkv_bf16, 1.0f);
-            load_vec(acc, qkv, base + 2 * d + (int64_t)h * hd, hd, qkv_bf16, 1.0f); /* v_self, weighted below */
-            float self = 0.0f;
-            for (int i = 0; i < hd; i++) self += q[i] * kself[i];
-            scores_row(s, q, ck + gh * hd * cap_c, cbias + (int64_t)g * cap_c, padded(k), cap_c, hd);
-            const float m = max_of(s, k, self);
-            const float w_self = exp_nonpositive(self - m);
-            const float sum = w_self + exp_weights(s, k, m);
-            for (int i = 0; i < hd; i++) acc[i] *= w_self;
-            add_values(acc, s, cv + gh * cap_c * hd, k, hd);
-            const float inv = 1.0f / sum;
-            for (int i = 0; i < hd; i++) acc[i] *= inv;
-            store_vec(out, (int64_t)r * d + (int64_t)h * hd, acc, hd, out_bf16);
+            if (bf16)
+                context_row(r, h, heads, hd, rows_per_group, 1, qkv, out, ck, cv, cbias, k, cap_c, scale);
+            else
+                context_row(r, h, heads, hd, rows_per_group, 0, qkv, out, ck, cv, cbias, k, cap_c, scale);
         }
-    }
     return 0;
 }
 
 /*
- * The beam search's reorder: for every layer l, kept row j and head h,
- *   dst[l, j, h, dst_pos : dst_pos + n] = src[l, index[j], h, 0 : n]
- * over buffers (layers, rows, heads, cap, hd) fp32 (src with src_rows rows and src_cap positions, dst with
- * dst_rows rows and dst_cap positions). Only the filled positions move. Returns 0, or -1 on a bad index.
+ * The beam search's reorder: for every layer l, kept row j and head h, positions 0 .. n - 1 of row index[j] of
+ * src go to positions dst_pos .. dst_pos + n - 1 of row j of dst. Buffers are (layers, rows, heads, cap, hd) of
+ * elem_size-byte elements (src with src_rows rows and src_cap positions, dst with dst_rows and dst_cap); src is
+ * position-major or tiled (src_tiled, see tile_at), dst is tiled when dst_tiled. Only filled positions move.
+ * Returns 0, or -1 on a bad size or index (nothing is written then).
  */
-int comat_gather(float *dst, const float *src, const int64_t *index, int n_index, int layers, int heads, int hd,
-                 int src_rows, int src_cap, int dst_rows, int dst_cap, int dst_pos, int n) {
-    if (n < 0 || dst_pos < 0 || dst_pos + n > dst_cap || n > src_cap || n_index > dst_rows) return -1;
+int comat_gather(void *dst, const void *src, const int64_t *index, int n_index, int layers, int heads, int hd,
+                 int elem_size, int src_rows, int src_cap, int dst_rows, int dst_cap, int dst_pos, int n,
+                 int src_tiled, int dst_tiled) {
+    if (n < 0 || dst_pos < 0 || dst_pos + n > dst_cap || n > src_cap || n_index > dst_rows || hd < 1) return -1;
+    if ((elem_size != 2 && elem_size != 4) || (src_tiled && src_cap % BLOCK) || (dst_tiled && dst_cap % BLOCK))
+        return -1;
     for (int j = 0; j < n_index; j++)
         if (index[j] < 0 || index[j] >= src_rows) return -1;
-    const size_t bytes = (size_t)n * hd * sizeof(float);
+    const int same = src_tiled == dst_tiled && (!dst_tiled || dst_pos == 0);
+    const int span = same && dst_tiled ? (n + BLOCK - 1) / BLOCK * BLOCK : n; /* whole tiles when aligned */
     for (int l = 0; l < layers; l++)
         for (int j = 0; j < n_index; j++)
             for (int h = 0; h < heads; h++) {
-                const float *from = src + ((((int64_t)l * src_rows + index[j]) * heads + h) * src_cap) * hd;
-                float *to = dst + ((((int64_t)l * dst_rows + j) * heads + h) * dst_cap + dst_pos) * hd;
-                memcpy(to, from, bytes);
+                const int64_t from = (((int64_t)l * src_rows + index[j]) * heads + h) * src_cap * hd;
+                const int64_t to = (((int64_t)l * dst_rows + j) * heads + h) * dst_cap * hd;
+                const char *s = (const char *)src + from * elem_size;
+                char *d = (char *)dst + to * elem_size;
+                if (same) {
+                    memcpy(d + (int64_t)dst_pos * hd * elem_size, s, (size_t)span * hd * elem_size);
+                    continue;
+                }
+                for (int t = 0; t < n; t++)
+                    for (int i = 0; i < hd; i++) {
+                        const int64_t at_s = src_tiled ? tile_at(t, i, hd) : (int64_t)t * hd + i;
+                        const int64_t at_d = dst_tiled ? tile_at(dst_pos + t, i, hd) : (int64_t)(dst_pos + t) * hd + i;
+                        memcpy(d + at_d * elem_size, s + at_s * elem_size, (size_t)elem_size);
+                    }
             }
+    return 0;
+}
+
+/*
+ * The residual add fused with the layer norm that follows it, per row of `rows` rows of width d:
+ *   x += y (when y is not NULL; in the model's dtype, as torch's add would round it), then
+ *   out = (x - mean) / sqrt(var + eps) * weight + bias   (statistics in fp32, the biased variance).
+ * x, y, weight, bias and out hold the model's dtype (bf16 = 1: bf16, else fp32); out may not alias x.
+ * Returns 0, or -1 on a bad size.
+ */
+INLINE void add_layer_norm_rows(int rows, int d, const int bf16, void *x, const void *y, const void *weight,
+                                const void *bias, void *out, float eps) {
+    float row[4 * MAX_KEYS], w[4 * MAX_KEYS], b[4 * MAX_KEYS];
+    for (int i = 0; i < d; i++) {
+        w[i] = ld1(weight, i, bf16);
+        b[i] = ld1(bias, i, bf16);
+    }
+    for (int r = 0; r < rows; r++) {
+        const int64_t at = (int64_t)r * d;
+        for (int i = 0; i < d; i++) row[i] = ld1(x, at + i, bf16);
+        if (y) {
+            for (int i = 0; i < d; i++) row[i] += ld1(y, at + i, bf16);
+            store(x, at, row, d, bf16);
+            if (bf16)
+                for (int i = 0; i < d; i++) row[i] = ld1(x, at + i, 1); /* the rounded sum, as torch keeps it */
+        }
+        float mean = 0.0f;
+#pragma omp simd reduction(+ : mean)
+        for (int i = 0; i < d; i++) mean += row[i];
+        mean /= (float)d;
+        float var = 0.0f;
+#pragma omp simd reduction(+ : var)
+        for (int i = 0; i < d; i++) var += (row[i] - mean) * (row[i] - mean);
+        const float inv = 1.0f / sqrtf(var / (float)d + eps);
+#pragma omp simd
+        for (int i = 0; i < d; i++) row[i] = (row[i] - mean) * inv * w[i] + b[i];
+        store(out, at, row, d, bf16);
+    }
+}
+
+/*
+ * The residual add fused with the layer norm that follows it, per row of `rows` rows of width d:
+ *   x += y (when y is not NULL; in the model's dtype, as torch's add would round it), then
+ *   out = (x - mean) / sqrt(var + eps) * weight + bias   (statistics in fp32, the biased variance).
+ * x, y, weight, bias and out hold the model's dtype (bf16 = 1: bf16, else fp32); out may not alias x.
+ * Returns 0, or -1 on a bad size.
+ */
+int comat_add_layer_norm(int rows, int d, int bf16, void *x, const void *y, const void *weight, const void *bias,
+                         void *out, float eps) {
+    if (rows < 0 || d < 1 || d > 4 * MAX_KEYS) return -1;
+    if (bf16)
+        add_layer_norm_rows(rows, d, 1, x, y, weight, bias, out, eps);
+    else
+        add_layer_norm_rows(rows, d, 0, x, y, weight, bias, out, eps);
     return 0;
 }
