@@ -26,7 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 _SOURCE = Path(__file__).with_name("step_attention.c")
-_FLAGS = ["-O3", "-march=native", "-ffp-contract=fast", "-fopenmp-simd", "-fno-math-errno", "-fPIC", "-shared", "-std=c11", "-g", "-DSKIP_BEAM", "-DSKIP_PREFIX"]
+_FLAGS = ["-O3", "-march=native", "-ffp-contract=fast", "-fopenmp-simd", "-fno-math-errno", "-fPIC", "-shared", "-std=c11"]
 _lock = threading.Lock()
 _state: dict[str, object] = {}
 
