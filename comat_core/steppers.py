@@ -9,6 +9,7 @@ Transformer did; it is the reference the tests and the benchmark compare with.
 
 from __future__ import annotations
 
+import ctypes
 import math
 from typing import cast
 
@@ -206,9 +207,11 @@ class NaiveStepper:
 
 
 def supports(model: COMAT) -> bool:
-    """Whether :class:`KernelStepper` can run ``model``: fp32 or bf16, head size a multiple of 16."""
+    """Whether :class:`KernelStepper` can run ``model``: fp32 or bf16, head size a multiple of 16, at most 64
+    layers and 1024 wide (the library's limits)."""
     cfg = model.config
-    return model.pos_emb.dtype in (torch.float32, torch.bfloat16) and (cfg.n_embd // cfg.n_head) % 16 == 0
+    return (model.pos_emb.dtype in (torch.float32, torch.bfloat16) and (cfg.n_embd // cfg.n_head) % 16 == 0
+            and cfg.n_embd // cfg.n_head <= 128 and cfg.n_layer <= 64 and cfg.n_embd <= 1024)
 
 
 class Workspace:
@@ -231,16 +234,16 @@ class Workspace:
 
 
 class KernelStepper:
-    """The cached search with each layer's incremental attention in one native call (CPU, see ``kernels``).
+    """The cached search with each token's whole incremental step in one native call (CPU, see ``kernels``).
 
     Same cache levels as :class:`CachedStepper` (prefix per group, completed steps per beam, the current step per
-    expansion), in the kernel's layouts: prefix and beam keys in tiles of 16 positions, the rest position-major,
-    all in the model's dtype (a bf16 model's keys and values are bf16 already). Per token and layer the torch side is only the layer norms, the linear layers and
-    the residual adds; attention (and the context aggregator's attention) never leaves the kernel, which writes
-    the new keys/values itself. Results equal :class:`CachedStepper`'s up to float rounding.
+    expansion), in the library's layouts: prefix and beam keys in tiles of 16 positions, the rest position-major,
+    all in the model's dtype (a bf16 model's keys and values are bf16 already). One call runs the embedding,
+    every block, the final norm and the decoder for all rows, with the GIL released, so the search threads of
+    ``Planner(workers=N)`` run in parallel. Results equal :class:`CachedStepper`'s up to float rounding.
     """
 
-    _BLOCK = 16  # the kernel's key tile (BLOCK in step_attention.c)
+    _BLOCK = 16  # the library's key tile (BLOCK in step_attention.c)
 
     def __init__(
         self,
@@ -256,72 +259,98 @@ class KernelStepper:
         workspace: Workspace | None = None,
     ) -> None:
         lib = kernels.load()
-        if lib is None or prefix.device.type != "cpu":
-            raise RuntimeError(f"native kernels unavailable ({kernels.status()}) or not on CPU")
+        if lib is None or prefix.device.type != "cpu" or not supports(model):
+            raise RuntimeError(f"native stepper unavailable here ({kernels.status()}), or model/device unsupported")
         self.lib = lib
         cfg = model.config
         self.model, self.ctx_groups = model, ctx
         self.groups, self.t0 = prefix.shape
-        self.heads, self.hd, self.d = cfg.n_head, cfg.n_embd // cfg.n_head, cfg.n_embd
         self.dtype = model.pos_emb.dtype
-        if not supports(model):
-            raise ValueError(f"native kernels take fp32 or bf16 models with head sizes of a multiple of 16, got "
-                             f"{self.dtype} and {cfg.n_embd} / {cfg.n_head}")
-        self.bf16 = int(self.dtype == torch.bfloat16)
-        self.scale = 1.0 / math.sqrt(self.hd)
-        self.ws = workspace or Workspace()
+        tile, g, h, hd, t0 = self._BLOCK, self.groups, cfg.n_head, cfg.n_embd // cfg.n_head, self.t0
+        ws = workspace or Workspace()
         emb, cache = encoded
         self.last_emb = emb[:, -1:]  # (G, 1, D)
-        g, h, hd, t0 = self.groups, self.heads, self.hd, self.t0
-        tile = self._BLOCK
-        self.cap_p = -(-t0 // tile) * tile
-        self.pk = self.ws.take("prefix_k", (cfg.n_layer, g, h, self.cap_p, hd), self.dtype).zero_()
-        self.pv = self.ws.take("prefix_v", (cfg.n_layer, g, h, self.cap_p, hd), self.dtype).zero_()
+        cap_p = -(-t0 // tile) * tile
+        self.pk = ws.take("prefix_k", (cfg.n_layer, g, h, cap_p, hd), self.dtype).zero_()
+        self.pv = ws.take("prefix_v", (cfg.n_layer, g, h, cap_p, hd), self.dtype).zero_()
         for i in range(cfg.n_layer):
-            keys = self.pk[i].view(g, h, self.cap_p // tile, hd, tile)  # tiles: (position // 16, dim, position % 16)
-            keys.copy_(torch.nn.functional.pad(cache.k[i][:, :, :t0], (0, 0, 0, self.cap_p - t0))
-                       .view(g, h, self.cap_p // tile, tile, hd).transpose(-1, -2))
+            keys = self.pk[i].view(g, h, cap_p // tile, hd, tile)  # tiles: (position // 16, dim, position % 16)
+            keys.copy_(F.pad(cache.k[i][:, :, :t0], (0, 0, 0, cap_p - t0)).view(g, h, cap_p // tile, tile, hd)
+                       .transpose(-1, -2))
             self.pv[i, :, :, :t0] = cache.v[i][:, :, :t0]
-        self.p_bias = torch.full((g, self.cap_p), float("-inf"))
+        self.p_bias = torch.full((g, cap_p), float("-inf"))
         self.p_bias[:, :t0].masked_fill_(cache.key_ok[:, :t0], 0.0)
         # Generated tokens are valid; only reward-to-go positions are never attended. Window position p's bias
         # (with a tile's room past the window: beam scores are read by whole tiles).
         cols = torch.arange(cfg.block_size + 2 * tile) % cfg.transition_dim
         self.pos_bias = torch.zeros(cols.numel()).masked_fill_(model.is_rtg.cpu()[cols], float("-inf"))
-        self.bias_ptr = self.pos_bias.data_ptr()
         self.e = expand_by
-        self.beams = g * rows // expand_by
+        beams, n_max = g * rows // expand_by, g * rows
         self.cap_b, self.cap_e = -(-max_new // tile) * tile, cfg.act_dim + 2
-        self.beam_kv = self._buffers("beam", self.beams, self.cap_b)
-        self.spare_kv = self._buffers("spare", self.beams, self.cap_b)
-        self.exp_kv = self._buffers("expansion", self.beams * expand_by, self.cap_e)
+        self.beam_kv = self._buffers(ws, "beam", beams, self.cap_b)
+        self.spare_kv = self._buffers(ws, "spare", beams, self.cap_b)
+        self.exp_kv = self._buffers(ws, "expansion", n_max, self.cap_e)
         self.beam_len = self.exp_len = 0
         self.expanding = True  # a search starts with its first step's action tokens
         self.agent_g = agent
         self.rows = rows
-        self._out: dict[tuple[int, str], torch.Tensor] = {}
-        self._ids: dict[int, torch.Tensor] = {}
-        self._ctx = self._prepare_context(ctx)
+        d = cfg.n_embd
+        self.scratch = {name: ws.take(name, (n_max, width), self.dtype)
+                        for name, width in (("x", d), ("h", d), ("y", d), ("qkv", 3 * d), ("hidden", 4 * d))}
+        self.acc = ws.take("acc", (n_max, 8 * d))
+        self.logits = ws.take("logits", (n_max, cfg.vocab_size), self.dtype)
+        self._row_base: dict[int, torch.Tensor] = {}
+        self._m = self._describe(ctx)
         self._ptrs()
 
-    def _buffers(self, name: str, rows: int, capacity: int) -> tuple[torch.Tensor, torch.Tensor]:
-        shape = (self.model.config.n_layer, rows, self.heads, capacity, self.hd)
-        keys, values = self.ws.take(f"{name}_k", shape, self.dtype), self.ws.take(f"{name}_v", shape, self.dtype)
-        return keys, values  # never read past what is written
+    def _buffers(self, ws: Workspace, name: str, rows: int, capacity: int) -> tuple[torch.Tensor, torch.Tensor]:
+        cfg = self.model.config
+        shape = (cfg.n_layer, rows, cfg.n_head, capacity, cfg.n_embd // cfg.n_head)
+        return ws.take(f"{name}_k", shape, self.dtype), ws.take(f"{name}_v", shape, self.dtype)  # read once written
 
-    def _prepare_context(self, ctx: ContextKV | None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, int] | None:
-        if ctx is None or self.model.aggregator is None:
-            return None
-        k = ctx.k.shape[2]
-        bias = torch.zeros(ctx.ok.shape).masked_fill_(~ctx.ok, float("-inf"))  # (G, K)
-        return ctx.k.to(self.dtype).contiguous(), ctx.v.to(self.dtype).contiguous(), bias, k
+    def _describe(self, ctx: ContextKV | None) -> kernels.Model:
+        """The C description of the model, its caches and buffers (pointers into tensors this stepper keeps)."""
+        model, cfg, lib = self.model, self.model.config, self.lib
+        m = kernels.Model()
+        m.n_layer, m.d, m.heads, m.vocab = cfg.n_layer, cfg.n_embd, cfg.n_head, cfg.vocab_size
+        m.transition_dim, m.bf16, m.t0, m.cap_p = cfg.transition_dim, int(self.dtype == torch.bfloat16), self.t0, \
+            self.pk.shape[3]
+        m.cap_b, m.cap_e, m.eps = self.cap_b, self.cap_e, model.ln_f.eps
+        m.scale = 1.0 / math.sqrt(cfg.n_embd // cfg.n_head)
+        m.sgemm, m.gemm_bf16, m.erf = lib.blas
+        self.head_b = model.head_b.masked_fill(~model.head_mask, float("-inf"))  # the decoder's mask, folded in
+        ptr = torch.Tensor.data_ptr
+        m.tok_emb, m.pos_emb, m.head_w, m.head_b = (ptr(t) for t in (model.tok_emb.weight, model.pos_emb,
+                                                                      model.head_w, self.head_b))
+        for i, blk in enumerate(model.blocks):
+            b = cast(Block, blk)
+            for field, t in (("ln1_w", b.ln_1.weight), ("ln1_b", b.ln_1.bias), ("qkv_w", b.attn.qkv.weight),
+                             ("qkv_b", b.attn.qkv.bias), ("proj_w", b.attn.proj.weight), ("proj_b", b.attn.proj.bias),
+                             ("ln2_w", b.ln_2.weight), ("ln2_b", b.ln_2.bias), ("fc_w", b.mlp.fc.weight),
+                             ("fc_b", b.mlp.fc.bias), ("fc2_w", b.mlp.proj.weight), ("fc2_b", b.mlp.proj.bias)):
+                getattr(m, field)[i] = ptr(t)
+            m.pk[i], m.pv[i] = ptr(self.pk[i]), ptr(self.pv[i])
+        m.lnf_w, m.lnf_b = ptr(model.ln_f.weight), ptr(model.ln_f.bias)
+        m.dec_ln_w, m.dec_ln_b = ptr(model.dec_ln.weight), ptr(model.dec_ln.bias)
+        m.dec_fc_w, m.dec_fc_b = ptr(model.dec_fc.weight), ptr(model.dec_fc.bias)
+        agg = model.aggregator
+        if agg is not None and ctx is not None:
+            self.ck, self.cv = ctx.k.to(self.dtype).contiguous(), ctx.v.to(self.dtype).contiguous()  # (G, H, K, hd)
+            self.c_bias = torch.zeros(ctx.ok.shape).masked_fill_(~ctx.ok, float("-inf"))  # (G, K)
+            m.ck, m.cv, m.cbias, m.ctx_k = ptr(self.ck), ptr(self.cv), ptr(self.c_bias), self.ck.shape[2]
+            m.agg_ln_w, m.agg_ln_b = ptr(agg.ln.weight), ptr(agg.ln.bias)
+            m.agg_qkv_w, m.agg_qkv_b = ptr(agg.qkv.weight), ptr(agg.qkv.bias)
+            m.agg_proj_w, m.agg_proj_b = ptr(agg.proj.weight), ptr(agg.proj.bias)
+        m.pbias, m.pos_bias = ptr(self.p_bias), ptr(self.pos_bias)
+        m.x, m.h, m.y, m.qkv, m.hidden = (ptr(self.scratch[k]) for k in ("x", "h", "y", "qkv", "hidden"))
+        m.acc, m.logits = ptr(self.acc), ptr(self.logits)
+        return m
 
     def _ptrs(self) -> None:
-        """Raw addresses of every layer's buffers (they change only when ``select`` swaps the beam buffers)."""
-        layer = range(self.model.config.n_layer)
-        self.p_ptr = [(self.pk[i].data_ptr(), self.pv[i].data_ptr()) for i in layer]
-        self.b_ptr = [(self.beam_kv[0][i].data_ptr(), self.beam_kv[1][i].data_ptr()) for i in layer]
-        self.e_ptr = [(self.exp_kv[0][i].data_ptr(), self.exp_kv[1][i].data_ptr()) for i in layer]
+        """Point the description at the current beam buffers (``select`` swaps them)."""
+        for i in range(self.model.config.n_layer):
+            self._m.bk[i], self._m.bv[i] = self.beam_kv[0][i].data_ptr(), self.beam_kv[1][i].data_ptr()
+            self._m.ek[i], self._m.ev[i] = self.exp_kv[0][i].data_ptr(), self.exp_kv[1][i].data_ptr()
 
     first_logits = CachedStepper.first_logits
 
@@ -331,13 +360,14 @@ class KernelStepper:
         index = index.contiguous()
         parent = torch.div(index, self.e, rounding_mode="floor")  # the beam each kept expansion came from
         cfg, k = self.model.config, index.numel()
+        heads, hd = cfg.n_head, cfg.n_embd // cfg.n_head
         # Beam keys are tiled, expansion keys and all values position-major (see step_attention.c).
         for tiled, src, exp, dst in zip((1, 0), self.beam_kv, self.exp_kv, self.spare_kv, strict=True):
             for rows_from, part, cap, at, length, src_tiled in (
                 (parent, src, self.cap_b, 0, n, tiled), (index, exp, self.cap_e, n, m, 0)
             ):
                 if length and self.lib.gather(
-                    dst.data_ptr(), part.data_ptr(), rows_from.data_ptr(), k, cfg.n_layer, self.heads, self.hd,
+                    dst.data_ptr(), part.data_ptr(), rows_from.data_ptr(), k, cfg.n_layer, heads, hd,
                     dst.element_size(), part.shape[1], cap, dst.shape[1], self.cap_b, at, length, src_tiled, tiled,
                 ):
                     raise RuntimeError("gather rejected its sizes")
@@ -350,92 +380,23 @@ class KernelStepper:
         """Start a new step: every beam becomes E expansion rows (nothing is copied)."""
         self.expanding, self.rows = True, self.rows * self.e
 
-    def _row_ids(self, n: int) -> torch.Tensor:
-        """(C, N): the embedding row of column c for each current row, before adding the token."""
-        ids = self._ids.get(n)
-        if ids is None:
-            cfg = self.model.config
-            agent = self.agent_g.repeat_interleave(n // self.groups)
-            cols = torch.arange(cfg.transition_dim)
-            ids = self._ids[n] = (agent[None, :] * cfg.transition_dim + cols[:, None]) * cfg.vocab_size
-        return ids
-
-    def _buffer(self, n: int, name: str) -> torch.Tensor:
-        """A reusable (N, D) buffer of the model's dtype (each is consumed before it is written again)."""
-        out = self._out.get((n, name))
-        if out is None:
-            out = self._out[n, name] = torch.empty(n, self.d, dtype=self.dtype)
-        return out
-
-    def _add_norm(self, x: torch.Tensor, y: torch.Tensor | None, norm: torch.nn.LayerNorm, out: torch.Tensor) -> None:
-        """``x += y`` (when given), then ``out = norm(x)``: one native call instead of two torch ops."""
-        if self.lib.add_layer_norm(
-            x.shape[0], self.d, self.bf16, x.data_ptr(), y.data_ptr() if y is not None else None,
-            norm.weight.data_ptr(), norm.bias.data_ptr(), out.data_ptr(), norm.eps,
-        ):
-            raise RuntimeError("add_layer_norm rejected its sizes")
-
     def step(self, tokens: torch.Tensor, pos: int, ctx: ContextKV | None) -> torch.Tensor:
         """Append one token per row (N,) at window position ``pos``; returns next-token logits (N, V)."""
-        model, cfg = self.model, self.model.config
         n = tokens.shape[0]
-        col = pos % cfg.transition_dim
-        if col == cfg.transition_dim - 1:
-            tokens = torch.zeros_like(tokens)  # reward-to-go inputs are placeholders
-        x = F.embedding(self._row_ids(n)[col] + tokens, model.tok_emb.weight) + model.pos_emb[0, pos]  # (N, D)
+        base = self._row_base.get(n)
+        if base is None:  # each row's agent's first embedding row: (agent * C) * V
+            cfg = self.model.config
+            agents = self.agent_g.repeat_interleave(n // self.groups)
+            base = self._row_base[n] = (agents * cfg.transition_dim * cfg.vocab_size).contiguous()
         if self.expanding:
             self.exp_len += 1
         else:
             self.beam_len += 1
-        nb, ne = self.beam_len, self.exp_len if self.expanding else 0
-        e = self.e if self.expanding else 1
-        b_bias = self.bias_ptr + 4 * self.t0  # fp32 addresses: the biases of window positions t0.. and t0 + nb..
-        e_bias = self.bias_ptr + 4 * (self.t0 + nb)
-        h, y = self._buffer(n, "normed"), self._buffer(n, "attended")
-        y_ptr = y.data_ptr()
-        residual: torch.Tensor | None = None  # the previous block's MLP output, added to x by the next norm
-        for i, blk in enumerate(model.blocks):
-            block = cast(Block, blk)
-            self._add_norm(x, residual, block.ln_1, h)
-            qkv = F.linear(h, block.attn.qkv.weight, block.attn.qkv.bias)  # (N, 3D)
-            if self.lib.step_attention(
-                n, self.heads, self.hd, self.rows, e, self.bf16, qkv.data_ptr(), y_ptr,
-                *self.p_ptr[i], self.p_bias.data_ptr(), self.t0, self.cap_p,
-                *self.b_ptr[i], b_bias, nb, self.cap_b, *self.e_ptr[i], e_bias, ne, self.cap_e,
-                int(self.expanding), self.scale,
-            ):
-                raise RuntimeError("step_attention rejected its sizes")
-            self._add_norm(x, F.linear(y, block.attn.proj.weight, block.attn.proj.bias), block.ln_2, h)
-            mlp = block.mlp
-            residual = F.linear(F.gelu(F.linear(h, mlp.fc.weight, mlp.fc.bias)), mlp.proj.weight, mlp.proj.bias)
-        emb = self._buffer(n, "embedded")
-        self._add_norm(x, residual, model.ln_f, emb)
-        return self._decode(emb, col)
-
-    def _decode(self, emb: torch.Tensor, col: int) -> torch.Tensor:
-        """``model.decode`` for one token per row (N, D) at column ``col`` -> logits (N, V); ``emb`` is reused."""
-        model = self.model
-        n = emb.shape[0]
-        h = self._buffer(n, "normed")
-        agg = model.aggregator
-        if agg is not None and self._ctx is not None:
-            ck, cv, bias, k = self._ctx
-            self._add_norm(emb, None, agg.ln, h)
-            qkv = F.linear(h, agg.qkv.weight, agg.qkv.bias)
-            y = self._buffer(n, "attended")
-            if self.lib.context_attention(
-                n, self.heads, self.hd, self.rows, self.bf16, qkv.data_ptr(), y.data_ptr(),
-                ck.data_ptr(), cv.data_ptr(), bias.data_ptr(), k, k, self.scale,
-            ):
-                raise RuntimeError("context_attention rejected its sizes")
-            self._add_norm(emb, F.linear(y, agg.proj.weight, agg.proj.bias), model.dec_ln, h)
-        else:
-            self._add_norm(emb, None, model.dec_ln, h)
-        hidden = F.gelu(F.linear(h, model.dec_fc.weight, model.dec_fc.bias))
-        return torch.addmm(self._head_bias(col), hidden, model.head_w[col])
-
-    def _head_bias(self, col: int) -> torch.Tensor:
-        """Head ``col``'s bias with the values it cannot predict at -inf (the decoder's mask, folded in)."""
-        if not hasattr(self, "_masked_bias"):
-            self._masked_bias = self.model.head_b.masked_fill(~self.model.head_mask, float("-inf"))
-        return self._masked_bias[col]
+        self._m.row_base = base.data_ptr()
+        tokens = tokens.contiguous()
+        if self.lib.token_step(
+            ctypes.byref(self._m), n, self.rows, self.e if self.expanding else 1, int(self.expanding),
+            self.beam_len, self.exp_len if self.expanding else 0, pos, tokens.data_ptr(),
+        ):
+            raise RuntimeError("token_step rejected its sizes or tokens")
+        return self.logits[:n].clone()  # the buffer is rewritten by the next step

@@ -35,6 +35,30 @@ _STEP_ARGS = [_i] * 6 + [_p] * 5 + [_i, _i] + [_p] * 3 + [_i, _i] + [_p] * 3 + [
 _CONTEXT_ARGS = [_i] * 5 + [_p] * 5 + [_i, _i, _f]
 _GATHER_ARGS = [_p, _p, _p] + [_i] * 13
 _NORM_ARGS = [_i, _i, _i, _p, _p, _p, _p, _p, _f]
+_TOKEN_ARGS = [_p] + [_i] * 7 + [_p]
+
+MAX_LAYERS = 64  # as in step_attention.c
+_layers = ctypes.c_void_p * MAX_LAYERS
+
+
+class Model(ctypes.Structure):
+    """The C ``Model`` of step_attention.c: sizes, BLAS entry points and pointers to weights, caches, buffers."""
+
+    _fields_ = [
+        *((name, ctypes.c_int) for name in ("n_layer", "d", "heads", "vocab", "transition_dim", "bf16", "t0", "cap_p",
+                                           "cap_b", "cap_e", "ctx_k")),
+        ("eps", ctypes.c_float), ("scale", ctypes.c_float),
+        *((name, ctypes.c_void_p) for name in ("sgemm", "gemm_bf16", "erf", "row_base", "tok_emb", "pos_emb")),
+        *((name, _layers) for name in ("ln1_w", "ln1_b", "qkv_w", "qkv_b", "proj_w", "proj_b", "ln2_w", "ln2_b",
+                                       "fc_w", "fc_b", "fc2_w", "fc2_b")),
+        *((name, ctypes.c_void_p) for name in ("lnf_w", "lnf_b", "agg_ln_w", "agg_ln_b", "agg_qkv_w", "agg_qkv_b",
+                                               "agg_proj_w", "agg_proj_b", "ck", "cv", "cbias", "dec_ln_w",
+                                               "dec_ln_b", "dec_fc_w", "dec_fc_b", "head_w", "head_b")),
+        ("pk", _layers), ("pv", _layers),
+        ("pbias", ctypes.c_void_p), ("pos_bias", ctypes.c_void_p),
+        *((name, _layers) for name in ("bk", "bv", "ek", "ev")),
+        *((name, ctypes.c_void_p) for name in ("x", "h", "y", "qkv", "hidden", "acc", "logits")),
+    ]
 
 
 @dataclass(frozen=True)
@@ -45,6 +69,9 @@ class Kernels:
     context_attention: ctypes._CFuncPtr
     gather: ctypes._CFuncPtr
     add_layer_norm: ctypes._CFuncPtr
+    token_step: ctypes._CFuncPtr
+    blas: tuple[int, int, int]
+    """Addresses of torch's MKL ``sgemm_``, ``cblas_gemm_bf16bf16f32`` and ``vsErf``."""
     path: Path
 
 
@@ -84,15 +111,29 @@ def _build(compiler: str) -> Path:
     return out
 
 
+def _blas() -> tuple[int, int, int]:
+    """The matrix products and erf of the MKL that torch's CPU library carries (its own linear layers use them)."""
+    import torch  # the library is loaded with torch; asking for it again gives the same handle
+
+    lib = ctypes.CDLL(str(Path(torch.__file__).parent / "lib" / "libtorch_cpu.so"))
+    names = ("sgemm_", "cblas_gemm_bf16bf16f32", "vsErf")
+    try:
+        addresses = [ctypes.cast(getattr(lib, name), ctypes.c_void_p).value for name in names]
+    except AttributeError as exc:
+        raise OSError(f"torch's CPU library has no {exc.args[0]}") from None
+    return addresses[0] or 0, addresses[1] or 0, addresses[2] or 0
+
+
 def _open(path: Path) -> Kernels:
     lib = ctypes.CDLL(str(path))
     functions = []
     for name, argtypes in (("comat_step_attention", _STEP_ARGS), ("comat_context_attention", _CONTEXT_ARGS),
-                           ("comat_gather", _GATHER_ARGS), ("comat_add_layer_norm", _NORM_ARGS)):
+                           ("comat_gather", _GATHER_ARGS), ("comat_add_layer_norm", _NORM_ARGS),
+                           ("comat_token_step", _TOKEN_ARGS)):
         fn = getattr(lib, name)
         fn.argtypes, fn.restype = argtypes, ctypes.c_int
         functions.append(fn)
-    return Kernels(*functions, path=path)
+    return Kernels(*functions, blas=_blas(), path=path)
 
 
 def load() -> Kernels | None:

@@ -35,6 +35,7 @@
 #define QUERIES 8 /* rows per prefix product */
 #define MAX_KEYS 1024 /* per part */
 #define MAX_HEAD_DIM 128
+#define SCORES (3 * MAX_KEYS) /* one row's scores: prefix, beam and expansion parts side by side */
 
 #define INLINE static inline __attribute__((always_inline))
 
@@ -88,7 +89,6 @@ INLINE uint16_t bf16_round(float f) {
 INLINE void store(void *dst, int64_t at, const float *src, int n, int bf16) {
     if (bf16) {
         uint16_t *d = (uint16_t *)dst + at;
-#pragma omp simd
         for (int i = 0; i < n; i++) d[i] = bf16_round(src[i]);
     } else {
         memcpy((float *)dst + at, src, (size_t)n * sizeof(float));
@@ -97,8 +97,23 @@ INLINE void store(void *dst, int64_t at, const float *src, int n, int bf16) {
 
 /* Copy n elements of the model's dtype (a key or value into the cache): no conversion. */
 INLINE void copy_elems(void *dst, int64_t to, const void *src, int64_t from, int n, int bf16) {
-    const size_t size = bf16 ? 2 : 4;
-    memcpy((char *)dst + to * size, (const char *)src + from * size, (size_t)n * size);
+    if (bf16) {
+        uint16_t *d = (uint16_t *)dst + to;
+        const uint16_t *s = (const uint16_t *)src + from;
+        for (int i = 0; i < n; i++) d[i] = s[i];
+    } else {
+        float *d = (float *)dst + to;
+        const float *s = (const float *)src + from;
+        for (int i = 0; i < n; i++) d[i] = s[i];
+    }
+}
+
+/* Element `from` of src to element `to` of dst (the model's dtype). */
+INLINE void copy_elem(void *dst, int64_t to, const void *src, int64_t from, int bf16) {
+    if (bf16)
+        ((uint16_t *)dst)[to] = ((const uint16_t *)src)[from];
+    else
+        ((float *)dst)[to] = ((const float *)src)[from];
 }
 
 /* exp(x) for x <= 0 (Cephes' single-precision polynomial, about 1 ulp); vectorizable, unlike libm's expf. */
@@ -157,7 +172,7 @@ INLINE float hsum8(v8 v) { return ((v[0] + v[4]) + (v[1] + v[5])) + ((v[2] + v[6
 INLINE int64_t tile_at(int t, int i, int hd) { return (int64_t)(t / BLOCK) * BLOCK * hd + (int64_t)i * BLOCK + t % BLOCK; }
 
 /* s[j][0..n) = q[j] . key[t] + bias[t] for nq query rows over the tiled keys at `at`, whole tiles. */
-INLINE void score_tiles(const int nq, float (*s)[MAX_KEYS], float (*q)[MAX_HEAD_DIM], const void *keys,
+INLINE void score_tiles(const int nq, float (*s)[SCORES], int off, float (*q)[MAX_HEAD_DIM], const void *keys,
                         int64_t at, const float *bias, int n, const int hd, const int bf16) {
     for (int t = 0; t < n; t += BLOCK) {
         v16 a[QUERIES];
@@ -168,7 +183,7 @@ INLINE void score_tiles(const int nq, float (*s)[MAX_KEYS], float (*q)[MAX_HEAD_
             const v16 k = ld16(keys, tile + (int64_t)i * BLOCK, bf16);
             for (int j = 0; j < nq; j++) a[j] += q[j][i] * k;
         }
-        for (int j = 0; j < nq; j++) stf16(&s[j][t], a[j]);
+        for (int j = 0; j < nq; j++) stf16(&s[j][off + t], a[j]);
     }
 }
 
@@ -182,7 +197,7 @@ INLINE float hsum16(v16 v) {
 }
 
 /* s[j][0..n) = q[j] . keys[t] + bias[t] for nq query rows over position-major keys (n, hd) at `at`. */
-INLINE void score_positions(const int nq, float (*s)[MAX_KEYS], float (*q)[MAX_HEAD_DIM], const void *keys,
+INLINE void score_positions(const int nq, float (*s)[SCORES], int off, float (*q)[MAX_HEAD_DIM], const void *keys,
                             int64_t at, const float *bias, int n, const int hd, const int bf16) {
     for (int t = 0; t < n; t++) {
         const int64_t k = at + (int64_t)t * hd;
@@ -193,7 +208,7 @@ INLINE void score_positions(const int nq, float (*s)[MAX_KEYS], float (*q)[MAX_H
             const v16 kc = ld16(keys, k + c, bf16);
             for (int j = 0; j < nq; j++) a[j] += ldf16(q[j] + c) * kc;
         }
-        for (int j = 0; j < nq; j++) s[j][t] = hsum16(a[j]) + bias[t];
+        for (int j = 0; j < nq; j++) s[j][off + t] = hsum16(a[j]) + bias[t];
     }
 }
 
@@ -217,7 +232,7 @@ INLINE float exp_weights(float *s, int n, float m) {
 }
 
 /* acc[j] += sum_t w[j][t] * values[t] for nq rows over n position-major values (n, hd) at `at`. */
-INLINE void add_values(const int nq, float (*acc)[MAX_HEAD_DIM], float (*w)[MAX_KEYS], const void *values,
+INLINE void add_values(const int nq, float (*acc)[MAX_HEAD_DIM], float (*w)[SCORES], int off, const void *values,
                        int64_t at, int n, const int hd, const int bf16) {
     for (int c0 = 0; c0 < hd; c0 += 32) { /* two vectors of 16 per row at a time */
         const int nc = hd - c0 >= 32 ? 2 : 1;
@@ -228,7 +243,7 @@ INLINE void add_values(const int nq, float (*acc)[MAX_HEAD_DIM], float (*w)[MAX_
             const int64_t v = at + (int64_t)t * hd + c0;
             for (int c = 0; c < nc; c++) {
                 const v16 y = ld16(values, v + 16 * c, bf16);
-                for (int j = 0; j < nq; j++) a[j][c] += w[j][t] * y;
+                for (int j = 0; j < nq; j++) a[j][c] += w[j][off + t] * y;
             }
         }
         for (int j = 0; j < nq; j++)
@@ -252,14 +267,15 @@ typedef struct {
     float scale;
 } Step;
 
-/* Scratch of one block of rows (per thread): queries, scores of the three parts, outputs. */
-static _Thread_local float q_[QUERIES][MAX_HEAD_DIM], acc_[QUERIES][MAX_HEAD_DIM];
-static _Thread_local float sp_[QUERIES][MAX_KEYS], sb_[QUERIES][MAX_KEYS], se_[QUERIES][MAX_KEYS];
+/* Scratch of one block of rows (on the caller's stack): queries, scores, outputs. */
+typedef struct {
+    float q[QUERIES][MAX_HEAD_DIM], acc[QUERIES][MAX_HEAD_DIM], sc[QUERIES][SCORES];
+} Scratch;
 
 /* Row j's keys at offset at[j] (rows of one beam share them): s[j][0..n) = q[j] . key[t] + bias[t] over tiled
  * keys, whole tiles; every row is its own dependency chain, so a block of rows keeps the FMA units busy. */
-INLINE void score_tiles_rows(float (*s)[MAX_KEYS], float (*q)[MAX_HEAD_DIM], const void *keys, const int64_t *at,
-                             const float *bias, int n, const int hd, const int bf16) {
+INLINE void score_tiles_rows(float (*s)[SCORES], int off, float (*q)[MAX_HEAD_DIM], const void *keys,
+                             const int64_t *at, const float *bias, int n, const int hd, const int bf16) {
     for (int t = 0; t < n; t += BLOCK) {
         v16 acc[QUERIES];
         const v16 b = ldf16(bias + t);
@@ -267,24 +283,24 @@ INLINE void score_tiles_rows(float (*s)[MAX_KEYS], float (*q)[MAX_HEAD_DIM], con
         for (int i = 0; i < hd; i++)
             for (int j = 0; j < QUERIES; j++)
                 acc[j] += q[j][i] * ld16(keys, at[j] + (int64_t)t * hd + (int64_t)i * BLOCK, bf16);
-        for (int j = 0; j < QUERIES; j++) stf16(&s[j][t], acc[j]);
+        for (int j = 0; j < QUERIES; j++) stf16(&s[j][off + t], acc[j]);
     }
 }
 
 /* The same over position-major keys (n, hd) (the expansion part: a few positions). */
-INLINE void score_positions_rows(float (*s)[MAX_KEYS], float (*q)[MAX_HEAD_DIM], const void *keys,
+INLINE void score_positions_rows(float (*s)[SCORES], int off, float (*q)[MAX_HEAD_DIM], const void *keys,
                                  const int64_t *at, const float *bias, int n, const int hd, const int bf16) {
     for (int t = 0; t < n; t++)
         for (int j = 0; j < QUERIES; j++) {
             const int64_t k = at[j] + (int64_t)t * hd;
             v16 acc = ldf16(q[j]) * ld16(keys, k, bf16);
             for (int c = 16; c < hd; c += 16) acc += ldf16(q[j] + c) * ld16(keys, k + c, bf16);
-            s[j][t] = hsum16(acc) + bias[t];
+            s[j][off + t] = hsum16(acc) + bias[t];
         }
 }
 
 /* acc[j] += sum_t w[j][t] * values_j[t], row j's position-major values (n, hd) at offset at[j]. */
-INLINE void add_values_rows(float (*acc)[MAX_HEAD_DIM], float (*w)[MAX_KEYS], const void *values,
+INLINE void add_values_rows(float (*acc)[MAX_HEAD_DIM], float (*w)[SCORES], int off, const void *values,
                             const int64_t *at, int n, const int hd, const int bf16) {
     for (int c0 = 0; c0 < hd; c0 += 32) { /* two vectors of 16 per row at a time */
         const int nc = hd - c0 >= 32 ? 2 : 1;
@@ -294,7 +310,7 @@ INLINE void add_values_rows(float (*acc)[MAX_HEAD_DIM], float (*w)[MAX_KEYS], co
         for (int t = 0; t < n; t++)
             for (int c = 0; c < nc; c++)
                 for (int j = 0; j < QUERIES; j++)
-                    a[j][c] += w[j][t] * ld16(values, at[j] + (int64_t)t * hd + c0 + 16 * c, bf16);
+                    a[j][c] += w[j][off + t] * ld16(values, at[j] + (int64_t)t * hd + c0 + 16 * c, bf16);
         for (int j = 0; j < QUERIES; j++)
             for (int c = 0; c < nc; c++) stf16(acc[j] + c0 + 16 * c, a[j][c]);
     }
@@ -302,32 +318,33 @@ INLINE void add_values_rows(float (*acc)[MAX_HEAD_DIM], float (*w)[MAX_KEYS], co
 
 /* Rows r0 .. r0 + n_q - 1 of group g, head h. The block is always QUERIES rows wide (the last row repeated:
  * computed like the others, never stored), so every loop has a constant trip count over the rows. */
-INLINE void attend_block(const Step *a, const int hd, const int bf16, int h, int g, int r0, int n_q) {
+INLINE void attend_block(const Step *a, Scratch *x, const int hd, const int bf16, int h, int g, int r0, int n_q) {
+    float(*q_)[MAX_HEAD_DIM] = x->q, (*acc_)[MAX_HEAD_DIM] = x->acc, (*sc_)[SCORES] = x->sc;
     const int heads = a->heads, d = heads * hd, e = a->expand;
     const int64_t gh = (int64_t)g * heads + h;
     int64_t beam_at[QUERIES], exp_at[QUERIES];
     for (int j = 0; j < QUERIES; j++) {
         const int r = r0 + (j < n_q ? j : n_q - 1);
         const int64_t at = (int64_t)r * 3 * d + (int64_t)h * hd;
-        for (int i = 0; i < hd; i++) q_[j][i] = ld1(a->qkv, at + i, bf16) * a->scale;
+        for (int c = 0; c < hd; c += 16) stf16(q_[j] + c, ld16(a->qkv, at + c, bf16) * a->scale);
         beam_at[j] = ((int64_t)(r / e) * heads + h) * a->cap_b * hd;
         exp_at[j] = ((int64_t)r * heads + h) * a->cap_e * hd;
     }
-    score_tiles(QUERIES, sp_, q_, a->pk, gh * a->cap_p * hd, a->pbias + (int64_t)g * a->cap_p, a->t0, hd, bf16);
-    score_tiles_rows(sb_, q_, a->bk, beam_at, a->bbias, a->nb, hd, bf16);
-    if (a->ne) score_positions_rows(se_, q_, a->ek, exp_at, a->ebias, a->ne, hd, bf16);
+    /* A row's scores side by side: prefix [0, ob) (-inf past t0 by its bias), beam [ob, oe) (-inf past nb), then
+     * the expansion part: one max and one exponential pass over them all. */
+    const int ob = (a->t0 + BLOCK - 1) / BLOCK * BLOCK, oe = ob + (a->nb + BLOCK - 1) / BLOCK * BLOCK, len = oe + a->ne;
+    score_tiles(QUERIES, sc_, 0, q_, a->pk, gh * a->cap_p * hd, a->pbias + (int64_t)g * a->cap_p, a->t0, hd, bf16);
+    score_tiles_rows(sc_, ob, q_, a->bk, beam_at, a->bbias, a->nb, hd, bf16);
+    if (a->ne) score_positions_rows(sc_, oe, q_, a->ek, exp_at, a->ebias, a->ne, hd, bf16);
     float sum[QUERIES];
     for (int j = 0; j < QUERIES; j++) {
-        float m = max_of(sp_[j], a->t0, -INFINITY);
-        m = max_of(sb_[j], a->nb, m);
-        if (a->ne) m = max_of(se_[j], a->ne, m);
-        sum[j] = exp_weights(sp_[j], a->t0, m) + exp_weights(sb_[j], a->nb, m) +
-                 (a->ne ? exp_weights(se_[j], a->ne, m) : 0.0f);
+        for (int t = ob + a->nb; t < oe; t++) sc_[j][t] = -INFINITY;
+        sum[j] = exp_weights(sc_[j], len, max_of(sc_[j], len, -INFINITY));
         for (int i = 0; i < hd; i++) acc_[j][i] = 0.0f;
     }
-    add_values(QUERIES, acc_, sp_, a->pv, gh * a->cap_p * hd, a->t0, hd, bf16);
-    add_values_rows(acc_, sb_, a->bv, beam_at, a->nb, hd, bf16);
-    if (a->ne) add_values_rows(acc_, se_, a->ev, exp_at, a->ne, hd, bf16);
+    add_values(QUERIES, acc_, sc_, 0, a->pv, gh * a->cap_p * hd, a->t0, hd, bf16);
+    add_values_rows(acc_, sc_, ob, a->bv, beam_at, a->nb, hd, bf16);
+    if (a->ne) add_values_rows(acc_, sc_, oe, a->ev, exp_at, a->ne, hd, bf16);
     for (int j = 0; j < n_q; j++) {
         const float inv = 1.0f / sum[j];
         for (int i = 0; i < hd; i++) acc_[j][i] *= inv;
@@ -338,7 +355,6 @@ INLINE void attend_block(const Step *a, const int hd, const int bf16, int h, int
 /* Write row r's new key and value at the end of its beam part (key into its tile), or of its expansion part. */
 INLINE void write_token(const Step *a, int r, const int hd, const int bf16, int write_exp) {
     const int heads = a->heads, d = heads * hd;
-    const size_t size = bf16 ? 2 : 4;
     for (int h = 0; h < heads; h++) {
         const int64_t k_at = (int64_t)r * 3 * d + d + (int64_t)h * hd;
         if (write_exp) {
@@ -347,21 +363,20 @@ INLINE void write_token(const Step *a, int r, const int hd, const int bf16, int 
             copy_elems(a->ev, to, a->qkv, k_at + d, hd, bf16);
         } else { /* while writing beams, expand is 1 */
             const int64_t region = ((int64_t)r * heads + h) * a->cap_b * hd;
-            for (int i = 0; i < hd; i++)
-                memcpy((char *)a->bk + (region + tile_at(a->nb - 1, i, hd)) * size,
-                       (const char *)a->qkv + (k_at + i) * size, size);
+            for (int i = 0; i < hd; i++) copy_elem(a->bk, region + tile_at(a->nb - 1, i, hd), a->qkv, k_at + i, bf16);
             copy_elems(a->bv, region + (int64_t)(a->nb - 1) * hd, a->qkv, k_at + d, hd, bf16);
         }
     }
 }
 
 INLINE void step_rows(const Step *a, int rows, int rows_per_group, int write_exp, const int hd, const int bf16) {
+    Scratch scratch;
     for (int g = 0; g < rows / rows_per_group; g++) {
         const int group_end = (g + 1) * rows_per_group;
         for (int r0 = g * rows_per_group; r0 < group_end; r0 += QUERIES) {
             const int n_q = group_end - r0 < QUERIES ? group_end - r0 : QUERIES;
             for (int j = 0; j < n_q; j++) write_token(a, r0 + j, hd, bf16, write_exp); /* only its own slots */
-            for (int h = 0; h < a->heads; h++) attend_block(a, hd, bf16, h, g, r0, n_q);
+            for (int h = 0; h < a->heads; h++) attend_block(a, &scratch, hd, bf16, h, g, r0, n_q);
         }
     }
 }
@@ -407,18 +422,18 @@ int comat_step_attention(int rows, int heads, int hd, int rows_per_group, int ex
 /* One row and head of the context aggregator's attention. */
 INLINE void context_row(int r, int h, int heads, int hd, int rows_per_group, int bf16, const void *qkv, void *out,
                         const void *ck, const void *cv, const float *cbias, int k, int cap_c, float scale) {
-    float q[1][MAX_HEAD_DIM], acc[1][MAX_HEAD_DIM], s[1][MAX_KEYS];
+    float q[1][MAX_HEAD_DIM], acc[1][MAX_HEAD_DIM], s[1][SCORES];
     const int d = heads * hd, g = r / rows_per_group;
     const int64_t base = (int64_t)r * 3 * d + (int64_t)h * hd, gh = (int64_t)g * heads + h;
     for (int i = 0; i < hd; i++) q[0][i] = ld1(qkv, base + i, bf16) * scale;
     float self = 0.0f;
     for (int i = 0; i < hd; i++) self += q[0][i] * ld1(qkv, base + d + i, bf16);
-    score_positions(1, s, q, ck, gh * cap_c * hd, cbias + (int64_t)g * cap_c, k, hd, bf16);
+    score_positions(1, s, 0, q, ck, gh * cap_c * hd, cbias + (int64_t)g * cap_c, k, hd, bf16);
     const float m = max_of(s[0], k, self);
     const float w_self = exp_nonpositive(self - m);
     const float sum = w_self + exp_weights(s[0], k, m);
     for (int i = 0; i < hd; i++) acc[0][i] = w_self * ld1(qkv, base + 2 * d + i, bf16);
-    add_values(1, acc, s, cv, gh * cap_c * hd, k, hd, bf16);
+    add_values(1, acc, s, 0, cv, gh * cap_c * hd, k, hd, bf16);
     const float inv = 1.0f / sum;
     for (int i = 0; i < hd; i++) acc[0][i] *= inv;
     store(out, (int64_t)r * d + (int64_t)h * hd, acc[0], hd, bf16);
@@ -532,5 +547,152 @@ int comat_add_layer_norm(int rows, int d, int bf16, void *x, const void *y, cons
         add_layer_norm_rows(rows, d, 1, x, y, weight, bias, out, eps);
     else
         add_layer_norm_rows(rows, d, 0, x, y, weight, bias, out, eps);
+    return 0;
+}
+
+/* ------------------------------------------------------------------------------------------------------------
+ * The whole incremental step of one token per row: embedding, every transformer block, the final norm and the
+ * decoder (context aggregator, MLP, output head), in one call. The matrix products go to the BLAS that torch
+ * ships (MKL's sgemm_ for fp32, cblas_gemm_bf16bf16f32 for bf16, both found by the caller at run time), the
+ * rest is the code above. Every intermediate is rounded to the model's dtype where torch's ops would round it.
+ * ------------------------------------------------------------------------------------------------------------ */
+
+#define MAX_LAYERS 64
+
+typedef void (*sgemm_fn)(const char *transa, const char *transb, const int *m, const int *n, const int *k,
+                         const float *alpha, const float *a, const int *lda, const float *b, const int *ldb,
+                         const float *beta, float *c, const int *ldc);
+typedef void (*gemm_bf16_fn)(int layout, int transa, int transb, int m, int n, int k, float alpha, const void *a,
+                             int lda, const void *b, int ldb, float beta, float *c, int ldc);
+typedef void (*erf_fn)(int n, const float *a, float *y);
+
+typedef struct {
+    int n_layer, d, heads, vocab, transition_dim, bf16, t0, cap_p, cap_b, cap_e, ctx_k;
+    float eps, scale;
+    sgemm_fn sgemm;
+    gemm_bf16_fn gemm_bf16;
+    erf_fn erf;
+    const int64_t *row_base; /* per row: (agent * transition_dim) * vocab, the embedding rows of its agent */
+    const void *tok_emb, *pos_emb;
+    const void *ln1_w[MAX_LAYERS], *ln1_b[MAX_LAYERS], *qkv_w[MAX_LAYERS], *qkv_b[MAX_LAYERS];
+    const void *proj_w[MAX_LAYERS], *proj_b[MAX_LAYERS], *ln2_w[MAX_LAYERS], *ln2_b[MAX_LAYERS];
+    const void *fc_w[MAX_LAYERS], *fc_b[MAX_LAYERS], *fc2_w[MAX_LAYERS], *fc2_b[MAX_LAYERS];
+    const void *lnf_w, *lnf_b;
+    const void *agg_ln_w, *agg_ln_b, *agg_qkv_w, *agg_qkv_b, *agg_proj_w, *agg_proj_b; /* agg_qkv_w NULL: none */
+    const void *ck, *cv;
+    const float *cbias;
+    const void *dec_ln_w, *dec_ln_b, *dec_fc_w, *dec_fc_b;
+    const void *head_w;      /* (transition_dim, d, vocab) */
+    const void *head_b;      /* (transition_dim, vocab), -inf where a head cannot predict the value */
+    const void *pk[MAX_LAYERS], *pv[MAX_LAYERS];
+    const float *pbias, *pos_bias;   /* pos_bias: by window position */
+    void *bk[MAX_LAYERS], *bv[MAX_LAYERS], *ek[MAX_LAYERS], *ev[MAX_LAYERS];
+    void *x, *h, *y, *qkv, *hidden;  /* (rows, d) x3 of the model's dtype, (rows, 3d), (rows, 4d) */
+    float *acc;                      /* (rows, 4d) fp32 */
+    void *logits;                    /* (rows, vocab) of the model's dtype */
+} Model;
+
+/* y (rows, out) = x (rows, in) . w^T + b, w (out, in); x, w, b, y of the model's dtype; acc fp32 scratch. */
+static void linear(const Model *m, int rows, int in, int out, const void *x, const void *w, const void *b, void *y,
+                   float *acc) {
+    if (m->bf16) {
+        m->gemm_bf16(101 /* row-major */, 111 /* no transpose */, 112 /* transpose */, rows, out, in, 1.0f, x, in, w,
+                     in, 0.0f, acc, out);
+        uint16_t *dst = (uint16_t *)y;
+        for (int r = 0; r < rows; r++)
+            for (int o = 0; o < out; o++)
+                dst[(int64_t)r * out + o] = bf16_round(acc[(int64_t)r * out + o] + ld1(b, o, 1));
+    } else { /* exactly torch's addmm: the bias broadcast into the output, then C = W^T-major product + C */
+        float *dst = (float *)y;
+        for (int r = 0; r < rows; r++) memcpy(dst + (int64_t)r * out, b, (size_t)out * sizeof(float));
+        const float one = 1.0f;
+        m->sgemm("T", "N", &out, &rows, &in, &one, (const float *)w, &in, (const float *)x, &in, &one, dst, &out);
+    }
+}
+
+/* x = gelu(x) in place (the exact, erf form), n elements; acc fp32 scratch of 2n. */
+static void gelu(const Model *m, void *x, int64_t n, float *acc) {
+    float *v = acc, *e = acc + n;
+    for (int64_t i = 0; i < n; i++) v[i] = ld1(x, i, m->bf16);
+    for (int64_t i = 0; i < n; i++) e[i] = v[i] * 0.70710678118654752440f;
+    m->erf((int)n, e, e);
+    for (int64_t i = 0; i < n; i++) v[i] = v[i] * 0.5f * (1.0f + e[i]);
+    store(x, 0, v, (int)n, m->bf16);
+}
+
+static void norm(const Model *m, int rows, void *x, const void *y, const void *w, const void *b, void *out) {
+    if (m->bf16)
+        add_layer_norm_rows(rows, m->d, 1, x, y, w, b, out, m->eps);
+    else
+        add_layer_norm_rows(rows, m->d, 0, x, y, w, b, out, m->eps);
+}
+
+/*
+ * One token per row: rows tokens (int64) at window position pos -> logits (rows, vocab) in m->logits. The
+ * caches get the new keys/values as comat_step_attention describes (nb, ne already counting the new token).
+ * Returns 0, or -1 when a size is out of range.
+ */
+int comat_token_step(const Model *m, int rows, int rows_per_group, int expand, int write_exp, int nb, int ne,
+                     int pos, const int64_t *tokens) {
+    const int d = m->d, hd = d / m->heads, c = m->transition_dim, col = pos % c;
+    if (m->n_layer < 1 || m->n_layer > MAX_LAYERS || d % m->heads || rows < 1 || d > MAX_KEYS) return -1;
+    const int es = m->bf16 ? 2 : 4;
+    if (m->cap_p % BLOCK || m->cap_b % BLOCK) return -1;
+    for (int r = 0; r < rows; r++) { /* embedding: the token (a placeholder for reward-to-go) plus the position */
+        const int64_t token = col == c - 1 ? 0 : tokens[r];
+        if (token < 0 || token >= m->vocab) return -1;
+        const int64_t id = m->row_base[r] + (int64_t)col * m->vocab + token;
+        float row[MAX_KEYS];
+        for (int i = 0; i < d; i++) row[i] = ld1(m->tok_emb, id * d + i, m->bf16) + ld1(m->pos_emb, (int64_t)pos * d + i, m->bf16);
+        store(m->x, (int64_t)r * d, row, d, m->bf16);
+    }
+    const float *b_bias = m->pos_bias + m->t0, *e_bias = m->pos_bias + m->t0 + nb;
+    /* Buffers: x the residual stream, h the normed stream (and attention outputs), y linear outputs. */
+    for (int l = 0; l < m->n_layer; l++) {
+        norm(m, rows, m->x, l ? m->y : NULL, m->ln1_w[l], m->ln1_b[l], m->h); /* y: the previous block's MLP */
+        linear(m, rows, d, 3 * d, m->h, m->qkv_w[l], m->qkv_b[l], m->qkv, m->acc);
+        if (comat_step_attention(rows, m->heads, hd, rows_per_group, expand, m->bf16, m->qkv, m->h, m->pk[l],
+                                 m->pv[l], m->pbias, m->t0, m->cap_p, m->bk[l], m->bv[l], b_bias, nb, m->cap_b,
+                                 m->ek[l], m->ev[l], e_bias, ne, m->cap_e, write_exp, m->scale))
+            return -1;
+        linear(m, rows, d, d, m->h, m->proj_w[l], m->proj_b[l], m->y, m->acc);
+        norm(m, rows, m->x, m->y, m->ln2_w[l], m->ln2_b[l], m->h);
+        linear(m, rows, d, 4 * d, m->h, m->fc_w[l], m->fc_b[l], m->hidden, m->acc);
+        gelu(m, m->hidden, (int64_t)rows * 4 * d, m->acc);
+        linear(m, rows, 4 * d, d, m->hidden, m->fc2_w[l], m->fc2_b[l], m->y, m->acc);
+    }
+    norm(m, rows, m->x, m->y, m->lnf_w, m->lnf_b, m->h); /* h: the trajectory embedding */
+    if (m->agg_qkv_w) { /* the context aggregator: attention over itself and the received context */
+        norm(m, rows, m->h, NULL, m->agg_ln_w, m->agg_ln_b, m->y);
+        linear(m, rows, d, 3 * d, m->y, m->agg_qkv_w, m->agg_qkv_b, m->qkv, m->acc);
+        if (comat_context_attention(rows, m->heads, hd, rows_per_group, m->bf16, m->qkv, m->y, m->ck, m->cv,
+                                    m->cbias, m->ctx_k, m->ctx_k, m->scale))
+            return -1;
+        linear(m, rows, d, d, m->y, m->agg_proj_w, m->agg_proj_b, m->x, m->acc);
+        norm(m, rows, m->h, m->x, m->dec_ln_w, m->dec_ln_b, m->y);
+    } else {
+        norm(m, rows, m->h, NULL, m->dec_ln_w, m->dec_ln_b, m->y);
+    }
+    linear(m, rows, d, d, m->y, m->dec_fc_w, m->dec_fc_b, m->hidden, m->acc);
+    gelu(m, m->hidden, (int64_t)rows * d, m->acc);
+    /* the head of this column: logits = y . head_w[col] + head_b[col] (a product, then the bias, as torch) */
+    const int v = m->vocab;
+    const char *w = (const char *)m->head_w + (int64_t)col * d * v * es;
+    if (m->bf16) {
+        m->gemm_bf16(101, 111, 111, rows, v, d, 1.0f, m->hidden, d, w, v, 0.0f, m->acc, v);
+        uint16_t *out = (uint16_t *)m->logits;
+        for (int r = 0; r < rows; r++)
+            for (int i = 0; i < v; i++) {
+                const float p = ld1(&(uint16_t){bf16_round(m->acc[(int64_t)r * v + i])}, 0, 1);
+                out[(int64_t)r * v + i] = bf16_round(p + ld1(m->head_b, (int64_t)col * v + i, 1));
+            }
+    } else {
+        const float one = 1.0f, zero = 0.0f;
+        float *out = (float *)m->logits;
+        m->sgemm("N", "N", &v, &rows, &d, &one, (const float *)w, &v, (const float *)m->hidden, &d, &zero, out, &v);
+        const float *b = (const float *)m->head_b + (int64_t)col * v;
+        for (int r = 0; r < rows; r++)
+            for (int i = 0; i < v; i++) out[(int64_t)r * v + i] += b[i];
+    }
     return 0;
 }
