@@ -8,6 +8,8 @@ ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_DISABLE_PIP_VERSION_CHECK=1
     OMP_WAIT_POLICY=PASSIVE COMAT_HOME=/home/comat/.comat MUJOCO_GL=disable
 
 RUN useradd --create-home --uid 10001 comat
+# A C compiler: the planner builds its native CPU kernels on first use (without one it plans in pure torch)
+RUN apt-get update && apt-get install -y --no-install-recommends gcc libc6-dev && rm -rf /var/lib/apt/lists/*
 WORKDIR /app
 
 # torch first, from the CPU index, in its own layer: it is most of the image and changes least often

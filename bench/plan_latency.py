@@ -2,13 +2,19 @@
 
 Random weights (latency does not depend on training), n_embd 128, 4 layers, 4 heads, 100 bins, T_p 5, T_h 3,
 beam 64, n_expand 2, for 2-halfcheetah's shape (2 agents, 12-dim obs, 3-dim actions) and 4-ant's (4, 42, 2),
-fp32 and bf16, 1 and 2 threads. Also: achieved GFLOP/s of the planner (FLOPs counted by torch's
-FlopCounterMode) against a plain (8192x128)@(128x512) matmul measured in the same run.
+fp32 and bf16, on 1 and 2 threads, for both steppers:
+
+- ``native``: the default on CPU, one native call per token (``comat_core.kernels``); "2 threads" is two search
+  threads (``Planner(workers=2)``) of one torch thread each, the agents split between them;
+- ``torch``: the pure-torch cached stepper; "2 threads" is two intra-op torch threads;
+- ``naive``: the full-recomputation reference (2 intra-op threads), with the speedup of each cached row over it.
+
+GFLOP/s: the FLOPs of one plan as torch's FlopCounterMode counts them on the torch stepper (the native stepper
+does the same arithmetic outside torch), over each row's median, against a plain (8192x128)@(128x512) matmul
+measured in the same run.
 
     python bench/plan_latency.py [--repeats 7] [--naive-repeats 1] [--skip-naive] [--naive-shapes ...]
                                  [--shapes ...] [--out FILE]
-
-Rows "1x2 beam-2-workers": torch at 1 thread, the agents searched in 2 threads (Planner(workers=2)).
 """
 
 from __future__ import annotations
@@ -22,11 +28,13 @@ import time
 from pathlib import Path
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # numpy's BLAS threads would spin on the second core
 
 import numpy as np
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
+from comat_core import kernels
 from comat_core.artifact import LoadedModel
 from comat_core.config import EnvSpec, ModelConfig
 from comat_core.model import COMAT
@@ -37,7 +45,7 @@ from comat_core.tokenizer import Tokenizer
 SHAPES = {"2-halfcheetah": (2, 12, 3), "4-ant": (4, 42, 2)}
 
 
-def make(shape: tuple[int, int, int], workers: int = 1) -> tuple[Planner, list[AgentState]]:
+def make(shape: tuple[int, int, int], workers: int = 1, native: bool | None = None) -> tuple[Planner, list[AgentState]]:
     n_agents, obs_dim, act_dim = shape
     torch.manual_seed(0)
     spec = EnvSpec(name="bench", n_agents=n_agents, obs_dim=obs_dim, act_dim=act_dim)
@@ -53,7 +61,7 @@ def make(shape: tuple[int, int, int], workers: int = 1) -> tuple[Planner, list[A
         )
         for _ in range(n_agents)
     ]
-    return Planner(LoadedModel(COMAT(cfg).eval(), tok, spec, {}), workers=workers), agents
+    return Planner(LoadedModel(COMAT(cfg).eval(), tok, spec, {}), workers=workers, native=native), agents
 
 
 def time_plans(planner: Planner, agents: list[AgentState], cfg: PlannerConfig, repeats: int) -> list[float]:
@@ -99,64 +107,52 @@ def main() -> None:
         "machine": platform.processor() or platform.machine(),
         "cpus": os.cpu_count(),
         "torch": torch.__version__,
+        "kernels": kernels.status(),
         "load_average_at_start": os.getloadavg(),
         "rows": [],
     }
     rows: list[dict[str, object]] = results["rows"]  # type: ignore[assignment]
+
+    def record(row: dict[str, object]) -> None:
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+
     for name in args.shapes:
         shape = SHAPES[name]
-        planner, agents = make(shape)
-        for threads in (1, 2):
-            torch.set_num_threads(threads)
-            mm = {"fp32": matmul_gflops(torch.float32), "bf16": matmul_gflops(torch.bfloat16)}
-            for precision in ("fp32", "bf16"):
-                cfg = PlannerConfig(seed=0, precision=precision)  # type: ignore[arg-type]
-                stats = summary(time_plans(planner, agents, cfg, args.repeats))
-                flops = plan_flops(planner, agents, cfg)
-                row = {
-                    "shape": name,
-                    "threads": threads,
-                    "precision": precision,
-                    "mode": "beam",
-                    **stats,
-                    "gflop_per_plan": flops / 1e9,
-                    "gflops": flops / 1e9 / (stats["median_ms"] / 1e3),
-                    "matmul_gflops": mm[precision],
-                }
-                rows.append(row)
-                print(json.dumps(row), flush=True)
-            if threads == 2 and not args.skip_naive and name in args.naive_shapes:
-                cfg = PlannerConfig(seed=0, mode="naive")
-                naive = summary(time_plans(planner, agents, cfg, args.naive_repeats))
-                beam = next(r for r in rows if r["shape"] == name and r["threads"] == 2 and r["precision"] == "fp32")
-                row = {
-                    "shape": name,
-                    "threads": 2,
-                    "precision": "fp32",
-                    "mode": "naive",
-                    **naive,
-                    "speedup_of_cached": naive["median_ms"] / float(beam["median_ms"]),
-                }  # type: ignore[arg-type]
-                rows.append(row)
-                print(json.dumps(row), flush=True)
-        # Both cores for one plan without intra-op threads: the agents searched in 2 threads of 1 torch thread.
         torch.set_num_threads(1)
-        parallel, _ = make(shape, workers=2)
+        torch_planner, agents = make(shape, native=False)
+        native = {1: make(shape)[0], 2: make(shape, workers=2)[0]}
+        if not native[1].native:
+            print(f"native stepper unavailable ({kernels.status()}): its rows are the torch stepper", flush=True)
+        mm = {"fp32": matmul_gflops(torch.float32), "bf16": matmul_gflops(torch.bfloat16)}
+        flops = {prec: plan_flops(torch_planner, agents, PlannerConfig(seed=0, precision=prec))  # type: ignore[arg-type]
+                 for prec in ("fp32", "bf16")}
         for precision in ("fp32", "bf16"):
             cfg = PlannerConfig(seed=0, precision=precision)  # type: ignore[arg-type]
-            row = {"shape": name, "threads": "1x2", "precision": precision, "mode": "beam-2-workers",
-                   **summary(time_plans(parallel, agents, cfg, args.repeats))}
-            rows.append(row)
-            print(json.dumps(row), flush=True)
-    print(
-        f"\n{'shape':15} {'thr':>3} {'prec':>5} {'mode':>14} {'median ms':>10} {'p90 ms':>9} "
-        f"{'GFLOP/s':>8} {'mm GFLOP/s':>10}"
-    )
+            for stepper, threads in (("native", 1), ("native", 2), ("torch", 1), ("torch", 2)):
+                planner = native[threads] if stepper == "native" else torch_planner
+                torch.set_num_threads(threads if stepper == "torch" else 1)
+                stats = summary(time_plans(planner, agents, cfg, args.repeats))
+                record({
+                    "shape": name, "stepper": stepper, "threads": threads, "precision": precision, **stats,
+                    "gflop_per_plan": flops[precision] / 1e9,
+                    "gflops": flops[precision] / 1e9 / (stats["median_ms"] / 1e3),
+                    "matmul_gflops_1_thread": mm[precision],
+                })
+        if not args.skip_naive and name in args.naive_shapes:
+            torch.set_num_threads(2)
+            naive = summary(time_plans(torch_planner, agents, PlannerConfig(seed=0, mode="naive"), args.naive_repeats))
+            cached = {f"speedup_of_{r['stepper']}_{r['threads']}t": naive["median_ms"] / float(r["median_ms"])
+                      for r in rows if r["shape"] == name and r["precision"] == "fp32"}
+            record({"shape": name, "stepper": "naive", "threads": 2, "precision": "fp32", **naive, **cached})
+    torch.set_num_threads(1)
+    print(f"\n{'shape':15} {'stepper':>7} {'thr':>3} {'prec':>5} {'median ms':>10} {'p90 ms':>9} {'GFLOP/s':>8}")
     for r in rows:
-        print(
-            f"{r['shape']:15} {r['threads']:>3} {r['precision']:>5} {r['mode']:>14} {r['median_ms']:>10.1f} "
-            f"{r['p90_ms']:>9.1f} {r.get('gflops', float('nan')):>8.1f} {r.get('matmul_gflops', float('nan')):>10.1f}"
-        )
+        print(f"{r['shape']:15} {r['stepper']:>7} {r['threads']:>3} {r['precision']:>5} {r['median_ms']:>10.1f} "
+              f"{r['p90_ms']:>9.1f} {r.get('gflops', float('nan')):>8.1f}")
+    print("plain matmul, 1 thread: " + ", ".join(
+        f"{k} {v:.0f} GFLOP/s" for k, v in {"fp32": matmul_gflops(torch.float32),
+                                            "bf16": matmul_gflops(torch.bfloat16)}.items()))
     results["load_average_at_end"] = os.getloadavg()
     print(f"load average (1, 5, 15 min): start {results['load_average_at_start']}, end {os.getloadavg()}")
     args.out.parent.mkdir(parents=True, exist_ok=True)

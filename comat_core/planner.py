@@ -22,13 +22,13 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
+from comat_core import kernels
 from comat_core.artifact import LoadedModel
 from comat_core.config import _DictMixin
 from comat_core.errors import InvalidRequest
 from comat_core.model import COMAT, ContextKV, KVCache
 from comat_core.request import AgentState, encode_rows
 from comat_core.sampling import expectation, sample
-from comat_core import kernels
 from comat_core.steppers import CachedStepper, KernelStepper, NaiveStepper, Workspace, supports
 
 Mode = Literal["beam", "greedy", "naive"]
@@ -143,9 +143,11 @@ class Planner:
         self.model = loaded.model.to(self.device).eval().requires_grad_(False)  # serving never needs gradients
         self._bf16: COMAT | None = None
         cfg = self.model.config
-        if native and (self.device.type != "cpu" or kernels.load() is None):
-            raise RuntimeError(f"native kernels requested but unavailable: {kernels.status()} on {self.device}")
-        self.native = self.device.type == "cpu" and native is not False and kernels.load() is not None
+        available = self.device.type == "cpu" and kernels.load() is not None and supports(self.model)
+        if native and not available:
+            raise RuntimeError(f"native kernels requested but unavailable: {kernels.status()}, on {self.device}, "
+                               f"for a model with supported sizes: {supports(self.model)}")
+        self.native = available and native is not False
         self._local = threading.local()  # per thread: the native stepper's reusable buffers
         centers = np.zeros((cfg.n_agents, cfg.transition_dim, cfg.vocab_size))
         centers[:, :, : loaded.tokenizer.n_bins] = loaded.tokenizer.centers

@@ -70,9 +70,12 @@ class ServiceConfig:
     """Largest ``planner.n_expand`` a request may ask for."""
     idle_worker_s: float = 300.0
     """A version's worker with nothing to do for this long is retired (it restarts on the next request)."""
+    search_threads: int = 1
+    """Threads that search the agents of one planner call in parallel (``Planner(workers=...)``); plans do not
+    depend on it."""
 
     def __post_init__(self) -> None:
-        for name in ("max_batch", "max_queue", "max_agents", "max_beam_width", "max_n_expand"):
+        for name in ("max_batch", "max_queue", "max_agents", "max_beam_width", "max_n_expand", "search_threads"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if not self.max_wait_ms >= 0:
@@ -231,7 +234,7 @@ class _VersionWorker:
     ) -> None:
         self.version, self.loaded, self.config, self.observe = version, loaded, config, observe
         self.retired = retired
-        self.planner = Planner(loaded, device=config.device)
+        self.planner = Planner(loaded, device=config.device, workers=config.search_threads)
         self.queue: deque[_Request] = deque()
         self.cond = threading.Condition()
         self.closed = False

@@ -21,6 +21,15 @@ from comat_core.model import COMAT, ContextKV, KVCache
 from comat_core.model.transformer import Block
 
 
+def _first_logits(model: COMAT, last_emb: torch.Tensor, t0: int, ctx: ContextKV | None, rows: int) -> torch.Tensor:
+    """Logits after the prefix, ``rows`` identical rows per group (G * rows, V).
+
+    Decoded on every row rather than once per group: a product over so few rows as there are groups rounds
+    differently with their number, and a plan must not depend on what shares its batch.
+    """
+    return model.decode(last_emb.repeat_interleave(rows, dim=0), t0 - 1, ctx)[:, 0]
+
+
 class CachedStepper:
     """Three-level key/value cache: prefix per group, completed steps per beam, the current step per expansion.
 
@@ -79,12 +88,8 @@ class CachedStepper:
         return keys, values  # never read past what was written: no need to clear
 
     def first_logits(self, rows: int) -> torch.Tensor:
-        """Logits after the prefix, ``rows`` identical rows per group (G * rows, V).
-
-        Decoded on every row rather than once per group: a product over so few rows as there are groups rounds
-        differently with their number, and a plan must not depend on what shares its batch.
-        """
-        return self.model.decode(self.last_emb.repeat_interleave(rows, dim=0), self.t0 - 1, self.ctx_groups)[:, 0]
+        """Logits after the prefix, ``rows`` identical rows per group (G * rows, V)."""
+        return _first_logits(self.model, self.last_emb, self.t0, self.ctx_groups, rows)
 
     def select(self, index: torch.Tensor) -> None:
         """Keep expansions ``index`` (flat rows, W per group, groups in order) as the beams of the next step."""
@@ -352,7 +357,9 @@ class KernelStepper:
             self._m.bk[i], self._m.bv[i] = self.beam_kv[0][i].data_ptr(), self.beam_kv[1][i].data_ptr()
             self._m.ek[i], self._m.ev[i] = self.exp_kv[0][i].data_ptr(), self.exp_kv[1][i].data_ptr()
 
-    first_logits = CachedStepper.first_logits
+    def first_logits(self, rows: int) -> torch.Tensor:
+        """Logits after the prefix, ``rows`` identical rows per group (G * rows, V), as :class:`CachedStepper`."""
+        return _first_logits(self.model, self.last_emb, self.t0, self.ctx_groups, rows)
 
     def select(self, index: torch.Tensor) -> None:
         """Keep expansions ``index`` (flat rows, W per group, groups in order) as the beams of the next step."""

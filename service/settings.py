@@ -34,6 +34,11 @@ class Settings(BaseSettings):
         description="torch CPU threads (0: torch's default); planning runs many small products, which one "
         "thread does faster than several",
     )
+    search_threads: int = Field(
+        2, ge=1,
+        description="threads that search the agents of one planner call in parallel, each with --threads torch "
+        "threads (plans do not depend on it; 2 puts one 2-agent plan on both cores of a 2-core machine)",
+    )
     max_batch: int = Field(16, ge=1, description="most requests planned in one planner call")
     max_wait_ms: float = Field(2.0, ge=0, description="how long a batch waits to fill, milliseconds")
     max_queue: int = Field(256, ge=1, description="queued requests per model version before 429 / RESOURCE_EXHAUSTED")
@@ -57,4 +62,5 @@ class Settings(BaseSettings):
             batching=self.batching,
             device=self.device,
             max_agents=self.max_agents,
+            search_threads=self.search_threads,
         )

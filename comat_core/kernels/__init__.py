@@ -22,11 +22,13 @@ import shutil
 import subprocess
 import tempfile
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 _SOURCE = Path(__file__).with_name("step_attention.c")
-_FLAGS = ["-O3", "-march=native", "-ffp-contract=fast", "-fopenmp-simd", "-fno-math-errno", "-fPIC", "-shared", "-std=c11"]
+_FLAGS = ["-O3", "-march=native", "-ffp-contract=fast", "-fopenmp-simd", "-fno-math-errno", "-fPIC", "-shared",
+          "-std=c11"]
 _lock = threading.Lock()
 _state: dict[str, object] = {}
 
@@ -65,11 +67,11 @@ class Model(ctypes.Structure):
 class Kernels:
     """The loaded library's entry points (ctypes functions; each releases the GIL while it runs)."""
 
-    step_attention: ctypes._CFuncPtr
-    context_attention: ctypes._CFuncPtr
-    gather: ctypes._CFuncPtr
-    add_layer_norm: ctypes._CFuncPtr
-    token_step: ctypes._CFuncPtr
+    step_attention: Callable[..., int]
+    context_attention: Callable[..., int]
+    gather: Callable[..., int]
+    add_layer_norm: Callable[..., int]
+    token_step: Callable[..., int]
     blas: tuple[int, int, int]
     """Addresses of torch's MKL ``sgemm_``, ``cblas_gemm_bf16bf16f32`` and ``vsErf``."""
     path: Path
@@ -126,14 +128,13 @@ def _blas() -> tuple[int, int, int]:
 
 def _open(path: Path) -> Kernels:
     lib = ctypes.CDLL(str(path))
-    functions = []
-    for name, argtypes in (("comat_step_attention", _STEP_ARGS), ("comat_context_attention", _CONTEXT_ARGS),
-                           ("comat_gather", _GATHER_ARGS), ("comat_add_layer_norm", _NORM_ARGS),
-                           ("comat_token_step", _TOKEN_ARGS)):
-        fn = getattr(lib, name)
+    functions = {}
+    for name, argtypes in (("step_attention", _STEP_ARGS), ("context_attention", _CONTEXT_ARGS),
+                           ("gather", _GATHER_ARGS), ("add_layer_norm", _NORM_ARGS), ("token_step", _TOKEN_ARGS)):
+        fn = getattr(lib, f"comat_{name}")
         fn.argtypes, fn.restype = argtypes, ctypes.c_int
-        functions.append(fn)
-    return Kernels(*functions, blas=_blas(), path=path)
+        functions[name] = fn
+    return Kernels(**functions, blas=_blas(), path=path)
 
 
 def load() -> Kernels | None:

@@ -85,11 +85,29 @@ INLINE uint16_t bf16_round(float f) {
     return (uint16_t)(bits >> 16);
 }
 
+typedef int32_t i32x16 __attribute__((vector_size(64)));
+typedef uint32_t u32x16_ __attribute__((vector_size(64)));
+typedef uint16_t u16x16_ __attribute__((vector_size(32)));
+
+/* bf16_round of 16 floats at once (the same rounding, NaN kept quiet). */
+INLINE void bf16_round16(uint16_t *d, const float *src) {
+    u32x16_ bits;
+    memcpy(&bits, src, sizeof bits);
+    const i32x16 nan = (bits & 0x7fffffffu) > 0x7f800000u;
+    const u32x16_ rounded = (bits + 0x7fffu + ((bits >> 16) & 1u)) >> 16;
+    const u32x16_ quiet = (bits >> 16) | 0x40u;
+    const u32x16_ r = ((u32x16_)nan & quiet) | (~(u32x16_)nan & rounded);
+    const u16x16_ h = __builtin_convertvector(r, u16x16_);
+    memcpy(d, &h, sizeof h);
+}
+
 /* dst[0..n) = src[0..n) (fp32), stored in the model's dtype. */
 INLINE void store(void *dst, int64_t at, const float *src, int n, int bf16) {
     if (bf16) {
         uint16_t *d = (uint16_t *)dst + at;
-        for (int i = 0; i < n; i++) d[i] = bf16_round(src[i]);
+        int i = 0;
+        for (; i + 16 <= n; i += 16) bf16_round16(d + i, src + i);
+        for (; i < n; i++) d[i] = bf16_round(src[i]);
     } else {
         memcpy((float *)dst + at, src, (size_t)n * sizeof(float));
     }
@@ -598,10 +616,13 @@ static void linear(const Model *m, int rows, int in, int out, const void *x, con
     if (m->bf16) {
         m->gemm_bf16(101 /* row-major */, 111 /* no transpose */, 112 /* transpose */, rows, out, in, 1.0f, x, in, w,
                      in, 0.0f, acc, out);
-        uint16_t *dst = (uint16_t *)y;
-        for (int r = 0; r < rows; r++)
-            for (int o = 0; o < out; o++)
-                dst[(int64_t)r * out + o] = bf16_round(acc[(int64_t)r * out + o] + ld1(b, o, 1));
+        float bias[4 * MAX_KEYS];
+        for (int o = 0; o < out; o++) bias[o] = ld1(b, o, 1);
+        for (int r = 0; r < rows; r++) {
+            float *row = acc + (int64_t)r * out;
+            for (int o = 0; o < out; o++) row[o] += bias[o];
+            store(y, (int64_t)r * out, row, out, 1);
+        }
     } else { /* exactly torch's addmm: the bias broadcast into the output, then C = W^T-major product + C */
         float *dst = (float *)y;
         for (int r = 0; r < rows; r++) memcpy(dst + (int64_t)r * out, b, (size_t)out * sizeof(float));
@@ -613,7 +634,10 @@ static void linear(const Model *m, int rows, int in, int out, const void *x, con
 /* x = gelu(x) in place (the exact, erf form), n elements; acc fp32 scratch of 2n. */
 static void gelu(const Model *m, void *x, int64_t n, float *acc) {
     float *v = acc, *e = acc + n;
-    for (int64_t i = 0; i < n; i++) v[i] = ld1(x, i, m->bf16);
+    if (m->bf16)
+        for (int64_t i = 0; i < n; i++) v[i] = ld1(x, i, 1);
+    else
+        memcpy(v, x, (size_t)n * sizeof(float));
     for (int64_t i = 0; i < n; i++) e[i] = v[i] * 0.70710678118654752440f;
     m->erf((int)n, e, e);
     for (int64_t i = 0; i < n; i++) v[i] = v[i] * 0.5f * (1.0f + e[i]);

@@ -1,0 +1,289 @@
+"""The native CPU kernels: their build and cache, each entry point against a torch reference, and the native
+stepper's plans against the pure-torch stepper and the naive reference."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from comat_core import kernels
+from comat_core.artifact import LoadedModel
+from comat_core.config import EnvSpec, ModelConfig
+from comat_core.model import COMAT
+from comat_core.planner import Planner, PlannerConfig
+from comat_core.request import AgentState
+from comat_core.steppers import CachedStepper, KernelStepper, supports
+from comat_core.tokenizer import Tokenizer
+
+LIB = kernels.load()
+needs_kernels = pytest.mark.skipif(LIB is None, reason=f"native kernels unavailable: {kernels.status()}")
+TILE = 16
+
+
+@pytest.fixture
+def fresh_kernels(monkeypatch: pytest.MonkeyPatch, tmp_path):  # type: ignore[no-untyped-def]
+    """Forget the loaded library for one test (and build into a temporary cache), restoring it afterwards."""
+    monkeypatch.setenv("COMAT_KERNEL_CACHE", str(tmp_path / "kernels"))
+    kernels.reset()
+    yield tmp_path / "kernels"
+    monkeypatch.undo()
+    kernels.reset()
+    kernels.load()
+
+
+# ------------------------------------------------------------------------------------------ build and fallback
+def test_library_is_built_once_then_loaded_from_its_cache(fresh_kernels) -> None:  # type: ignore[no-untyped-def]
+    if kernels.load() is None:
+        pytest.skip(kernels.status())
+    built = list(fresh_kernels.glob("step_attention-*.so"))
+    assert len(built) == 1 and kernels.status().startswith("loaded")
+    stamp = built[0].stat().st_mtime_ns
+    kernels.reset()
+    assert kernels.load() is not None
+    assert [p.stat().st_mtime_ns for p in fresh_kernels.glob("*.so")] == [stamp]  # not rebuilt
+
+
+def test_disabled_kernels_fall_back_to_torch(fresh_kernels, monkeypatch: pytest.MonkeyPatch) -> None:  # type: ignore[no-untyped-def]
+    monkeypatch.setenv("COMAT_KERNELS", "off")
+    assert kernels.load() is None and "disabled" in kernels.status()
+    loaded = _loaded(_config())
+    assert not Planner(loaded).native
+    with pytest.raises(RuntimeError, match="native kernels requested"):
+        Planner(loaded, native=True)
+    plans = Planner(loaded).plan([_agents(loaded.model.config, 2)], PlannerConfig(beam_width=4, horizon=1, seed=0))
+    assert len(plans[0].agents) == 2
+
+
+def test_missing_compiler_is_reported(fresh_kernels, monkeypatch: pytest.MonkeyPatch) -> None:  # type: ignore[no-untyped-def]
+    monkeypatch.setenv("CC", "no-such-compiler-here")
+    assert kernels.load() is None
+    assert "no C compiler" in kernels.status()
+
+
+# ------------------------------------------------------------------------------------------ entry points
+def _tiled(keys: torch.Tensor) -> torch.Tensor:
+    """(..., cap, hd) position-major keys -> the library's tiles (..., cap // 16, hd, 16), same storage size."""
+    *lead, cap, hd = keys.shape
+    return keys.reshape(*lead, cap // TILE, TILE, hd).transpose(-1, -2).contiguous()
+
+
+def _ptr(t: torch.Tensor) -> int:
+    return t.data_ptr()
+
+
+@needs_kernels
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+@pytest.mark.parametrize(("groups", "per_group", "expand", "t0", "nb", "ne"),
+                         [(2, 12, 2, 20, 17, 3), (3, 5, 1, 33, 6, 0), (1, 16, 2, 1, 0, 1), (2, 9, 1, 16, 1, 0)])
+def test_step_attention_matches_a_reference(dtype, groups, per_group, expand, t0, nb, ne) -> None:  # type: ignore[no-untyped-def]
+    assert LIB is not None
+    g = torch.Generator().manual_seed(t0 * 7 + nb)
+    heads, hd = 2, 16
+    d, rows, write_exp = heads * hd, groups * per_group, int(expand > 1 or ne > 0)
+    cap_p, cap_b, cap_e = -(-t0 // TILE) * TILE, 32, 5
+    qkv = torch.randn(rows, 3 * d, generator=g).to(dtype)
+    pk = torch.randn(groups, heads, cap_p, hd, generator=g).to(dtype)
+    pv = torch.randn(groups, heads, cap_p, hd, generator=g).to(dtype)
+    p_bias = torch.zeros(groups, cap_p)
+    p_bias[:, t0:] = -math.inf
+    p_bias[0, : t0 // 3] = -math.inf  # padded history of the first group
+    beams = rows // expand
+    bk = torch.randn(beams, heads, cap_b, hd, generator=g).to(dtype)
+    bv = torch.randn(beams, heads, cap_b, hd, generator=g).to(dtype)
+    ek = torch.randn(rows, heads, cap_e, hd, generator=g).to(dtype)
+    ev = torch.randn(rows, heads, cap_e, hd, generator=g).to(dtype)
+    bias = torch.zeros(cap_b + 2 * TILE)
+    bias[4] = -math.inf  # a reward-to-go position is never attended
+    out = torch.empty(rows, d, dtype=dtype)
+    bk_tiled, pk_tiled = _tiled(bk), _tiled(pk)  # kept alive while the library reads them
+    rc = LIB.step_attention(
+        rows, heads, hd, per_group, expand, int(dtype == torch.bfloat16), _ptr(qkv), _ptr(out), _ptr(pk_tiled),
+        _ptr(pv), _ptr(p_bias), t0, cap_p, _ptr(bk_tiled), _ptr(bv), _ptr(bias), nb, cap_b, _ptr(ek), _ptr(ev),
+        _ptr(bias) + 4 * nb, ne, cap_e, write_exp, 1 / math.sqrt(hd),
+    )
+    assert rc == 0
+    # Reference: write the new keys/values, then one softmax over prefix + beam + expansion keys per row.
+    q, k, v = qkv.float().view(rows, 3, heads, hd).unbind(1)
+    bk_ref, bv_ref, ek_ref, ev_ref = bk.float().clone(), bv.float().clone(), ek.float().clone(), ev.float().clone()
+    if write_exp:
+        ek_ref[:, :, ne - 1], ev_ref[:, :, ne - 1] = k, v
+    else:
+        bk_ref[:, :, nb - 1], bv_ref[:, :, nb - 1] = k, v
+    group, beam = torch.arange(rows) // per_group, torch.arange(rows) // expand
+    keys = torch.cat([pk.float()[group, :, :t0], bk_ref[beam, :, :nb], ek_ref[:, :, :ne]], dim=2)
+    values = torch.cat([pv.float()[group, :, :t0], bv_ref[beam, :, :nb], ev_ref[:, :, :ne]], dim=2)
+    key_bias = torch.cat([p_bias[group, None, :t0].expand(rows, heads, t0), bias[:nb].expand(rows, heads, nb),
+                          bias[nb : nb + ne].expand(rows, heads, ne)], dim=2)
+    weights = ((q[:, :, None] * keys).sum(-1) / math.sqrt(hd) + key_bias).softmax(-1)
+    expected = (weights[..., None] * values).sum(2).reshape(rows, d)
+    tol = 2e-2 if dtype == torch.bfloat16 else 1e-5
+    torch.testing.assert_close(out.float(), expected, rtol=tol, atol=tol)
+    if write_exp:  # the new token's key and value were written where the next token will read them
+        torch.testing.assert_close(ek.float(), ek_ref)
+    else:
+        torch.testing.assert_close(_tiled(bk_ref.to(dtype)), bk_tiled)
+
+
+@needs_kernels
+def test_entry_points_reject_bad_sizes_without_writing() -> None:
+    assert LIB is not None
+    buf = torch.zeros(4096)
+    p = _ptr(buf)
+    assert LIB.step_attention(4, 2, 8, 4, 1, 0, p, p, p, p, p, 3, 16, p, p, p, 1, 16, p, p, p, 0, 5, 0, 1.0) == -1
+    dst = torch.zeros(2, 1, 1, 16, 16)
+    index = torch.tensor([0, 5])  # row 5 of a 2-row source
+    before = dst.clone()
+    src = torch.ones(2, 2, 1, 16, 16)
+    assert LIB.gather(_ptr(dst), _ptr(src), _ptr(index), 2, 1, 1, 16, 4, 2, 16, 2, 16, 0, 3, 0, 0) == -1
+    assert torch.equal(dst, before)
+
+
+@needs_kernels
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_add_layer_norm_matches_torch(dtype: torch.dtype) -> None:
+    assert LIB is not None
+    g = torch.Generator().manual_seed(3)
+    x, y = torch.randn(7, 48, generator=g).to(dtype), torch.randn(7, 48, generator=g).to(dtype)
+    w, b = torch.randn(48, generator=g).to(dtype), torch.randn(48, generator=g).to(dtype)
+    out = torch.empty_like(x)
+    expected_x = x + y
+    expected = F.layer_norm(expected_x, (48,), w, b)
+    assert LIB.add_layer_norm(7, 48, int(dtype == torch.bfloat16), _ptr(x), _ptr(y), _ptr(w), _ptr(b), _ptr(out),
+                              1e-5) == 0
+    assert torch.equal(x, expected_x)
+    tol = 1e-2 if dtype == torch.bfloat16 else 1e-5
+    torch.testing.assert_close(out.float(), expected.float(), rtol=tol, atol=tol)
+
+
+# ------------------------------------------------------------------------------------------ the native stepper
+def _config(n_agents: int = 2, discrete: bool = False, context: str = "attention", **kw: object) -> ModelConfig:
+    spec = _spec(n_agents, discrete)
+    base = dict(n_bins=8, n_embd=32, n_layer=2, n_head=2, dropout=0.0, context_len=3, horizon=2, context=context)
+    base.update(kw)
+    return ModelConfig.for_env(spec, **base)  # type: ignore[arg-type]
+
+
+def _spec(n_agents: int, discrete: bool) -> EnvSpec:
+    return EnvSpec(name="test", n_agents=n_agents, obs_dim=3, act_dim=1 if discrete else 2,
+                   action_kind="discrete" if discrete else "continuous", n_actions=5 if discrete else 0)
+
+
+def _loaded(cfg: ModelConfig, seed: int = 0) -> LoadedModel:
+    torch.manual_seed(seed)
+    model = COMAT(cfg).eval()
+    with torch.no_grad():
+        model.pos_emb.normal_(0.0, 0.3)
+        model.head_b.normal_(0.0, 0.3)
+    discrete = cfg.n_actions > 0
+    rng = np.random.default_rng(seed)
+    cols = rng.normal(size=(400, cfg.n_agents, cfg.transition_dim))
+    if discrete:
+        cols[:, :, 3] = rng.integers(0, 5, size=(400, cfg.n_agents))
+    tok = Tokenizer.fit(cols, 3, cfg.act_dim, cfg.n_bins, n_actions=cfg.n_actions)
+    return LoadedModel(model, tok, _spec(cfg.n_agents, discrete), {})
+
+
+def _agents(cfg: ModelConfig, h: int, seed: int = 0) -> list[AgentState]:
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(cfg.n_agents):
+        acts = rng.integers(0, cfg.n_actions, size=h) if cfg.n_actions else rng.uniform(-1, 1, size=(h, cfg.act_dim))
+        out.append(AgentState(rng.normal(size=cfg.obs_dim), rng.normal(size=(h, cfg.obs_dim)), acts,
+                              rng.normal(size=h)))
+    return out
+
+
+def _results(plans: list) -> tuple[np.ndarray, np.ndarray]:  # type: ignore[type-arg]
+    acts = np.array([np.atleast_1d(a.action) for p in plans for a in p.agents], dtype=np.float64)
+    return acts, np.array([a.predicted_return for p in plans for a in p.agents])
+
+
+@needs_kernels
+@pytest.mark.parametrize(("n_agents", "discrete", "context"),
+                         [(2, False, "attention"), (3, True, "attention"), (2, False, "mlp"), (1, False, "none")])
+@pytest.mark.parametrize(("beam_width", "horizon"), [(1, 0), (5, 1), (18, 2)])
+def test_native_search_equals_torch_and_naive(n_agents, discrete, context, beam_width, horizon) -> None:  # type: ignore[no-untyped-def]
+    loaded = _loaded(_config(n_agents, discrete, context))
+    native, torch_only = Planner(loaded, native=True), Planner(loaded, native=False)
+    assert native.native and not torch_only.native
+    requests = [_agents(loaded.model.config, 3, seed=1), _agents(loaded.model.config, 1, seed=2)]  # short history
+    cfg = PlannerConfig(beam_width=beam_width, horizon=horizon, seed=7)
+    got = _results(native.plan(requests, cfg))
+    for other in (torch_only.plan(requests, cfg), torch_only.plan(requests, PlannerConfig(
+            beam_width=beam_width, horizon=horizon, seed=7, mode="naive"))):
+        want = _results(other)
+        np.testing.assert_array_equal(got[0], want[0])
+        np.testing.assert_allclose(got[1], want[1], rtol=1e-4, atol=1e-5)
+
+
+@needs_kernels
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_native_steps_give_the_torch_steppers_logits(precision: str) -> None:
+    """Token by token, through an expansion, a reorder and the next step, both steppers agree."""
+    loaded = _loaded(_config(2))
+    planner = Planner(loaded, native=True)
+    model = planner._model(precision)
+    assert supports(model)
+    agents = _agents(model.config, 3)
+    from comat_core.request import encode_rows
+
+    rows = encode_rows(loaded, [agents], model.config.horizon)
+    emb, cache = model.prefix(rows.prefix, rows.agent, rows.step_valid, capacity=rows.prefix.shape[1])
+    ctx = planner._contexts(model, emb, rows.step_valid, 1)
+    width, e = 4, 2
+    args = (model, rows.prefix, rows.agent, rows.step_valid, (emb, cache), ctx, width * e, 40, e)
+    steppers = [CachedStepper(*args), KernelStepper(*args)]
+    tol = 5e-2 if precision == "bf16" else 1e-4
+    g = torch.Generator().manual_seed(0)
+    pos = rows.prefix.shape[1]
+    first = [s.first_logits(width * e) for s in steppers]
+    torch.testing.assert_close(first[1], first[0])
+    n = 2 * width * e
+    for k in range(4):  # the first step's action, reward and reward-to-go tokens on W * E rows per agent
+        tokens = torch.randint(0, 8, (n,), generator=g)
+        outs = [s.step(tokens, pos + k, ctx) for s in steppers]
+        torch.testing.assert_close(outs[1].float(), outs[0].float(), rtol=tol, atol=tol)
+    keep = torch.cat([torch.randperm(width * e, generator=g)[:width] + a * width * e for a in range(2)])
+    for s in steppers:
+        s.select(keep)
+    for k in range(4, 9):  # observation tokens on the W kept beams
+        tokens = torch.randint(0, 8, (2 * width,), generator=g)
+        outs = [s.step(tokens, pos + k, ctx) for s in steppers]
+        torch.testing.assert_close(outs[1].float(), outs[0].float(), rtol=tol, atol=tol)
+
+
+@needs_kernels
+def test_native_plans_do_not_depend_on_workers_or_batch() -> None:
+    loaded = _loaded(_config(3))
+    one, two = Planner(loaded, native=True), Planner(loaded, native=True, workers=2)
+    cfg = PlannerConfig(beam_width=16, horizon=1, seed=3)
+    agents = _agents(loaded.model.config, 3, seed=5)
+    alone = _results(one.plan([agents], cfg))
+    crowd = _results(one.plan([_agents(loaded.model.config, 2, seed=9), agents], cfg))
+    np.testing.assert_array_equal(alone[0], crowd[0][3:])
+    np.testing.assert_array_equal(alone[1], crowd[1][3:])
+    in_threads = _results(two.plan([agents], cfg))
+    np.testing.assert_array_equal(alone[0], in_threads[0])
+    np.testing.assert_array_equal(alone[1], in_threads[1])
+
+
+@needs_kernels
+def test_bundled_model_plans_the_same_natively() -> None:
+    from comat_core.artifact import load_artifact
+    from comat_core.bundled import bundled_model_dir
+
+    with bundled_model_dir() as path:
+        assert path is not None
+        loaded = load_artifact(path)
+    assert supports(loaded.model)
+    cfg = loaded.model.config
+    agents = _agents(cfg, cfg.context_len, seed=4)
+    plan_cfg = PlannerConfig(beam_width=16, horizon=1, seed=11)
+    native = _results(Planner(loaded, native=True).plan([agents], plan_cfg))
+    reference = _results(Planner(loaded, native=False).plan([agents], plan_cfg))
+    np.testing.assert_array_equal(native[0], reference[0])
+    np.testing.assert_allclose(native[1], reference[1], rtol=1e-4, atol=1e-5)
