@@ -20,6 +20,7 @@ measured in the same run.
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import os
 import platform
@@ -112,6 +113,7 @@ def main() -> None:
         "rows": [],
     }
     rows: list[dict[str, object]] = results["rows"]  # type: ignore[assignment]
+    gc.freeze()  # as comat-serve does: a full collection does not walk torch's objects in the middle of a plan
 
     def record(row: dict[str, object]) -> None:
         rows.append(row)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import gc
 import json
 import logging
 import os
@@ -254,13 +255,18 @@ async def serve(settings: Settings) -> int:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``comat-serve``."""
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch loads OpenMP: spinning starves small ops
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # numpy's idle BLAS threads would spin on a search core
     settings = load_settings(argv)
     setup_logging(settings.log_level)
     import torch
 
+    from comat_core import kernels
+
     if settings.threads > 0:
         torch.set_num_threads(settings.threads)
-    log.info("starting", extra={"settings": settings.model_dump(mode="json"), "torch_threads": torch.get_num_threads()})
+    log.info("starting", extra={"settings": settings.model_dump(mode="json"), "torch_threads": torch.get_num_threads(),
+                                "kernels": kernels.status()})  # builds the native kernels now, not on a first plan
+    gc.freeze()  # what startup created is permanent: full collections no longer walk it in the middle of a plan
     return asyncio.run(serve(settings))
 
 

@@ -521,21 +521,27 @@ int comat_gather(void *dst, const void *src, const int64_t *index, int n_index, 
  * x, y, weight, bias and out hold the model's dtype (bf16 = 1: bf16, else fp32); out may not alias x.
  * Returns 0, or -1 on a bad size.
  */
+/* dst[0..n) = src[at .. at + n) as fp32, sixteen at a time. */
+INLINE void load_row(float *dst, const void *src, int64_t at, int64_t n, const int bf16) {
+    int64_t i = 0;
+    for (; i + 16 <= n; i += 16) stf16(dst + i, ld16(src, at + i, bf16));
+    for (; i < n; i++) dst[i] = ld1(src, at + i, bf16);
+}
+
 INLINE void add_layer_norm_rows(int rows, int d, const int bf16, void *x, const void *y, const void *weight,
                                 const void *bias, void *out, float eps) {
-    float row[4 * MAX_KEYS], w[4 * MAX_KEYS], b[4 * MAX_KEYS];
-    for (int i = 0; i < d; i++) {
-        w[i] = ld1(weight, i, bf16);
-        b[i] = ld1(bias, i, bf16);
-    }
+    float row[4 * MAX_KEYS], other[4 * MAX_KEYS], w[4 * MAX_KEYS], b[4 * MAX_KEYS];
+    load_row(w, weight, 0, d, bf16);
+    load_row(b, bias, 0, d, bf16);
     for (int r = 0; r < rows; r++) {
         const int64_t at = (int64_t)r * d;
-        for (int i = 0; i < d; i++) row[i] = ld1(x, at + i, bf16);
+        load_row(row, x, at, d, bf16);
         if (y) {
-            for (int i = 0; i < d; i++) row[i] += ld1(y, at + i, bf16);
+            load_row(other, y, at, d, bf16);
+#pragma omp simd
+            for (int i = 0; i < d; i++) row[i] += other[i];
             store(x, at, row, d, bf16);
-            if (bf16)
-                for (int i = 0; i < d; i++) row[i] = ld1(x, at + i, 1); /* the rounded sum, as torch keeps it */
+            if (bf16) load_row(row, x, at, d, 1); /* the rounded sum, as torch keeps it */
         }
         float mean = 0.0f;
 #pragma omp simd reduction(+ : mean)
@@ -635,11 +641,13 @@ static void linear(const Model *m, int rows, int in, int out, const void *x, con
 static void gelu(const Model *m, void *x, int64_t n, float *acc) {
     float *v = acc, *e = acc + n;
     if (m->bf16)
-        for (int64_t i = 0; i < n; i++) v[i] = ld1(x, i, 1);
+        load_row(v, x, 0, n, 1);
     else
         memcpy(v, x, (size_t)n * sizeof(float));
+#pragma omp simd
     for (int64_t i = 0; i < n; i++) e[i] = v[i] * 0.70710678118654752440f;
     m->erf((int)n, e, e);
+#pragma omp simd
     for (int64_t i = 0; i < n; i++) v[i] = v[i] * 0.5f * (1.0f + e[i]);
     store(x, 0, v, (int)n, m->bf16);
 }
