@@ -39,10 +39,14 @@
 
 #define INLINE static inline __attribute__((always_inline))
 
-/* Eight floats: GCC/Clang vector extensions, one AVX register (two SSE or NEON registers elsewhere). */
+/* GCC/Clang vector extensions: sixteen floats are one AVX-512 register (two AVX or four SSE/NEON registers
+ * elsewhere); the narrower ones serve the horizontal sums. */
+typedef float v16 __attribute__((vector_size(64)));
 typedef float v8 __attribute__((vector_size(32)));
-typedef uint16_t u16x8 __attribute__((vector_size(16)));
-typedef uint32_t u32x8 __attribute__((vector_size(32)));
+typedef float v4 __attribute__((vector_size(16)));
+typedef uint32_t u32x16 __attribute__((vector_size(64)));
+typedef int32_t i32x16 __attribute__((vector_size(64)));
+typedef uint16_t u16x16 __attribute__((vector_size(32)));
 
 /* Element i of a tensor of the model's dtype, as fp32 (bf16 widens exactly). */
 INLINE float ld1(const void *p, int64_t i, int bf16) {
@@ -55,28 +59,6 @@ INLINE float ld1(const void *p, int64_t i, int bf16) {
     return ((const float *)p)[i];
 }
 
-/* Elements i .. i + 7. */
-INLINE v8 ld8(const void *p, int64_t i, int bf16) {
-    v8 f;
-    if (bf16) {
-        u16x8 h;
-        memcpy(&h, (const uint16_t *)p + i, sizeof h);
-        const u32x8 w = __builtin_convertvector(h, u32x8) << 16;
-        memcpy(&f, &w, sizeof f);
-    } else {
-        memcpy(&f, (const float *)p + i, sizeof f);
-    }
-    return f;
-}
-
-INLINE v8 ldf8(const float *p) {
-    v8 f;
-    memcpy(&f, p, sizeof f);
-    return f;
-}
-
-INLINE void stf8(float *p, v8 v) { memcpy(p, &v, sizeof v); }
-
 INLINE uint16_t bf16_round(float f) {
     uint32_t bits;
     memcpy(&bits, &f, sizeof bits);
@@ -85,19 +67,16 @@ INLINE uint16_t bf16_round(float f) {
     return (uint16_t)(bits >> 16);
 }
 
-typedef int32_t i32x16 __attribute__((vector_size(64)));
-typedef uint32_t u32x16_ __attribute__((vector_size(64)));
-typedef uint16_t u16x16_ __attribute__((vector_size(32)));
 
 /* bf16_round of 16 floats at once (the same rounding, NaN kept quiet). */
 INLINE void bf16_round16(uint16_t *d, const float *src) {
-    u32x16_ bits;
+    u32x16 bits;
     memcpy(&bits, src, sizeof bits);
     const i32x16 nan = (bits & 0x7fffffffu) > 0x7f800000u;
-    const u32x16_ rounded = (bits + 0x7fffu + ((bits >> 16) & 1u)) >> 16;
-    const u32x16_ quiet = (bits >> 16) | 0x40u;
-    const u32x16_ r = ((u32x16_)nan & quiet) | (~(u32x16_)nan & rounded);
-    const u16x16_ h = __builtin_convertvector(r, u16x16_);
+    const u32x16 rounded = (bits + 0x7fffu + ((bits >> 16) & 1u)) >> 16;
+    const u32x16 quiet = (bits >> 16) | 0x40u;
+    const u32x16 r = ((u32x16)nan & quiet) | (~(u32x16)nan & rounded);
+    const u16x16 h = __builtin_convertvector(r, u16x16);
     memcpy(d, &h, sizeof h);
 }
 
@@ -154,11 +133,6 @@ static inline float exp_nonpositive(float x) {
     return p * s;
 }
 
-/* Sixteen floats: one AVX-512 register (two AVX registers where there is no AVX-512). */
-typedef float v16 __attribute__((vector_size(64)));
-typedef uint16_t u16x16 __attribute__((vector_size(32)));
-typedef uint32_t u32x16 __attribute__((vector_size(64)));
-
 INLINE v16 ld16(const void *p, int64_t i, int bf16) {
     v16 f;
     if (bf16) {
@@ -179,8 +153,6 @@ INLINE v16 ldf16(const float *p) {
 }
 
 INLINE void stf16(float *p, v16 v) { memcpy(p, &v, sizeof v); }
-
-INLINE float hsum8(v8 v) { return ((v[0] + v[4]) + (v[1] + v[5])) + ((v[2] + v[6]) + (v[3] + v[7])); }
 
 /*
  * Keys are stored in tiles of BLOCK positions: within a (row, head) region of cap * hd elements, key dimension
@@ -204,8 +176,6 @@ INLINE void score_tiles(const int nq, float (*s)[SCORES], int off, float (*q)[MA
         for (int j = 0; j < nq; j++) stf16(&s[j][off + t], a[j]);
     }
 }
-
-typedef float v4 __attribute__((vector_size(16)));
 
 INLINE float hsum16(v16 v) {
     const v8 a = __builtin_shufflevector(v, v, 0, 1, 2, 3, 4, 5, 6, 7) +
