@@ -322,7 +322,7 @@ class KernelStepper:
             self.pk.shape[3]
         m.cap_b, m.cap_e, m.eps = self.cap_b, self.cap_e, model.ln_f.eps
         m.scale = 1.0 / math.sqrt(cfg.n_embd // cfg.n_head)
-        m.sgemm, m.gemm_bf16, m.erf = lib.blas
+        m.sgemm, m.gemm_bf16 = lib.blas
         self.head_b = model.head_b.masked_fill(~model.head_mask, float("-inf"))  # the decoder's mask, folded in
         ptr = torch.Tensor.data_ptr
         m.tok_emb, m.pos_emb, m.head_w, m.head_b = (ptr(t) for t in (model.tok_emb.weight, model.pos_emb,

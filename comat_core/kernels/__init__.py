@@ -50,7 +50,7 @@ class Model(ctypes.Structure):
         *((name, ctypes.c_int) for name in ("n_layer", "d", "heads", "vocab", "transition_dim", "bf16", "t0", "cap_p",
                                            "cap_b", "cap_e", "ctx_k")),
         ("eps", ctypes.c_float), ("scale", ctypes.c_float),
-        *((name, ctypes.c_void_p) for name in ("sgemm", "gemm_bf16", "erf", "row_base", "tok_emb", "pos_emb")),
+        *((name, ctypes.c_void_p) for name in ("sgemm", "gemm_bf16", "row_base", "tok_emb", "pos_emb")),
         *((name, _layers) for name in ("ln1_w", "ln1_b", "qkv_w", "qkv_b", "proj_w", "proj_b", "ln2_w", "ln2_b",
                                        "fc_w", "fc_b", "fc2_w", "fc2_b")),
         *((name, ctypes.c_void_p) for name in ("lnf_w", "lnf_b", "agg_ln_w", "agg_ln_b", "agg_qkv_w", "agg_qkv_b",
@@ -72,8 +72,8 @@ class Kernels:
     gather: Callable[..., int]
     add_layer_norm: Callable[..., int]
     token_step: Callable[..., int]
-    blas: tuple[int, int, int]
-    """Addresses of torch's MKL ``sgemm_``, ``cblas_gemm_bf16bf16f32`` and ``vsErf``."""
+    blas: tuple[int, int]
+    """Addresses of torch's MKL ``sgemm_`` and ``cblas_gemm_bf16bf16f32``."""
     path: Path
 
 
@@ -113,17 +113,17 @@ def _build(compiler: str) -> Path:
     return out
 
 
-def _blas() -> tuple[int, int, int]:
-    """The matrix products and erf of the MKL that torch's CPU library carries (its own linear layers use them)."""
+def _blas() -> tuple[int, int]:
+    """The matrix products of the MKL that torch's CPU library carries (its own linear layers use them)."""
     import torch  # the library is loaded with torch; asking for it again gives the same handle
 
     lib = ctypes.CDLL(str(Path(torch.__file__).parent / "lib" / "libtorch_cpu.so"))
-    names = ("sgemm_", "cblas_gemm_bf16bf16f32", "vsErf")
+    names = ("sgemm_", "cblas_gemm_bf16bf16f32")
     try:
         addresses = [ctypes.cast(getattr(lib, name), ctypes.c_void_p).value for name in names]
     except AttributeError as exc:
         raise OSError(f"torch's CPU library has no {exc.args[0]}") from None
-    return addresses[0] or 0, addresses[1] or 0, addresses[2] or 0
+    return addresses[0] or 0, addresses[1] or 0
 
 
 def _open(path: Path) -> Kernels:

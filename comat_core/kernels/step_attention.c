@@ -200,6 +200,72 @@ INLINE void score_positions(const int nq, float (*s)[SCORES], int off, float (*q
     }
 }
 
+INLINE v16 splat16(float x) { return (v16){x, x, x, x, x, x, x, x, x, x, x, x, x, x, x, x}; }
+
+INLINE v16 select16(i32x16 mask, v16 a, v16 b) { /* mask ? a : b, lane by lane */
+    return (v16)(((i32x16)a & mask) | ((i32x16)b & ~mask));
+}
+
+/* exp_nonpositive on sixteen lanes (the same polynomial). */
+INLINE v16 exp16(v16 x) {
+    x = select16(x < splat16(-87.0f), splat16(-87.0f), x);
+    const v16 z = (x * 1.44269504088896341f + 12582912.0f) - 12582912.0f;
+    const v16 r = (x - z * 0.693359375f) + z * 2.12194440e-4f;
+    v16 p = splat16(1.9875691500e-4f);
+    p = p * r + 1.3981999507e-3f;
+    p = p * r + 8.3334519073e-3f;
+    p = p * r + 4.1665795894e-2f;
+    p = p * r + 1.6666665459e-1f;
+    p = p * r + 5.0000001201e-1f;
+    p = p * r * r + r + 1.0f;
+    const i32x16 bits = (__builtin_convertvector(z, i32x16) + 127) << 23;
+    return p * (v16)bits;
+}
+
+/* The exact GELU, 0.5 x (1 + erf(x / sqrt 2)), on sixteen lanes. erfc is Numerical Recipes' Chebyshev fit
+ * (fractional error below 1.2e-7 for every argument), so the result is within about 1 ulp of torch's. */
+INLINE v16 gelu16(v16 x) {
+    const v16 z = select16(x < splat16(0.0f), -x, x) * 0.70710678118654752440f;
+    const v16 t = 1.0f / (1.0f + 0.5f * z);
+    v16 p = splat16(0.17087277f);
+    p = p * t - 0.82215223f;
+    p = p * t + 1.48851587f;
+    p = p * t - 1.13520398f;
+    p = p * t + 0.27886807f;
+    p = p * t - 0.18628806f;
+    p = p * t + 0.09678418f;
+    p = p * t + 0.37409196f;
+    p = p * t + 1.00002368f;
+    p = p * t - 1.26551223f;
+    const v16 erfc = t * exp16(p - z * z);
+    return 0.5f * x * select16(x < splat16(0.0f), erfc, 2.0f - erfc);
+}
+
+/* Sixteen lanes rounded to bf16 and returned as the floats they now are (NaN kept). */
+INLINE v16 round_bf16(v16 v) {
+    u32x16 bits;
+    memcpy(&bits, &v, sizeof bits);
+    const i32x16 nan = (bits & 0x7fffffffu) > 0x7f800000u;
+    const u32x16 rounded = (bits + 0x7fffu + ((bits >> 16) & 1u)) & 0xffff0000u;
+    const u32x16 r = ((u32x16)nan & (bits | 0x400000u)) | (~(u32x16)nan & rounded);
+    v16 f;
+    memcpy(&f, &r, sizeof f);
+    return f;
+}
+
+/* Store sixteen lanes in the model's dtype. */
+INLINE void st16(void *dst, int64_t i, v16 v, const int bf16) {
+    if (bf16) {
+        u32x16 bits;
+        const v16 r = round_bf16(v);
+        memcpy(&bits, &r, sizeof bits);
+        const u16x16 h = __builtin_convertvector(bits >> 16, u16x16);
+        memcpy((uint16_t *)dst + i, &h, sizeof h);
+    } else {
+        memcpy((float *)dst + i, &v, sizeof v);
+    }
+}
+
 INLINE float max_of(const float *s, int n, float m) {
 #pragma omp simd reduction(max : m)
     for (int t = 0; t < n; t++) m = s[t] > m ? s[t] : m;
@@ -548,7 +614,7 @@ int comat_add_layer_norm(int rows, int d, int bf16, void *x, const void *y, cons
  * The whole incremental step of one token per row: embedding, every transformer block, the final norm and the
  * decoder (context aggregator, MLP, output head), in one call. The matrix products go to the BLAS that torch
  * ships (MKL's sgemm_ for fp32, cblas_gemm_bf16bf16f32 for bf16, both found by the caller at run time), the
- * rest is the code above. Every intermediate is rounded to the model's dtype where torch's ops would round it.
+ * rest (norms, the exact GELU, attention) is the code above. Every intermediate is rounded to the model's dtype where torch's ops would round it.
  * ------------------------------------------------------------------------------------------------------------ */
 
 #define MAX_LAYERS 64
@@ -558,14 +624,12 @@ typedef void (*sgemm_fn)(const char *transa, const char *transb, const int *m, c
                          const float *beta, float *c, const int *ldc);
 typedef void (*gemm_bf16_fn)(int layout, int transa, int transb, int m, int n, int k, float alpha, const void *a,
                              int lda, const void *b, int ldb, float beta, float *c, int ldc);
-typedef void (*erf_fn)(int n, const float *a, float *y);
 
 typedef struct {
     int n_layer, d, heads, vocab, transition_dim, bf16, t0, cap_p, cap_b, cap_e, ctx_k;
     float eps, scale;
     sgemm_fn sgemm;
     gemm_bf16_fn gemm_bf16;
-    erf_fn erf;
     const int64_t *row_base; /* per row: (agent * transition_dim) * vocab, the embedding rows of its agent */
     const void *tok_emb, *pos_emb;
     const void *ln1_w[MAX_LAYERS], *ln1_b[MAX_LAYERS], *qkv_w[MAX_LAYERS], *qkv_b[MAX_LAYERS];
@@ -607,22 +671,69 @@ static void linear(const Model *m, int rows, int in, int out, const void *x, con
     }
 }
 
-/* x = gelu(x) in place (the exact, erf form), n elements; acc fp32 scratch of 2n. */
-static void gelu(const Model *m, void *x, int64_t n, float *acc) {
-    float *v = acc, *e = acc + n;
+/* x = gelu(x) in place (the exact, erf form), n elements, in one pass. */
+static void gelu(const Model *m, void *x, int64_t n) {
+    int64_t i = 0;
     if (m->bf16)
-        load_row(v, x, 0, n, 1);
+        for (; i + 16 <= n; i += 16) st16(x, i, gelu16(ld16(x, i, 1)), 1);
     else
-        memcpy(v, x, (size_t)n * sizeof(float));
-#pragma omp simd
-    for (int64_t i = 0; i < n; i++) e[i] = v[i] * 0.70710678118654752440f;
-    m->erf((int)n, e, e);
-#pragma omp simd
-    for (int64_t i = 0; i < n; i++) v[i] = v[i] * 0.5f * (1.0f + e[i]);
-    store(x, 0, v, (int)n, m->bf16);
+        for (; i + 16 <= n; i += 16) st16(x, i, gelu16(ld16(x, i, 0)), 0);
+    for (; i < n; i++) { /* a tail of fewer than 16 */
+        float lanes[16] = {0};
+        lanes[0] = ld1(x, i, m->bf16);
+        const v16 g = gelu16(ldf16(lanes));
+        lanes[0] = g[0];
+        store(x, i, lanes, 1, m->bf16);
+    }
+}
+
+/* The norm with the row held in registers: d a multiple of 16, at most 256. */
+INLINE void norm_rows_registers(int rows, const int d, const int bf16, void *x, const void *y, const void *weight,
+                                const void *bias, void *out, float eps) {
+    enum { MAXV = 16 };
+    const int nv = d / 16;
+    v16 w[MAXV], b[MAXV];
+    for (int c = 0; c < nv; c++) {
+        w[c] = ld16(weight, 16 * c, bf16);
+        b[c] = ld16(bias, 16 * c, bf16);
+    }
+    for (int r = 0; r < rows; r++) {
+        const int64_t at = (int64_t)r * d;
+        v16 v[MAXV];
+        for (int c = 0; c < nv; c++) v[c] = ld16(x, at + 16 * c, bf16);
+        if (y) {
+            for (int c = 0; c < nv; c++) {
+                v[c] += ld16(y, at + 16 * c, bf16);
+                if (bf16) v[c] = round_bf16(v[c]); /* the rounded sum, as torch keeps it */
+                st16(x, at + 16 * c, v[c], bf16);
+            }
+        }
+        v16 sum = v[0];
+        for (int c = 1; c < nv; c++) sum += v[c];
+        const float mean = hsum16(sum) / (float)d;
+        v16 sq = (v[0] - mean) * (v[0] - mean);
+        for (int c = 1; c < nv; c++) sq += (v[c] - mean) * (v[c] - mean);
+        const float inv = 1.0f / sqrtf(hsum16(sq) / (float)d + eps);
+        for (int c = 0; c < nv; c++) st16(out, at + 16 * c, (v[c] - mean) * inv * w[c] + b[c], bf16);
+    }
 }
 
 static void norm(const Model *m, int rows, void *x, const void *y, const void *w, const void *b, void *out) {
+#define NORM(D)                                                                         \
+    case D:                                                                             \
+        if (m->bf16)                                                                    \
+            norm_rows_registers(rows, D, 1, x, y, w, b, out, m->eps);                   \
+        else                                                                            \
+            norm_rows_registers(rows, D, 0, x, y, w, b, out, m->eps);                   \
+        return;
+    switch (m->d) {
+        NORM(64)
+        NORM(128)
+        NORM(256)
+        default:
+            break;
+    }
+#undef NORM
     if (m->bf16)
         add_layer_norm_rows(rows, m->d, 1, x, y, w, b, out, m->eps);
     else
@@ -660,7 +771,7 @@ int comat_token_step(const Model *m, int rows, int rows_per_group, int expand, i
         linear(m, rows, d, d, m->h, m->proj_w[l], m->proj_b[l], m->y, m->acc);
         norm(m, rows, m->x, m->y, m->ln2_w[l], m->ln2_b[l], m->h);
         linear(m, rows, d, 4 * d, m->h, m->fc_w[l], m->fc_b[l], m->hidden, m->acc);
-        gelu(m, m->hidden, (int64_t)rows * 4 * d, m->acc);
+        gelu(m, m->hidden, (int64_t)rows * 4 * d);
         linear(m, rows, 4 * d, d, m->hidden, m->fc2_w[l], m->fc2_b[l], m->y, m->acc);
     }
     norm(m, rows, m->x, m->y, m->lnf_w, m->lnf_b, m->h); /* h: the trajectory embedding */
@@ -676,7 +787,7 @@ int comat_token_step(const Model *m, int rows, int rows_per_group, int expand, i
         norm(m, rows, m->h, NULL, m->dec_ln_w, m->dec_ln_b, m->y);
     }
     linear(m, rows, d, d, m->y, m->dec_fc_w, m->dec_fc_b, m->hidden, m->acc);
-    gelu(m, m->hidden, (int64_t)rows * d, m->acc);
+    gelu(m, m->hidden, (int64_t)rows * d);
     /* the head of this column: logits = y . head_w[col] + head_b[col] (a product, then the bias, as torch) */
     const int v = m->vocab;
     const char *w = (const char *)m->head_w + (int64_t)col * d * v * es;
