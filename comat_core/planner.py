@@ -127,8 +127,9 @@ class Planner:
         """``workers`` > 1 searches the agents of a call in that many threads (on CPU, with one torch thread
         each, this uses several cores better than intra-op threads do on these small products).
 
-        ``native``: run the cached search's attention in the native CPU kernels (:mod:`comat_core.kernels`);
-        None uses them on CPU wherever they load, False never (the pure-torch stepper), True requires them.
+        ``native``: run each token of the cached search as one native call (:mod:`comat_core.kernels`,
+        ``KernelStepper``); None does so on CPU wherever the library loads and the model's sizes suit it, False
+        never (the pure-torch ``CachedStepper``), True requires it.
         """
         if workers < 1:
             raise ValueError(f"workers must be >= 1, got {workers}")

@@ -3,8 +3,10 @@
 Rows are grouped: group g is one agent of one request, and its beams are the rows ``g*B .. g*B + B - 1``.
 ``CachedStepper`` encodes each group's prefix (history + current observation) once and keeps only the
 generated tokens' keys/values per beam; attention merges the two parts in one softmax, so the prefix is never
-copied per beam. ``NaiveStepper`` recomputes the whole sequence for every token, as the original Trajectory
-Transformer did; it is the reference the tests and the benchmark compare with.
+copied per beam. ``KernelStepper`` keeps the same cache in the native library's layouts and runs each token's
+whole step in one call (the default on CPU); ``CachedStepper`` is its pure-torch counterpart, for other devices
+and where the library is not available. ``NaiveStepper`` recomputes the whole sequence for every token, as the
+original Trajectory Transformer did; it is the reference the tests and the benchmark compare with.
 """
 
 from __future__ import annotations
@@ -212,11 +214,12 @@ class NaiveStepper:
 
 
 def supports(model: COMAT) -> bool:
-    """Whether :class:`KernelStepper` can run ``model``: fp32 or bf16, head size a multiple of 16, at most 64
-    layers and 1024 wide (the library's limits)."""
+    """Whether :class:`KernelStepper` can run ``model``: fp32 or bf16, head size a multiple of 16 up to 128, at
+    most 64 layers, 1024 wide and a window of 1000 tokens (the library's limits)."""
     cfg = model.config
     return (model.pos_emb.dtype in (torch.float32, torch.bfloat16) and (cfg.n_embd // cfg.n_head) % 16 == 0
-            and cfg.n_embd // cfg.n_head <= 128 and cfg.n_layer <= 64 and cfg.n_embd <= 1024)
+            and cfg.n_embd // cfg.n_head <= 128 and cfg.n_layer <= 64 and cfg.n_embd <= 1024
+            and cfg.block_size <= 1000 and cfg.n_adj * cfg.context_len <= 1000)
 
 
 class Workspace:
