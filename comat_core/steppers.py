@@ -305,7 +305,7 @@ class KernelStepper:
         d = cfg.n_embd
         self.scratch = {name: ws.take(name, (n_max, width), self.dtype)
                         for name, width in (("x", d), ("h", d), ("y", d), ("qkv", 3 * d), ("hidden", 4 * d))}
-        self.acc = ws.take("acc", (n_max, 8 * d))
+        self.acc = ws.take("acc", (n_max, max(4 * d, cfg.vocab_size)))  # fp32 products before bias and rounding
         self.logits = ws.take("logits", (n_max, cfg.vocab_size), self.dtype)
         self._row_base: dict[int, torch.Tensor] = {}
         self._m = self._describe(ctx)
@@ -351,7 +351,7 @@ class KernelStepper:
             m.agg_proj_w, m.agg_proj_b = ptr(agg.proj.weight), ptr(agg.proj.bias)
         m.pbias, m.pos_bias = ptr(self.p_bias), ptr(self.pos_bias)
         m.x, m.h, m.y, m.qkv, m.hidden = (ptr(self.scratch[k]) for k in ("x", "h", "y", "qkv", "hidden"))
-        m.acc, m.logits = ptr(self.acc), ptr(self.logits)
+        m.acc, m.acc_width, m.logits = ptr(self.acc), self.acc.shape[1], ptr(self.logits)
         return m
 
     def _ptrs(self) -> None:

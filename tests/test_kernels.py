@@ -287,3 +287,16 @@ def test_bundled_model_plans_the_same_natively() -> None:
     reference = _results(Planner(loaded, native=False).plan([agents], plan_cfg))
     np.testing.assert_array_equal(native[0], reference[0])
     np.testing.assert_allclose(native[1], reference[1], rtol=1e-4, atol=1e-5)
+
+
+@needs_kernels
+def test_native_search_with_a_vocabulary_wider_than_the_mlp() -> None:
+    """The head's product (rows x vocab) and the MLP's (rows x 4 n_embd) share one scratch buffer."""
+    loaded = _loaded(_config(2, n_embd=16, n_head=1, n_bins=80, n_layer=1))
+    assert loaded.model.config.vocab_size > 4 * loaded.model.config.n_embd
+    requests = [_agents(loaded.model.config, 3, seed=4)]
+    cfg = PlannerConfig(beam_width=16, horizon=1, seed=2)
+    native = _results(Planner(loaded, native=True).plan(requests, cfg))
+    reference = _results(Planner(loaded, native=False).plan(requests, cfg))
+    np.testing.assert_array_equal(native[0], reference[0])
+    np.testing.assert_allclose(native[1], reference[1], rtol=1e-4, atol=1e-5)

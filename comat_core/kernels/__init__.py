@@ -48,7 +48,7 @@ class Model(ctypes.Structure):
 
     _fields_ = [
         *((name, ctypes.c_int) for name in ("n_layer", "d", "heads", "vocab", "transition_dim", "bf16", "t0", "cap_p",
-                                           "cap_b", "cap_e", "ctx_k")),
+                                           "cap_b", "cap_e", "ctx_k", "acc_width")),
         ("eps", ctypes.c_float), ("scale", ctypes.c_float),
         *((name, ctypes.c_void_p) for name in ("sgemm", "gemm_bf16", "row_base", "tok_emb", "pos_emb")),
         *((name, _layers) for name in ("ln1_w", "ln1_b", "qkv_w", "qkv_b", "proj_w", "proj_b", "ln2_w", "ln2_b",

@@ -627,6 +627,7 @@ typedef void (*gemm_bf16_fn)(int layout, int transa, int transb, int m, int n, i
 
 typedef struct {
     int n_layer, d, heads, vocab, transition_dim, bf16, t0, cap_p, cap_b, cap_e, ctx_k;
+    int acc_width; /* floats per row of acc */
     float eps, scale;
     sgemm_fn sgemm;
     gemm_bf16_fn gemm_bf16;
@@ -646,7 +647,7 @@ typedef struct {
     const float *pbias, *pos_bias;   /* pos_bias: by window position */
     void *bk[MAX_LAYERS], *bv[MAX_LAYERS], *ek[MAX_LAYERS], *ev[MAX_LAYERS];
     void *x, *h, *y, *qkv, *hidden;  /* (rows, d) x3 of the model's dtype, (rows, 3d), (rows, 4d) */
-    float *acc;                      /* (rows, 4d) fp32 */
+    float *acc;                      /* (rows, max(4d, vocab)) fp32 */
     void *logits;                    /* (rows, vocab) of the model's dtype */
 } Model;
 
@@ -750,7 +751,7 @@ int comat_token_step(const Model *m, int rows, int rows_per_group, int expand, i
     const int d = m->d, hd = d / m->heads, c = m->transition_dim, col = pos % c;
     if (m->n_layer < 1 || m->n_layer > MAX_LAYERS || d % m->heads || rows < 1 || d > MAX_KEYS) return -1;
     const int es = m->bf16 ? 2 : 4;
-    if (m->cap_p % BLOCK || m->cap_b % BLOCK) return -1;
+    if (m->cap_p % BLOCK || m->cap_b % BLOCK || m->acc_width < 4 * d || m->acc_width < m->vocab) return -1;
     for (int r = 0; r < rows; r++) { /* embedding: the token (a placeholder for reward-to-go) plus the position */
         const int64_t token = col == c - 1 ? 0 : tokens[r];
         if (token < 0 || token >= m->vocab) return -1;
