@@ -300,3 +300,16 @@ def test_native_search_with_a_vocabulary_wider_than_the_mlp() -> None:
     reference = _results(Planner(loaded, native=False).plan(requests, cfg))
     np.testing.assert_array_equal(native[0], reference[0])
     np.testing.assert_allclose(native[1], reference[1], rtol=1e-4, atol=1e-5)
+
+
+@needs_kernels
+@pytest.mark.parametrize("discrete", [False, True])
+def test_native_greedy_mode_equals_torch(discrete: bool) -> None:
+    """COMAT-BC (argmax actions, one row per agent) through the native stepper."""
+    loaded = _loaded(_config(3, discrete))
+    requests = [_agents(loaded.model.config, 3, seed=6), _agents(loaded.model.config, 2, seed=8)]
+    cfg = PlannerConfig(mode="greedy")
+    native = _results(Planner(loaded, native=True).plan(requests, cfg))
+    reference = _results(Planner(loaded, native=False).plan(requests, cfg))
+    np.testing.assert_array_equal(native[0], reference[0])
+    np.testing.assert_allclose(native[1], reference[1], rtol=1e-4, atol=1e-5)
