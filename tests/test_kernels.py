@@ -144,16 +144,17 @@ def test_entry_points_reject_bad_sizes_without_writing() -> None:
 
 @needs_kernels
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
-def test_add_layer_norm_matches_torch(dtype: torch.dtype) -> None:
+@pytest.mark.parametrize("width", [48, 128])  # any width, and one the library keeps in registers
+def test_add_layer_norm_matches_torch(dtype: torch.dtype, width: int) -> None:
     assert LIB is not None
     g = torch.Generator().manual_seed(3)
-    x, y = torch.randn(7, 48, generator=g).to(dtype), torch.randn(7, 48, generator=g).to(dtype)
-    w, b = torch.randn(48, generator=g).to(dtype), torch.randn(48, generator=g).to(dtype)
+    x, y = torch.randn(7, width, generator=g).to(dtype), torch.randn(7, width, generator=g).to(dtype)
+    w, b = torch.randn(width, generator=g).to(dtype), torch.randn(width, generator=g).to(dtype)
     out = torch.empty_like(x)
     expected_x = x + y
-    expected = F.layer_norm(expected_x, (48,), w, b)
-    assert LIB.add_layer_norm(7, 48, int(dtype == torch.bfloat16), _ptr(x), _ptr(y), _ptr(w), _ptr(b), _ptr(out),
-                              1e-5) == 0
+    expected = F.layer_norm(expected_x, (width,), w, b)
+    assert LIB.add_layer_norm(7, width, int(dtype == torch.bfloat16), _ptr(x), _ptr(y), _ptr(w), _ptr(b),
+                              _ptr(out), 1e-5) == 0
     assert torch.equal(x, expected_x)
     tol = 1e-2 if dtype == torch.bfloat16 else 1e-5
     torch.testing.assert_close(out.float(), expected.float(), rtol=tol, atol=tol)

@@ -68,30 +68,6 @@ INLINE uint16_t bf16_round(float f) {
 }
 
 
-/* bf16_round of 16 floats at once (the same rounding, NaN kept quiet). */
-INLINE void bf16_round16(uint16_t *d, const float *src) {
-    u32x16 bits;
-    memcpy(&bits, src, sizeof bits);
-    const i32x16 nan = (bits & 0x7fffffffu) > 0x7f800000u;
-    const u32x16 rounded = (bits + 0x7fffu + ((bits >> 16) & 1u)) >> 16;
-    const u32x16 quiet = (bits >> 16) | 0x40u;
-    const u32x16 r = ((u32x16)nan & quiet) | (~(u32x16)nan & rounded);
-    const u16x16 h = __builtin_convertvector(r, u16x16);
-    memcpy(d, &h, sizeof h);
-}
-
-/* dst[0..n) = src[0..n) (fp32), stored in the model's dtype. */
-INLINE void store(void *dst, int64_t at, const float *src, int n, int bf16) {
-    if (bf16) {
-        uint16_t *d = (uint16_t *)dst + at;
-        int i = 0;
-        for (; i + 16 <= n; i += 16) bf16_round16(d + i, src + i);
-        for (; i < n; i++) d[i] = bf16_round(src[i]);
-    } else {
-        memcpy((float *)dst + at, src, (size_t)n * sizeof(float));
-    }
-}
-
 /* Copy n elements of the model's dtype (a key or value into the cache): no conversion. */
 INLINE void copy_elems(void *dst, int64_t to, const void *src, int64_t from, int n, int bf16) {
     if (bf16) {
@@ -161,19 +137,20 @@ INLINE void stf16(float *p, v16 v) { memcpy(p, &v, sizeof v); }
  */
 INLINE int64_t tile_at(int t, int i, int hd) { return (int64_t)(t / BLOCK) * BLOCK * hd + (int64_t)i * BLOCK + t % BLOCK; }
 
-/* s[j][0..n) = q[j] . key[t] + bias[t] for nq query rows over the tiled keys at `at`, whole tiles. */
-INLINE void score_tiles(const int nq, float (*s)[SCORES], int off, float (*q)[MAX_HEAD_DIM], const void *keys,
-                        int64_t at, const float *bias, int n, const int hd, const int bf16) {
+/* s[j][0..n) = q[j] . key[t] + bias[t] for the QUERIES rows of a block over the tiled keys at `at` that they
+ * share (the prefix: each key vector is loaded once for all rows), whole tiles. */
+INLINE void score_tiles(float (*s)[SCORES], int off, float (*q)[MAX_HEAD_DIM], const void *keys, int64_t at,
+                        const float *bias, int n, const int hd, const int bf16) {
     for (int t = 0; t < n; t += BLOCK) {
         v16 a[QUERIES];
         const v16 b = ldf16(bias + t);
-        for (int j = 0; j < nq; j++) a[j] = b;
+        for (int j = 0; j < QUERIES; j++) a[j] = b;
         const int64_t tile = at + (int64_t)t * hd;
         for (int i = 0; i < hd; i++) {
             const v16 k = ld16(keys, tile + (int64_t)i * BLOCK, bf16);
-            for (int j = 0; j < nq; j++) a[j] += q[j][i] * k;
+            for (int j = 0; j < QUERIES; j++) a[j] += q[j][i] * k;
         }
-        for (int j = 0; j < nq; j++) stf16(&s[j][off + t], a[j]);
+        for (int j = 0; j < QUERIES; j++) stf16(&s[j][off + t], a[j]);
     }
 }
 
@@ -182,22 +159,6 @@ INLINE float hsum16(v16 v) {
                  __builtin_shufflevector(v, v, 8, 9, 10, 11, 12, 13, 14, 15);
     const v4 b = __builtin_shufflevector(a, a, 0, 1, 2, 3) + __builtin_shufflevector(a, a, 4, 5, 6, 7);
     return (b[0] + b[2]) + (b[1] + b[3]);
-}
-
-/* s[j][0..n) = q[j] . keys[t] + bias[t] for nq query rows over position-major keys (n, hd) at `at`. */
-INLINE void score_positions(const int nq, float (*s)[SCORES], int off, float (*q)[MAX_HEAD_DIM], const void *keys,
-                            int64_t at, const float *bias, int n, const int hd, const int bf16) {
-    for (int t = 0; t < n; t++) {
-        const int64_t k = at + (int64_t)t * hd;
-        v16 a[QUERIES];
-        const v16 k0 = ld16(keys, k, bf16);
-        for (int j = 0; j < nq; j++) a[j] = ldf16(q[j]) * k0;
-        for (int c = 16; c < hd; c += 16) {
-            const v16 kc = ld16(keys, k + c, bf16);
-            for (int j = 0; j < nq; j++) a[j] += ldf16(q[j] + c) * kc;
-        }
-        for (int j = 0; j < nq; j++) s[j][off + t] = hsum16(a[j]) + bias[t];
-    }
 }
 
 INLINE v16 splat16(float x) { return (v16){x, x, x, x, x, x, x, x, x, x, x, x, x, x, x, x}; }
@@ -263,6 +224,17 @@ INLINE void st16(void *dst, int64_t i, v16 v, const int bf16) {
         memcpy((uint16_t *)dst + i, &h, sizeof h);
     } else {
         memcpy((float *)dst + i, &v, sizeof v);
+    }
+}
+
+/* dst[0..n) = src[0..n) (fp32), stored in the model's dtype. */
+INLINE void store(void *dst, int64_t at, const float *src, int n, int bf16) {
+    if (bf16) {
+        int i = 0;
+        for (; i + 16 <= n; i += 16) st16(dst, at + i, ldf16(src + i), 1);
+        for (; i < n; i++) ((uint16_t *)dst)[at + i] = bf16_round(src[i]);
+    } else {
+        memcpy((float *)dst + at, src, (size_t)n * sizeof(float));
     }
 }
 
@@ -341,11 +313,12 @@ INLINE void score_tiles_rows(float (*s)[SCORES], int off, float (*q)[MAX_HEAD_DI
     }
 }
 
-/* The same over position-major keys (n, hd) (the expansion part: a few positions). */
-INLINE void score_positions_rows(float (*s)[SCORES], int off, float (*q)[MAX_HEAD_DIM], const void *keys,
-                                 const int64_t *at, const float *bias, int n, const int hd, const int bf16) {
+/* The same over position-major keys (n, hd) for nq rows (the expansion part and the received context: a few
+ * positions each). */
+INLINE void score_positions(const int nq, float (*s)[SCORES], int off, float (*q)[MAX_HEAD_DIM], const void *keys,
+                            const int64_t *at, const float *bias, int n, const int hd, const int bf16) {
     for (int t = 0; t < n; t++)
-        for (int j = 0; j < QUERIES; j++) {
+        for (int j = 0; j < nq; j++) {
             const int64_t k = at[j] + (int64_t)t * hd;
             v16 acc = ldf16(q[j]) * ld16(keys, k, bf16);
             for (int c = 16; c < hd; c += 16) acc += ldf16(q[j] + c) * ld16(keys, k + c, bf16);
@@ -387,9 +360,9 @@ INLINE void attend_block(const Step *a, Scratch *x, const int hd, const int bf16
     /* A row's scores side by side: prefix [0, ob) (-inf past t0 by its bias), beam [ob, oe) (-inf past nb), then
      * the expansion part: one max and one exponential pass over them all. */
     const int ob = (a->t0 + BLOCK - 1) / BLOCK * BLOCK, oe = ob + (a->nb + BLOCK - 1) / BLOCK * BLOCK, len = oe + a->ne;
-    score_tiles(QUERIES, sc_, 0, q_, a->pk, gh * a->cap_p * hd, a->pbias + (int64_t)g * a->cap_p, a->t0, hd, bf16);
+    score_tiles(sc_, 0, q_, a->pk, gh * a->cap_p * hd, a->pbias + (int64_t)g * a->cap_p, a->t0, hd, bf16);
     score_tiles_rows(sc_, ob, q_, a->bk, beam_at, a->bbias, a->nb, hd, bf16);
-    if (a->ne) score_positions_rows(sc_, oe, q_, a->ek, exp_at, a->ebias, a->ne, hd, bf16);
+    if (a->ne) score_positions(QUERIES, sc_, oe, q_, a->ek, exp_at, a->ebias, a->ne, hd, bf16);
     float sum[QUERIES];
     for (int j = 0; j < QUERIES; j++) {
         for (int t = ob + a->nb; t < oe; t++) sc_[j][t] = -INFINITY;
@@ -482,7 +455,8 @@ INLINE void context_row(int r, int h, int heads, int hd, int rows_per_group, int
     for (int i = 0; i < hd; i++) q[0][i] = ld1(qkv, base + i, bf16) * scale;
     float self = 0.0f;
     for (int i = 0; i < hd; i++) self += q[0][i] * ld1(qkv, base + d + i, bf16);
-    score_positions(1, s, 0, q, ck, gh * cap_c * hd, cbias + (int64_t)g * cap_c, k, hd, bf16);
+    const int64_t at[1] = {gh * cap_c * hd};
+    score_positions(1, s, 0, q, ck, at, cbias + (int64_t)g * cap_c, k, hd, bf16);
     const float m = max_of(s[0], k, self);
     const float w_self = exp_nonpositive(self - m);
     const float sum = w_self + exp_weights(s[0], k, m);
@@ -550,6 +524,37 @@ int comat_gather(void *dst, const void *src, const int64_t *index, int n_index, 
     return 0;
 }
 
+/* The norm with the row held in registers: d a multiple of 16, at most 256. */
+INLINE void norm_rows_registers(int rows, const int d, const int bf16, void *x, const void *y, const void *weight,
+                                const void *bias, void *out, float eps) {
+    enum { MAXV = 16 };
+    const int nv = d / 16;
+    v16 w[MAXV], b[MAXV];
+    for (int c = 0; c < nv; c++) {
+        w[c] = ld16(weight, 16 * c, bf16);
+        b[c] = ld16(bias, 16 * c, bf16);
+    }
+    for (int r = 0; r < rows; r++) {
+        const int64_t at = (int64_t)r * d;
+        v16 v[MAXV];
+        for (int c = 0; c < nv; c++) v[c] = ld16(x, at + 16 * c, bf16);
+        if (y) {
+            for (int c = 0; c < nv; c++) {
+                v[c] += ld16(y, at + 16 * c, bf16);
+                if (bf16) v[c] = round_bf16(v[c]); /* the rounded sum, as torch keeps it */
+                st16(x, at + 16 * c, v[c], bf16);
+            }
+        }
+        v16 sum = v[0];
+        for (int c = 1; c < nv; c++) sum += v[c];
+        const float mean = hsum16(sum) / (float)d;
+        v16 sq = (v[0] - mean) * (v[0] - mean);
+        for (int c = 1; c < nv; c++) sq += (v[c] - mean) * (v[c] - mean);
+        const float inv = 1.0f / sqrtf(hsum16(sq) / (float)d + eps);
+        for (int c = 0; c < nv; c++) st16(out, at + 16 * c, (v[c] - mean) * inv * w[c] + b[c], bf16);
+    }
+}
+
 /*
  * The residual add fused with the layer norm that follows it, per row of `rows` rows of width d:
  *   x += y (when y is not NULL; in the model's dtype, as torch's add would round it), then
@@ -603,6 +608,21 @@ INLINE void add_layer_norm_rows(int rows, int d, const int bf16, void *x, const 
 int comat_add_layer_norm(int rows, int d, int bf16, void *x, const void *y, const void *weight, const void *bias,
                          void *out, float eps) {
     if (rows < 0 || d < 1 || d > 4 * MAX_KEYS) return -1;
+#define NORM(D)                                                                         \
+    case D:                                                                             \
+        if (bf16)                                                                       \
+            norm_rows_registers(rows, D, 1, x, y, weight, bias, out, eps);              \
+        else                                                                            \
+            norm_rows_registers(rows, D, 0, x, y, weight, bias, out, eps);              \
+        return 0;
+    switch (d) { /* the usual widths with the row in registers */
+        NORM(64)
+        NORM(128)
+        NORM(256)
+        default:
+            break;
+    }
+#undef NORM
     if (bf16)
         add_layer_norm_rows(rows, d, 1, x, y, weight, bias, out, eps);
     else
@@ -688,57 +708,8 @@ static void gelu(const Model *m, void *x, int64_t n) {
     }
 }
 
-/* The norm with the row held in registers: d a multiple of 16, at most 256. */
-INLINE void norm_rows_registers(int rows, const int d, const int bf16, void *x, const void *y, const void *weight,
-                                const void *bias, void *out, float eps) {
-    enum { MAXV = 16 };
-    const int nv = d / 16;
-    v16 w[MAXV], b[MAXV];
-    for (int c = 0; c < nv; c++) {
-        w[c] = ld16(weight, 16 * c, bf16);
-        b[c] = ld16(bias, 16 * c, bf16);
-    }
-    for (int r = 0; r < rows; r++) {
-        const int64_t at = (int64_t)r * d;
-        v16 v[MAXV];
-        for (int c = 0; c < nv; c++) v[c] = ld16(x, at + 16 * c, bf16);
-        if (y) {
-            for (int c = 0; c < nv; c++) {
-                v[c] += ld16(y, at + 16 * c, bf16);
-                if (bf16) v[c] = round_bf16(v[c]); /* the rounded sum, as torch keeps it */
-                st16(x, at + 16 * c, v[c], bf16);
-            }
-        }
-        v16 sum = v[0];
-        for (int c = 1; c < nv; c++) sum += v[c];
-        const float mean = hsum16(sum) / (float)d;
-        v16 sq = (v[0] - mean) * (v[0] - mean);
-        for (int c = 1; c < nv; c++) sq += (v[c] - mean) * (v[c] - mean);
-        const float inv = 1.0f / sqrtf(hsum16(sq) / (float)d + eps);
-        for (int c = 0; c < nv; c++) st16(out, at + 16 * c, (v[c] - mean) * inv * w[c] + b[c], bf16);
-    }
-}
-
 static void norm(const Model *m, int rows, void *x, const void *y, const void *w, const void *b, void *out) {
-#define NORM(D)                                                                         \
-    case D:                                                                             \
-        if (m->bf16)                                                                    \
-            norm_rows_registers(rows, D, 1, x, y, w, b, out, m->eps);                   \
-        else                                                                            \
-            norm_rows_registers(rows, D, 0, x, y, w, b, out, m->eps);                   \
-        return;
-    switch (m->d) {
-        NORM(64)
-        NORM(128)
-        NORM(256)
-        default:
-            break;
-    }
-#undef NORM
-    if (m->bf16)
-        add_layer_norm_rows(rows, m->d, 1, x, y, w, b, out, m->eps);
-    else
-        add_layer_norm_rows(rows, m->d, 0, x, y, w, b, out, m->eps);
+    comat_add_layer_norm(rows, m->d, m->bf16, x, y, w, b, out, m->eps); /* d <= 1024: checked by the caller */
 }
 
 /*
