@@ -375,7 +375,7 @@ class _Search:
         self.stepper: CachedStepper | KernelStepper | NaiveStepper
         if config.mode == "naive":
             self.stepper = NaiveStepper(*args)
-        elif workspace is not None and supports(model):
+        elif workspace is not None:  # the planner passes one only where the native stepper takes the model
             self.stepper = KernelStepper(*args, workspace=workspace)
         else:
             self.stepper = CachedStepper(*args)

@@ -9,15 +9,12 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
+from helpers import agent_states, plan_results, planner_model
 
 from comat_core import kernels
 from comat_core.artifact import LoadedModel
-from comat_core.config import EnvSpec, ModelConfig
-from comat_core.model import COMAT
 from comat_core.planner import Planner, PlannerConfig
-from comat_core.request import AgentState
 from comat_core.steppers import CachedStepper, KernelStepper, supports
-from comat_core.tokenizer import Tokenizer
 
 LIB = kernels.load()
 needs_kernels = pytest.mark.skipif(LIB is None, reason=f"native kernels unavailable: {kernels.status()}")
@@ -50,11 +47,11 @@ def test_library_is_built_once_then_loaded_from_its_cache(fresh_kernels) -> None
 def test_disabled_kernels_fall_back_to_torch(fresh_kernels, monkeypatch: pytest.MonkeyPatch) -> None:  # type: ignore[no-untyped-def]
     monkeypatch.setenv("COMAT_KERNELS", "off")
     assert kernels.load() is None and "disabled" in kernels.status()
-    loaded = _loaded(_config())
+    loaded = _loaded()
     assert not Planner(loaded).native
     with pytest.raises(RuntimeError, match="native kernels requested"):
         Planner(loaded, native=True)
-    plans = Planner(loaded).plan([_agents(loaded.model.config, 2)], PlannerConfig(beam_width=4, horizon=1, seed=0))
+    plans = Planner(loaded).plan([agent_states(loaded.model.config, 2)], PlannerConfig(beam_width=4, horizon=1, seed=0))
     assert len(plans[0].agents) == 2
 
 
@@ -161,46 +158,10 @@ def test_add_layer_norm_matches_torch(dtype: torch.dtype, width: int) -> None:
 
 
 # ------------------------------------------------------------------------------------------ the native stepper
-def _config(n_agents: int = 2, discrete: bool = False, context: str = "attention", **kw: object) -> ModelConfig:
-    spec = _spec(n_agents, discrete)
-    base = dict(n_bins=8, n_embd=32, n_layer=2, n_head=2, dropout=0.0, context_len=3, horizon=2, context=context)
-    base.update(kw)
-    return ModelConfig.for_env(spec, **base)  # type: ignore[arg-type]
-
-
-def _spec(n_agents: int, discrete: bool) -> EnvSpec:
-    return EnvSpec(name="test", n_agents=n_agents, obs_dim=3, act_dim=1 if discrete else 2,
-                   action_kind="discrete" if discrete else "continuous", n_actions=5 if discrete else 0)
-
-
-def _loaded(cfg: ModelConfig, seed: int = 0) -> LoadedModel:
-    torch.manual_seed(seed)
-    model = COMAT(cfg).eval()
-    with torch.no_grad():
-        model.pos_emb.normal_(0.0, 0.3)
-        model.head_b.normal_(0.0, 0.3)
-    discrete = cfg.n_actions > 0
-    rng = np.random.default_rng(seed)
-    cols = rng.normal(size=(400, cfg.n_agents, cfg.transition_dim))
-    if discrete:
-        cols[:, :, 3] = rng.integers(0, 5, size=(400, cfg.n_agents))
-    tok = Tokenizer.fit(cols, 3, cfg.act_dim, cfg.n_bins, n_actions=cfg.n_actions)
-    return LoadedModel(model, tok, _spec(cfg.n_agents, discrete), {})
-
-
-def _agents(cfg: ModelConfig, h: int, seed: int = 0) -> list[AgentState]:
-    rng = np.random.default_rng(seed)
-    out = []
-    for _ in range(cfg.n_agents):
-        acts = rng.integers(0, cfg.n_actions, size=h) if cfg.n_actions else rng.uniform(-1, 1, size=(h, cfg.act_dim))
-        out.append(AgentState(rng.normal(size=cfg.obs_dim), rng.normal(size=(h, cfg.obs_dim)), acts,
-                              rng.normal(size=h)))
-    return out
-
-
-def _results(plans: list) -> tuple[np.ndarray, np.ndarray]:  # type: ignore[type-arg]
-    acts = np.array([np.atleast_1d(a.action) for p in plans for a in p.agents], dtype=np.float64)
-    return acts, np.array([a.predicted_return for p in plans for a in p.agents])
+def _loaded(n_agents: int = 2, discrete: bool = False, context: str = "attention", **overrides: object) -> LoadedModel:
+    """A small model the native stepper takes (head size 16)."""
+    sizes: dict[str, object] = {"n_embd": 32, **overrides}
+    return planner_model(n_agents, discrete, context, perturb=True, **sizes)
 
 
 @needs_kernels
@@ -208,15 +169,16 @@ def _results(plans: list) -> tuple[np.ndarray, np.ndarray]:  # type: ignore[type
                          [(2, False, "attention"), (3, True, "attention"), (2, False, "mlp"), (1, False, "none")])
 @pytest.mark.parametrize(("beam_width", "horizon"), [(1, 0), (5, 1), (18, 2)])
 def test_native_search_equals_torch_and_naive(n_agents, discrete, context, beam_width, horizon) -> None:  # type: ignore[no-untyped-def]
-    loaded = _loaded(_config(n_agents, discrete, context))
+    loaded = _loaded(n_agents, discrete, context)
     native, torch_only = Planner(loaded, native=True), Planner(loaded, native=False)
     assert native.native and not torch_only.native
-    requests = [_agents(loaded.model.config, 3, seed=1), _agents(loaded.model.config, 1, seed=2)]  # short history
+    cfg_m = loaded.model.config
+    requests = [agent_states(cfg_m, 3, seed=1), agent_states(cfg_m, 1, seed=2)]  # one with a short history
     cfg = PlannerConfig(beam_width=beam_width, horizon=horizon, seed=7)
-    got = _results(native.plan(requests, cfg))
+    got = plan_results(native.plan(requests, cfg))
     for other in (torch_only.plan(requests, cfg), torch_only.plan(requests, PlannerConfig(
             beam_width=beam_width, horizon=horizon, seed=7, mode="naive"))):
-        want = _results(other)
+        want = plan_results(other)
         np.testing.assert_array_equal(got[0], want[0])
         np.testing.assert_allclose(got[1], want[1], rtol=1e-4, atol=1e-5)
 
@@ -225,11 +187,11 @@ def test_native_search_equals_torch_and_naive(n_agents, discrete, context, beam_
 @pytest.mark.parametrize("precision", ["fp32", "bf16"])
 def test_native_steps_give_the_torch_steppers_logits(precision: str) -> None:
     """Token by token, through an expansion, a reorder and the next step, both steppers agree."""
-    loaded = _loaded(_config(2))
+    loaded = _loaded(2)
     planner = Planner(loaded, native=True)
     model = planner._model(precision)
     assert supports(model)
-    agents = _agents(model.config, 3)
+    agents = agent_states(model.config, 3)
     from comat_core.request import encode_rows
 
     rows = encode_rows(loaded, [agents], model.config.horizon)
@@ -259,15 +221,15 @@ def test_native_steps_give_the_torch_steppers_logits(precision: str) -> None:
 
 @needs_kernels
 def test_native_plans_do_not_depend_on_workers_or_batch() -> None:
-    loaded = _loaded(_config(3))
+    loaded = _loaded(3)
     one, two = Planner(loaded, native=True), Planner(loaded, native=True, workers=2)
     cfg = PlannerConfig(beam_width=16, horizon=1, seed=3)
-    agents = _agents(loaded.model.config, 3, seed=5)
-    alone = _results(one.plan([agents], cfg))
-    crowd = _results(one.plan([_agents(loaded.model.config, 2, seed=9), agents], cfg))
+    agents = agent_states(loaded.model.config, 3, seed=5)
+    alone = plan_results(one.plan([agents], cfg))
+    crowd = plan_results(one.plan([agent_states(loaded.model.config, 2, seed=9), agents], cfg))
     np.testing.assert_array_equal(alone[0], crowd[0][3:])
     np.testing.assert_array_equal(alone[1], crowd[1][3:])
-    in_threads = _results(two.plan([agents], cfg))
+    in_threads = plan_results(two.plan([agents], cfg))
     np.testing.assert_array_equal(alone[0], in_threads[0])
     np.testing.assert_array_equal(alone[1], in_threads[1])
 
@@ -282,10 +244,10 @@ def test_bundled_model_plans_the_same_natively() -> None:
         loaded = load_artifact(path)
     assert supports(loaded.model)
     cfg = loaded.model.config
-    agents = _agents(cfg, cfg.context_len, seed=4)
+    agents = agent_states(cfg, cfg.context_len, seed=4)
     plan_cfg = PlannerConfig(beam_width=16, horizon=1, seed=11)
-    native = _results(Planner(loaded, native=True).plan([agents], plan_cfg))
-    reference = _results(Planner(loaded, native=False).plan([agents], plan_cfg))
+    native = plan_results(Planner(loaded, native=True).plan([agents], plan_cfg))
+    reference = plan_results(Planner(loaded, native=False).plan([agents], plan_cfg))
     np.testing.assert_array_equal(native[0], reference[0])
     np.testing.assert_allclose(native[1], reference[1], rtol=1e-4, atol=1e-5)
 
@@ -293,12 +255,12 @@ def test_bundled_model_plans_the_same_natively() -> None:
 @needs_kernels
 def test_native_search_with_a_vocabulary_wider_than_the_mlp() -> None:
     """The head's product (rows x vocab) and the MLP's (rows x 4 n_embd) share one scratch buffer."""
-    loaded = _loaded(_config(2, n_embd=16, n_head=1, n_bins=80, n_layer=1))
+    loaded = _loaded(2, n_embd=16, n_head=1, n_bins=80, n_layer=1)
     assert loaded.model.config.vocab_size > 4 * loaded.model.config.n_embd
-    requests = [_agents(loaded.model.config, 3, seed=4)]
+    requests = [agent_states(loaded.model.config, 3, seed=4)]
     cfg = PlannerConfig(beam_width=16, horizon=1, seed=2)
-    native = _results(Planner(loaded, native=True).plan(requests, cfg))
-    reference = _results(Planner(loaded, native=False).plan(requests, cfg))
+    native = plan_results(Planner(loaded, native=True).plan(requests, cfg))
+    reference = plan_results(Planner(loaded, native=False).plan(requests, cfg))
     np.testing.assert_array_equal(native[0], reference[0])
     np.testing.assert_allclose(native[1], reference[1], rtol=1e-4, atol=1e-5)
 
@@ -307,10 +269,10 @@ def test_native_search_with_a_vocabulary_wider_than_the_mlp() -> None:
 @pytest.mark.parametrize("discrete", [False, True])
 def test_native_greedy_mode_equals_torch(discrete: bool) -> None:
     """COMAT-BC (argmax actions, one row per agent) through the native stepper."""
-    loaded = _loaded(_config(3, discrete))
-    requests = [_agents(loaded.model.config, 3, seed=6), _agents(loaded.model.config, 2, seed=8)]
+    loaded = _loaded(3, discrete)
+    requests = [agent_states(loaded.model.config, 3, seed=6), agent_states(loaded.model.config, 2, seed=8)]
     cfg = PlannerConfig(mode="greedy")
-    native = _results(Planner(loaded, native=True).plan(requests, cfg))
-    reference = _results(Planner(loaded, native=False).plan(requests, cfg))
+    native = plan_results(Planner(loaded, native=True).plan(requests, cfg))
+    reference = plan_results(Planner(loaded, native=False).plan(requests, cfg))
     np.testing.assert_array_equal(native[0], reference[0])
     np.testing.assert_allclose(native[1], reference[1], rtol=1e-4, atol=1e-5)

@@ -4,62 +4,21 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import torch
+from helpers import agent_states, plan_results, planner_model
 from hypothesis import given
 from hypothesis import strategies as st
 
-from comat_core.artifact import LoadedModel
-from comat_core.config import EnvSpec, ModelConfig
 from comat_core.errors import InvalidRequest
-from comat_core.model import COMAT
 from comat_core.planner import Planner, PlannerConfig
 from comat_core.request import AgentState
-from comat_core.tokenizer import Tokenizer
 
 
 def make_planner(n_agents: int = 2, discrete: bool = False, context: str = "attention", seed: int = 0) -> Planner:
-    torch.manual_seed(seed)
-    spec = EnvSpec(
-        name="test",
-        n_agents=n_agents,
-        obs_dim=3,
-        act_dim=1 if discrete else 2,
-        action_kind="discrete" if discrete else "continuous",
-        n_actions=5 if discrete else 0,
-    )
-    cfg = ModelConfig.for_env(
-        spec, n_bins=8, n_embd=16, n_layer=2, n_head=2, dropout=0.0, context_len=3, horizon=2, context=context
-    )  # type: ignore[arg-type]
-    rng = np.random.default_rng(seed)
-    cols = rng.normal(size=(400, n_agents, cfg.transition_dim))
-    if discrete:
-        cols[:, :, 3] = rng.integers(0, 5, size=(400, n_agents))
-    tok = Tokenizer.fit(cols, 3, cfg.act_dim, 8, n_actions=5 if discrete else 0)
-    return Planner(LoadedModel(COMAT(cfg).eval(), tok, spec, {}))
+    return Planner(planner_model(n_agents, discrete, context, seed))
 
 
 def make_agents(planner: Planner, h: int, seed: int = 0, legal: np.ndarray | None = None) -> list[AgentState]:
-    rng = np.random.default_rng(seed)
-    cfg = planner.model.config
-    out = []
-    for i in range(cfg.n_agents):
-        acts = rng.integers(0, cfg.n_actions, size=h) if cfg.n_actions else rng.uniform(-1, 1, size=(h, cfg.act_dim))
-        out.append(
-            AgentState(
-                rng.normal(size=cfg.obs_dim),
-                rng.normal(size=(h, cfg.obs_dim)),
-                acts,
-                rng.normal(size=h),
-                None if legal is None else legal[i],
-            )
-        )
-    return out
-
-
-def actions_and_returns(plans: list) -> tuple[np.ndarray, np.ndarray]:
-    acts = np.array([np.atleast_1d(a.action) for p in plans for a in p.agents], dtype=np.float64)
-    rets = np.array([a.predicted_return for p in plans for a in p.agents])
-    return acts, rets
+    return agent_states(planner.model.config, h, seed, legal)
 
 
 @pytest.mark.parametrize("n_agents", [2, 4])
@@ -71,7 +30,7 @@ def test_cached_search_equals_naive(n_agents: int, discrete: bool, beam_width: i
     results = {}
     for mode in ("beam", "naive"):
         cfg = PlannerConfig(beam_width=beam_width, horizon=horizon, seed=7, mode=mode)  # type: ignore[arg-type]
-        results[mode] = actions_and_returns(planner.plan(requests, cfg))
+        results[mode] = plan_results(planner.plan(requests, cfg))
     np.testing.assert_array_equal(results["beam"][0], results["naive"][0])
     np.testing.assert_allclose(results["beam"][1], results["naive"][1], rtol=1e-4, atol=1e-5)
 
@@ -80,9 +39,9 @@ def test_cached_search_equals_naive(n_agents: int, discrete: bool, beam_width: i
 def test_beam_of_one_with_top1_is_greedy(discrete: bool) -> None:
     planner = make_planner(3, discrete)
     requests = [make_agents(planner, 2, seed=3)]
-    greedy = actions_and_returns(planner.plan(requests, PlannerConfig(mode="greedy")))[0]
+    greedy = plan_results(planner.plan(requests, PlannerConfig(mode="greedy")))[0]
     narrow = PlannerConfig(beam_width=1, n_expand=1, cdf_act=1e-6, horizon=2, seed=0)
-    np.testing.assert_array_equal(actions_and_returns(planner.plan(requests, narrow))[0], greedy)
+    np.testing.assert_array_equal(plan_results(planner.plan(requests, narrow))[0], greedy)
 
 
 @given(
@@ -129,11 +88,11 @@ def test_mat_ignores_other_agents() -> None:
 def test_seed_reproduces_and_no_seed_varies() -> None:
     planner = make_planner(2)
     requests = [make_agents(planner, 2, seed=5)]
-    a = actions_and_returns(planner.plan(requests, PlannerConfig(beam_width=4, horizon=1, seed=11)))
-    b = actions_and_returns(planner.plan(requests, PlannerConfig(beam_width=4, horizon=1, seed=11)))
+    a = plan_results(planner.plan(requests, PlannerConfig(beam_width=4, horizon=1, seed=11)))
+    b = plan_results(planner.plan(requests, PlannerConfig(beam_width=4, horizon=1, seed=11)))
     np.testing.assert_array_equal(a[0], b[0])
     unseeded = {
-        actions_and_returns(planner.plan(requests, PlannerConfig(beam_width=4, horizon=1)))[0].tobytes()
+        plan_results(planner.plan(requests, PlannerConfig(beam_width=4, horizon=1)))[0].tobytes()
         for _ in range(8)
     }
     assert len(unseeded) > 1
@@ -160,10 +119,10 @@ def test_a_seeded_plan_does_not_depend_on_its_batch() -> None:
     planner = make_planner(2)
     mine, other = make_agents(planner, 2, seed=8), make_agents(planner, 3, seed=9)
     cfg = PlannerConfig(beam_width=4, horizon=2)
-    alone = actions_and_returns(planner.plan([mine], cfg, seeds=[5]))
+    alone = plan_results(planner.plan([mine], cfg, seeds=[5]))
     batched = planner.plan([other, mine, other], cfg, seeds=[None, 5, 1], only=[None, None, [1]])
     assert [len(p.agents) for p in batched] == [2, 2, 1]
-    together = actions_and_returns(batched[1:2])
+    together = plan_results(batched[1:2])
     np.testing.assert_allclose(alone[0], together[0])
     np.testing.assert_allclose(alone[1], together[1], atol=1e-5)
 
@@ -174,8 +133,8 @@ def test_search_workers_give_the_same_plans() -> None:
     requests = [make_agents(planner, 2, seed=10), make_agents(planner, 3, seed=11)]
     cfg = PlannerConfig(beam_width=4, horizon=2, seed=4, return_trajectory=True)
     one, three = planner.plan(requests, cfg), parallel.plan(requests, cfg)
-    np.testing.assert_allclose(actions_and_returns(one)[0], actions_and_returns(three)[0])
-    np.testing.assert_allclose(actions_and_returns(one)[1], actions_and_returns(three)[1], atol=1e-5)
+    np.testing.assert_allclose(plan_results(one)[0], plan_results(three)[0])
+    np.testing.assert_allclose(plan_results(one)[1], plan_results(three)[1], atol=1e-5)
     traj_one, traj_three = one[1].agents[3].trajectory, three[1].agents[3].trajectory
     assert traj_one is not None and traj_three is not None
     for key, values in traj_one.items():
