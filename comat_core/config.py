@@ -215,7 +215,8 @@ class TrainConfig(_DictMixin):
     eval_batches: int = 8
     checkpoint_every: int = 200
     seed: int = 0
-    precision: Literal["fp32", "bf16"] = "fp32"
+    precision: Literal["auto", "fp32", "bf16"] = "auto"
+    """'auto': bf16 autocast on a GPU or a CPU with bf16 hardware (AMX, AVX-512 BF16), fp32 elsewhere."""
     device: str = "cpu"
     num_workers: int = 0
     rtg_discount: float = 1.0
@@ -223,6 +224,9 @@ class TrainConfig(_DictMixin):
     action_weight: float = 1.0
     reward_weight: float = 1.0
     value_weight: float = 1.0
+    short_history: float = 0.0
+    """Fraction of training windows whose oldest 1..T_p history steps are masked out as well, as at an episode
+    start (where every plan begins, yet only T_p of an episode's windows are)."""
 
     def __post_init__(self) -> None:
         if self.batch_size < 1:
@@ -233,8 +237,13 @@ class TrainConfig(_DictMixin):
             raise ValueError("either epochs or max_steps must be positive")
         if not 0.0 <= self.val_fraction < 1.0:
             raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
-        if self.precision not in ("fp32", "bf16"):
-            raise ValueError(f"precision must be 'fp32' or 'bf16', got {self.precision!r}")
+        if self.precision not in ("auto", "fp32", "bf16"):
+            raise ValueError(f"precision must be 'auto', 'fp32' or 'bf16', got {self.precision!r}")
+        if not 0.0 <= self.short_history <= 1.0:
+            raise ValueError(f"short_history must be in [0, 1], got {self.short_history}")
+        for name in ("action_weight", "reward_weight", "value_weight"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if not 0.0 < self.rtg_discount <= 1.0:
             raise ValueError(f"rtg_discount must be in (0, 1], got {self.rtg_discount}")
 

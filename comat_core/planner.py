@@ -32,6 +32,7 @@ from comat_core.sampling import expectation, sample
 from comat_core.steppers import CachedStepper, KernelStepper, NaiveStepper, Workspace, supports
 
 Mode = Literal["beam", "greedy", "naive"]
+Decoding = Literal["expectation", "bin"]
 
 _MIN_ROWS = 16
 """Below this many rows a CPU matrix product's rounding can change with the row count (above, it does not)."""
@@ -79,6 +80,11 @@ class PlannerConfig(_DictMixin):
     mode: Mode = "beam"
     """'beam' (cached search), 'greedy' (COMAT-BC: argmax actions) or 'naive' (full recomputation, reference)."""
     precision: Literal["fp32", "bf16"] = "fp32"
+    decoding: Decoding = "expectation"
+    """How a continuous action token becomes the value the agent acts with. 'expectation': each action
+    dimension is the expected value of its predicted distribution over the bins (given the earlier dimensions
+    of the chosen plan), and greedy mode conditions each next dimension on the bin of that value; 'bin': the
+    chosen token's bin centre (greedy: the argmax token). Discrete actions are always the chosen token."""
     seed: int | None = None
     """Fixed seed: reproducible plans; None: plans vary."""
     return_trajectory: bool = False
@@ -96,6 +102,8 @@ class PlannerConfig(_DictMixin):
             raise ValueError(f"mode must be 'beam', 'greedy' or 'naive', got {self.mode!r}")
         if self.precision not in ("fp32", "bf16"):
             raise ValueError(f"precision must be 'fp32' or 'bf16', got {self.precision!r}")
+        if self.decoding not in ("expectation", "bin"):
+            raise ValueError(f"decoding must be 'expectation' or 'bin', got {self.decoding!r}")
 
 
 @dataclass
@@ -153,6 +161,13 @@ class Planner:
         centers = np.zeros((cfg.n_agents, cfg.transition_dim, cfg.vocab_size))
         centers[:, :, : loaded.tokenizer.n_bins] = loaded.tokenizer.centers
         self.centers = torch.as_tensor(centers, dtype=torch.float32, device=self.device)  # (A, C, V)
+        inner = loaded.tokenizer.edges[:, :, 1:-1]  # a value's token is how many inner edges it reaches
+        self.inner_edges = torch.as_tensor(inner, dtype=torch.float32, device=self.device)  # (A, C, n_bins - 1)
+
+    @property
+    def history_len(self) -> int:
+        """T_p: how many of an agent's last steps a plan reads."""
+        return self.model.config.context_len
 
     def _model(self, precision: str) -> COMAT:
         if precision == "fp32":
@@ -189,33 +204,35 @@ class Planner:
         ctx = self._contexts(model, emb, step_valid, len(requests))  # from every agent, planned or not
         legal = rows.legal.to(self.device) if rows.legal is not None else None
         part = _Part(
-            model, self.centers, prefix, agent, step_valid, emb, cache, ctx, legal, config, None,
+            model, (self.centers, self.inner_edges), prefix, agent, step_valid, emb, cache, ctx, legal, config, None,
             self._workspace if self.native else None,
         )
         if len(planned) < prefix.shape[0]:
             part = part.select(torch.as_tensor(planned, device=self.device))
         part.uniforms = self._uniforms(config, requests, planned, rows.n_agents, seeds)
         t1 = time.perf_counter()
-        actions, returns, traj = self._search(part)
+        actions, values, returns, traj = self._search(part)
         t2 = time.perf_counter()
-        plans = self._package(actions, returns, traj, part.agent, [p // rows.n_agents for p in planned], len(requests))
+        plans = self._package(actions, values if config.decoding == "expectation" else None, returns, traj,
+                              part.agent, [p // rows.n_agents for p in planned], len(requests))
         timings = {"prepare_s": t1 - t0, "search_s": t2 - t1, "total_s": time.perf_counter() - t0}
         return [JointPlan(agents=p, timings=timings) for p in plans]
 
-    def _search(self, part: _Part) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    def _search(self, part: _Part) -> _Found:
         """Run the search, split by agent over ``workers`` threads when there are several (agents are independent)."""
         groups = part.prefix.shape[0]
         if self._pool is None or groups < 2:
             return part.run(None)
         chunks = [c for c in torch.arange(groups, device=self.device).chunk(self.workers) if c.numel()]
 
-        def run(index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        def run(index: torch.Tensor) -> _Found:
             with torch.inference_mode():  # thread-local: each worker thread enters it itself
                 return part.run(index)
 
         outs = list(self._pool.map(run, chunks))
-        traj = torch.cat([o[2] for o in outs]) if outs[0][2] is not None else None  # type: ignore[misc]
-        return torch.cat([o[0] for o in outs]), torch.cat([o[1] for o in outs]), traj
+        traj = torch.cat([o[3] for o in outs]) if outs[0][3] is not None else None  # type: ignore[misc]
+        return (torch.cat([o[0] for o in outs]), torch.cat([o[1] for o in outs]), torch.cat([o[2] for o in outs]),
+                traj)
 
     def _workspace(self) -> Workspace:
         """The calling thread's workspace (each search thread reuses its own buffers)."""
@@ -271,6 +288,7 @@ class Planner:
     def _package(
         self,
         actions: torch.Tensor,
+        values: torch.Tensor | None,
         returns: torch.Tensor,
         traj: torch.Tensor | None,
         agent: torch.Tensor,
@@ -280,11 +298,14 @@ class Planner:
         cfg = self.model.config
         tok = self.loaded.tokenizer
         act_tokens = actions.cpu().numpy()
+        act_values = values.cpu().numpy() if values is not None else None
         out: list[list[AgentPlan]] = [[] for _ in range(n_requests)]
         for g in range(act_tokens.shape[0]):
             a = int(agent[g])
             if tok.discrete:
                 action: Any = int(act_tokens[g, 0])
+            elif act_values is not None:
+                action = act_values[g].astype(np.float32)
             else:
                 cols = np.arange(cfg.obs_dim, cfg.obs_dim + cfg.act_dim)
                 action = tok.centers[a, cols, act_tokens[g]].astype(np.float32)
@@ -307,12 +328,18 @@ class Planner:
         }
 
 
+_Found = tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]
+"""A search's answer per group: first action tokens (G, act_dim), their decoded values (G, act_dim) float,
+predicted returns (G,) and the best trajectories' tokens (or None)."""
+
+
 @dataclass
 class _Part:
     """Everything a search needs, per group; ``run(index)`` searches the groups ``index`` (None: all)."""
 
     model: COMAT
-    centers: torch.Tensor
+    centers: tuple[torch.Tensor, torch.Tensor]
+    """Bin centres (A, C, V) and inner bin edges (A, C, n_bins - 1) of every agent and column."""
     prefix: torch.Tensor
     agent: torch.Tensor
     step_valid: torch.Tensor
@@ -337,7 +364,7 @@ class _Part:
             self.legal[index] if self.legal is not None else None, self.config, uniforms, self.workspace,
         )
 
-    def run(self, index: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    def run(self, index: torch.Tensor | None) -> _Found:
         part = self if index is None else self.select(index)
         search = _Search(part.model, part.centers, part.prefix, part.agent, part.step_valid, (part.emb, part.cache),
                          part.ctx, part.legal, part.config, part.uniforms,
@@ -351,7 +378,7 @@ class _Search:
     def __init__(
         self,
         model: COMAT,
-        centers: torch.Tensor,
+        centers: tuple[torch.Tensor, torch.Tensor],
         prefix: torch.Tensor,
         agent: torch.Tensor,
         step_valid: torch.Tensor,
@@ -362,7 +389,8 @@ class _Search:
         uniforms: torch.Tensor | None,
         workspace: Workspace | None = None,
     ) -> None:
-        self.model, self.centers, self.agent, self.ctx, self.legal = model, centers, agent, ctx, legal
+        self.model, self.agent, self.ctx, self.legal = model, agent, ctx, legal
+        self.centers, self.inner_edges = centers
         self.config, self.uniforms, self.n_draws = config, uniforms, 0
         self.cfg = model.config
         self.groups, self.t0 = prefix.shape
@@ -397,22 +425,34 @@ class _Search:
         self.n_draws += 1
         return u
 
-    def _actions(self, logits: torch.Tensor, rows: int, ctx: ContextKV | None) -> tuple[torch.Tensor, torch.Tensor]:
-        """Sample (or argmax) the action tokens; returns (tokens (N, act_dim), logits after the last one)."""
-        picked = []
-        for _k in range(self.cfg.act_dim):
+    def _actions(
+        self, logits: torch.Tensor, rows: int, ctx: ContextKV | None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Sample (or argmax) the action tokens; returns (tokens (N, act_dim), their values (N, act_dim), logits
+        after the last one). A value is the expectation over the bins of its dimension's distribution given the
+        earlier tokens (for a discrete action: the token itself)."""
+        picked, values = [], []
+        continuous = not self.cfg.n_actions
+        for k in range(self.cfg.act_dim):
             if self.legal is not None:
                 logits = logits.masked_fill(~self.legal.repeat_interleave(rows, dim=0), float("-inf"))
+            col = self.cfg.obs_dim + k
+            value = expectation(logits, self._centers(col, rows)) if continuous else None
             if self.config.mode == "greedy":
-                token = logits.argmax(dim=-1)
+                if value is not None and self.config.decoding == "expectation":
+                    edges = self.inner_edges[self.agent, col].repeat_interleave(rows, dim=0)  # (N, n_bins - 1)
+                    token = (value[:, None] >= edges).sum(dim=-1)  # the bin the acted value falls in
+                else:
+                    token = logits.argmax(dim=-1)
             else:
                 assert self.uniforms is not None  # drawn for every mode but greedy
                 token = sample(logits, self._draw(rows), self.config.cdf_act)
             picked.append(token)
+            values.append(value if value is not None else token.float())
             logits = self._append(token, ctx)
-        return torch.stack(picked, dim=1), logits
+        return torch.stack(picked, dim=1), torch.stack(values, dim=1), logits
 
-    def run(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    def run(self) -> _Found:
         cfg, w, e = self.cfg, self.width, self.expand_by
         rew_col, val_col = cfg.transition_dim - 2, cfg.transition_dim - 1
         discounts = self.config.discount ** torch.arange(
@@ -423,9 +463,9 @@ class _Search:
         history: list[torch.Tensor] = []  # generated tokens per row, reordered with the beams
         ctx = self.ctx  # one per group: the aggregator shares it among the group's consecutive rows
         for t in range(self.n_steps):
-            acts, logits = self._actions(logits, w * e, ctx)
+            acts, act_values, logits = self._actions(logits, w * e, ctx)
             if t == 0:
-                first_actions = acts
+                first_actions, first_values = acts, act_values
             rewards[:, t] = expectation(logits, self._centers(rew_col, w * e))
             r_token = logits.argmax(dim=-1)
             logits = self._append(r_token, ctx)
@@ -437,7 +477,7 @@ class _Search:
             values = (rewards * discounts).sum(dim=-1).view(self.groups, w * e)
             scores, keep = values.topk(w, dim=-1)  # (G, W), best first
             flat = (keep + torch.arange(self.groups, device=keep.device)[:, None] * (w * e)).flatten()
-            first_actions, history = first_actions[flat], [h[flat] for h in history]
+            first_actions, first_values, history = first_actions[flat], first_values[flat], [h[flat] for h in history]
             if last:
                 break
             rewards, logits = rewards[flat], logits[flat]
@@ -449,14 +489,15 @@ class _Search:
                 logits = self._append(token, ctx)
             history.append(torch.stack(obs, dim=1))
             again = torch.arange(self.groups * w, device=logits.device).repeat_interleave(e)
-            rewards, first_actions, logits = rewards[again], first_actions[again], logits[again]
+            rewards, first_actions, first_values = rewards[again], first_actions[again], first_values[again]
+            logits = logits[again]
             history = [h[again] for h in history]
             self.stepper.expand()
         rows = torch.arange(self.groups, device=scores.device) * w  # topk sorts: each group's best beam is its first
         traj = None
         if self.config.return_trajectory:
             traj = self._trajectory(history, rows)
-        return first_actions[rows], scores[:, 0], traj
+        return first_actions[rows], first_values[rows], scores[:, 0], traj
 
     def _trajectory(self, history: list[torch.Tensor], rows: torch.Tensor) -> torch.Tensor:
         """Tokens of the best beams from the current observation on, (G, n_steps * transition_dim)."""

@@ -118,6 +118,7 @@ _FIELD_TYPES: dict[str, tuple[type, ...]] = {
     "discount": (int, float),
     "mode": (str,),
     "precision": (str,),
+    "decoding": (str,),
     "seed": (int,),
     "return_trajectory": (bool,),
 }

@@ -4,14 +4,18 @@ from __future__ import annotations
 
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from comat_core.envs.base import MultiAgentEnv
+from comat_core.model.bc_mlp import BCPolicy
 from comat_core.planner import Planner, PlannerConfig
 from comat_core.planning import step_seed
 from comat_core.request import AgentState
+
+StepHook = Callable[[int, MultiAgentEnv, np.ndarray], None]
 
 
 class AgentHistory:
@@ -40,13 +44,15 @@ class EpisodeResult:
     won: bool | None = None
 
 
-def run_planned_episode(env: MultiAgentEnv, planner: Planner, config: PlannerConfig, seed: int,
-                        max_steps: int | None = None) -> EpisodeResult:
-    """One episode where every agent acts with its own plan; returns the team's return and plan latencies."""
+def run_planned_episode(env: MultiAgentEnv, planner: Planner | BCPolicy, config: PlannerConfig, seed: int,
+                        max_steps: int | None = None, on_step: StepHook | None = None) -> EpisodeResult:
+    """One episode where every agent acts with its own plan; returns the team's return and plan latencies.
+
+    ``on_step(t, env, actions)`` is called before each step is taken, with the environment still in the state
+    the actions were planned for (diagnostics read ``env.state()`` there)."""
     spec = env.spec
-    cfg = planner.model.config
     act_shape: tuple[int, ...] = () if spec.discrete else (spec.act_dim,)
-    histories = [AgentHistory(cfg.context_len) for _ in range(spec.n_agents)]
+    histories = [AgentHistory(planner.history_len) for _ in range(spec.n_agents)]
     obs = env.reset(seed=seed)
     result = EpisodeResult(0.0, 0)
     limit = max_steps or env.episode_limit
@@ -59,6 +65,8 @@ def run_planned_episode(env: MultiAgentEnv, planner: Planner, config: PlannerCon
         plan = planner.plan([agents], step_cfg)[0]
         result.plan_ms.append((time.perf_counter() - start) * 1e3)
         actions = np.array([a.action for a in plan.agents])
+        if on_step is not None:
+            on_step(t, env, actions)
         out = env.step(actions)
         for i, h in enumerate(histories):
             h.push(obs[i], actions[i], out.reward)

@@ -26,9 +26,10 @@ from comat_core.artifact import save_artifact
 from comat_core.checkpoint import load_checkpoint, save_checkpoint
 from comat_core.config import ModelConfig, TrainConfig
 from comat_core.data.dataset import MultiAgentDataset
+from comat_core.hardware import resolve_precision
 from comat_core.model import COMAT
 from comat_core.tokenizer import Tokenizer, dataset_columns
-from comat_core.windows import WindowSampler, column_weights, window_starts
+from comat_core.windows import WindowSampler, column_weights, history_drops, window_starts
 
 LogFn = Callable[[dict[str, Any]], None]
 
@@ -112,7 +113,7 @@ def total_steps(n_windows: int, train: TrainConfig) -> int:
 
 
 def autocast(train: TrainConfig, device: torch.device) -> Any:
-    if train.precision == "bf16":
+    if resolve_precision(train.precision, device) == "bf16":
         return torch.autocast(device_type=device.type, dtype=torch.bfloat16)
     return nullcontext()
 
@@ -248,8 +249,11 @@ class _Loop:
         cfg, env = self.cfg, self.env
         for group in self.optimizer.param_groups:
             group["lr"] = lr_at(step, self.steps, cfg)
-        index = batch_indices(step, cfg.batch_size, len(self.data.train), cfg.seed)[env.rank :: env.world]
-        batch = self.data.train.gather(index).to(env.device)
+        index = batch_indices(step, cfg.batch_size, len(self.data.train), cfg.seed)
+        gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step + 1)  # a pure function of (seed, step)
+        drops = history_drops(len(index), self.model.config.context_len, cfg.short_history, gen)
+        mine = slice(env.rank, None, env.world)
+        batch = self.data.train.gather(index[mine], None if drops is None else drops[mine]).to(env.device)
         with autocast(cfg, env.device):
             _, loss = self.wrapped(batch.tokens, batch.step_valid, self.weights)
         self.optimizer.zero_grad(set_to_none=True)

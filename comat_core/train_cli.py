@@ -27,7 +27,7 @@ TRAIN_HELP: dict[str, str] = {
     "epochs": "passes over the training windows (fractions allowed)",
     "max_steps": "stop after this many steps (0: decided by --epochs)",
     "val_fraction": "fraction of episodes held out for validation",
-    "precision": "fp32 or bf16 (autocast, CPU and GPU)",
+    "precision": "auto (bf16 where the GPU or CPU has bf16 hardware, else fp32), fp32 or bf16 (autocast)",
     "device": "cpu, cuda or cuda:N",
     "rtg_discount": "discount of the reward-to-go column (1.0 = the paper's plain sum)",
 }

@@ -81,13 +81,27 @@ class WindowSampler:
     def __len__(self) -> int:
         return int(self.t_s.numel())
 
-    def gather(self, index: torch.Tensor) -> WindowBatch:
-        """The windows at positions ``index`` of this sampler's t_s list."""
+    def gather(self, index: torch.Tensor, drop_history: torch.Tensor | None = None) -> WindowBatch:
+        """The windows at positions ``index`` of this sampler's t_s list.
+
+        ``drop_history`` (B,) int: how many of each window's oldest history steps to mark invalid as well, so the
+        window looks as it would that many steps closer to its episode start (0 keeps it as it is).
+        """
         t_s = self.t_s[index]
         steps = t_s[:, None] + self.offsets  # (B, S)
         valid = steps >= self.episode_start[index][:, None]  # (B, S)
+        if drop_history is not None:
+            valid &= torch.arange(len(self.offsets))[None, :] >= drop_history[:, None]
         tok = self.tokens[steps.clamp(min=0)].long()  # (B, S, A, C)
         tok = tok.masked_fill(~valid[:, :, None, None], 0)
         b, s, a, c = tok.shape
         tok = tok.permute(0, 2, 1, 3).reshape(b, a, s * c)  # (B, A, L)
         return WindowBatch(tok.contiguous(), valid)
+
+
+def history_drops(n: int, context_len: int, fraction: float, generator: torch.Generator) -> torch.Tensor | None:
+    """For ``n`` windows: 0, or with probability ``fraction`` a uniform 1..T_p history steps to drop, (n,) int64."""
+    if fraction <= 0 or context_len == 0:
+        return None
+    cut = torch.rand(n, generator=generator) < fraction
+    return torch.randint(1, context_len + 1, (n,), generator=generator) * cut

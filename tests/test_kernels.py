@@ -174,13 +174,15 @@ def test_native_search_equals_torch_and_naive(n_agents, discrete, context, beam_
     assert native.native and not torch_only.native
     cfg_m = loaded.model.config
     requests = [agent_states(cfg_m, 3, seed=1), agent_states(cfg_m, 1, seed=2)]  # one with a short history
-    cfg = PlannerConfig(beam_width=beam_width, horizon=horizon, seed=7)
-    got = plan_results(native.plan(requests, cfg))
-    for other in (torch_only.plan(requests, cfg), torch_only.plan(requests, PlannerConfig(
-            beam_width=beam_width, horizon=horizon, seed=7, mode="naive"))):
-        want = plan_results(other)
-        np.testing.assert_array_equal(got[0], want[0])
-        np.testing.assert_allclose(got[1], want[1], rtol=1e-4, atol=1e-5)
+    for decoding in ("bin", "expectation"):
+        cfg = PlannerConfig(beam_width=beam_width, horizon=horizon, seed=7, decoding=decoding)  # type: ignore[arg-type]
+        got = plan_results(native.plan(requests, cfg))
+        for other in (torch_only.plan(requests, cfg), torch_only.plan(requests, cfg.replace(mode="naive"))):
+            want = plan_results(other)
+            if decoding == "bin":  # the same tokens; expected values up to float rounding
+                np.testing.assert_array_equal(got[0], want[0])
+            np.testing.assert_allclose(got[0], want[0], atol=1e-5)
+            np.testing.assert_allclose(got[1], want[1], rtol=1e-4, atol=1e-5)
 
 
 @needs_kernels
@@ -245,7 +247,7 @@ def test_bundled_model_plans_the_same_natively() -> None:
     assert supports(loaded.model)
     cfg = loaded.model.config
     agents = agent_states(cfg, cfg.context_len, seed=4)
-    plan_cfg = PlannerConfig(beam_width=16, horizon=1, seed=11)
+    plan_cfg = PlannerConfig(beam_width=16, horizon=1, seed=11, decoding="bin")
     native = plan_results(Planner(loaded, native=True).plan([agents], plan_cfg))
     reference = plan_results(Planner(loaded, native=False).plan([agents], plan_cfg))
     np.testing.assert_array_equal(native[0], reference[0])
@@ -258,7 +260,7 @@ def test_native_search_with_a_vocabulary_wider_than_the_mlp() -> None:
     loaded = _loaded(2, n_embd=16, n_head=1, n_bins=80, n_layer=1)
     assert loaded.model.config.vocab_size > 4 * loaded.model.config.n_embd
     requests = [agent_states(loaded.model.config, 3, seed=4)]
-    cfg = PlannerConfig(beam_width=16, horizon=1, seed=2)
+    cfg = PlannerConfig(beam_width=16, horizon=1, seed=2, decoding="bin")
     native = plan_results(Planner(loaded, native=True).plan(requests, cfg))
     reference = plan_results(Planner(loaded, native=False).plan(requests, cfg))
     np.testing.assert_array_equal(native[0], reference[0])

@@ -29,18 +29,22 @@ def test_cached_search_equals_naive(n_agents: int, discrete: bool, beam_width: i
     requests = [make_agents(planner, 3, seed=1), make_agents(planner, 1, seed=2)]
     results = {}
     for mode in ("beam", "naive"):
-        cfg = PlannerConfig(beam_width=beam_width, horizon=horizon, seed=7, mode=mode)  # type: ignore[arg-type]
-        results[mode] = plan_results(planner.plan(requests, cfg))
-    np.testing.assert_array_equal(results["beam"][0], results["naive"][0])
-    np.testing.assert_allclose(results["beam"][1], results["naive"][1], rtol=1e-4, atol=1e-5)
+        for decoding in ("bin", "expectation"):
+            cfg = PlannerConfig(beam_width=beam_width, horizon=horizon, seed=7, mode=mode,  # type: ignore[arg-type]
+                                decoding=decoding)  # type: ignore[arg-type]
+            results[mode, decoding] = plan_results(planner.plan(requests, cfg))
+    # The chosen tokens are the same bit for bit; the expected values they decode to, up to float rounding.
+    np.testing.assert_array_equal(results["beam", "bin"][0], results["naive", "bin"][0])
+    np.testing.assert_allclose(results["beam", "bin"][1], results["naive", "bin"][1], rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(results["beam", "expectation"][0], results["naive", "expectation"][0], atol=1e-5)
 
 
 @pytest.mark.parametrize("discrete", [False, True])
 def test_beam_of_one_with_top1_is_greedy(discrete: bool) -> None:
     planner = make_planner(3, discrete)
     requests = [make_agents(planner, 2, seed=3)]
-    greedy = plan_results(planner.plan(requests, PlannerConfig(mode="greedy")))[0]
-    narrow = PlannerConfig(beam_width=1, n_expand=1, cdf_act=1e-6, horizon=2, seed=0)
+    greedy = plan_results(planner.plan(requests, PlannerConfig(mode="greedy", decoding="bin")))[0]
+    narrow = PlannerConfig(beam_width=1, n_expand=1, cdf_act=1e-6, horizon=2, seed=0, decoding="bin")
     np.testing.assert_array_equal(plan_results(planner.plan(requests, narrow))[0], greedy)
 
 

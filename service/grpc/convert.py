@@ -23,6 +23,7 @@ from service.grpc.steps import OpenSpec, StepInput, StepOutput
 
 PLANNER_FIELDS = (
     "beam_width", "horizon", "n_expand", "cdf_act", "discount", "mode", "precision", "seed", "return_trajectory",
+    "decoding",
 )
 """Every field of ``PlannerOverrides`` (the same names as PlannerConfig's)."""
 

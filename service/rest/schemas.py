@@ -43,6 +43,9 @@ class PlannerIn(_Strict):
     discount: FiniteFloat | None = None
     mode: Literal["beam", "greedy", "naive"] | None = None
     precision: Literal["fp32", "bf16"] | None = None
+    decoding: Literal["expectation", "bin"] | None = Field(
+        default=None, description="continuous actions as the expectation over their bins (default) or a bin centre"
+    )
     seed: int | None = Field(default=None, description="fixed seed: reproducible plans; null: plans vary")
     return_trajectory: bool | None = None
 

@@ -43,7 +43,7 @@ class History(_message.Message):
     def __init__(self, observations: _Optional[_Iterable[float]] = ..., actions: _Optional[_Iterable[float]] = ..., discrete_actions: _Optional[_Iterable[int]] = ..., rewards: _Optional[_Iterable[float]] = ...) -> None: ...
 
 class PlannerOverrides(_message.Message):
-    __slots__ = ("beam_width", "horizon", "n_expand", "cdf_act", "discount", "mode", "precision", "seed", "return_trajectory")
+    __slots__ = ("beam_width", "horizon", "n_expand", "cdf_act", "discount", "mode", "precision", "seed", "return_trajectory", "decoding")
     BEAM_WIDTH_FIELD_NUMBER: _ClassVar[int]
     HORIZON_FIELD_NUMBER: _ClassVar[int]
     N_EXPAND_FIELD_NUMBER: _ClassVar[int]
@@ -53,6 +53,7 @@ class PlannerOverrides(_message.Message):
     PRECISION_FIELD_NUMBER: _ClassVar[int]
     SEED_FIELD_NUMBER: _ClassVar[int]
     RETURN_TRAJECTORY_FIELD_NUMBER: _ClassVar[int]
+    DECODING_FIELD_NUMBER: _ClassVar[int]
     beam_width: int
     horizon: int
     n_expand: int
@@ -62,7 +63,8 @@ class PlannerOverrides(_message.Message):
     precision: str
     seed: int
     return_trajectory: bool
-    def __init__(self, beam_width: _Optional[int] = ..., horizon: _Optional[int] = ..., n_expand: _Optional[int] = ..., cdf_act: _Optional[float] = ..., discount: _Optional[float] = ..., mode: _Optional[str] = ..., precision: _Optional[str] = ..., seed: _Optional[int] = ..., return_trajectory: _Optional[bool] = ...) -> None: ...
+    decoding: str
+    def __init__(self, beam_width: _Optional[int] = ..., horizon: _Optional[int] = ..., n_expand: _Optional[int] = ..., cdf_act: _Optional[float] = ..., discount: _Optional[float] = ..., mode: _Optional[str] = ..., precision: _Optional[str] = ..., seed: _Optional[int] = ..., return_trajectory: _Optional[bool] = ..., decoding: _Optional[str] = ...) -> None: ...
 
 class PlanResponse(_message.Message):
     __slots__ = ("model", "agents", "timings")

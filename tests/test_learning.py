@@ -1,0 +1,68 @@
+"""Closed-loop guards on real MuJoCo: a model trained for seconds on a few behaviour episodes must drive the
+2-halfcheetah clearly better than uniform random actions (COMAT greedy, and the BC-MLP baseline)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from comat_core.artifact import load_artifact
+from comat_core.config import ModelConfig, TrainConfig
+from comat_core.data.build import build_dataset
+from comat_core.data.dataset import MultiAgentDataset
+from comat_core.envs import make_env
+from comat_core.errors import ArtifactError
+from comat_core.model.bc_mlp import BCConfig, BCPolicy, train_bc_mlp
+from comat_core.planner import Planner, PlannerConfig
+from comat_core.rollout import run_planned_episode
+
+SEEDS = (10_000, 10_001)
+STEPS = 100
+MARGIN = 60.0
+"""Over 100 steps random actions return about -40 and the behaviour policy about +400."""
+
+
+@pytest.fixture(scope="module")
+def medium() -> MultiAgentDataset:
+    return build_dataset("2-halfcheetah", "medium", episodes=4, seed=0)
+
+
+def random_return(seed: int) -> float:
+    env = make_env("2-halfcheetah")
+    env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    total = sum(env.step(rng.uniform(-1, 1, (2, 3)).astype(np.float32)).reward for _ in range(STEPS))
+    env.close()
+    return float(total)
+
+
+def mean_return(policy: Planner | BCPolicy) -> float:
+    env = make_env("2-halfcheetah")
+    returns = [run_planned_episode(env, policy, PlannerConfig(mode="greedy"), s, STEPS).episode_return for s in SEEDS]
+    env.close()
+    return float(np.mean(returns))
+
+
+def test_comat_trained_for_seconds_beats_random_actions(tmp_path: Path, medium: MultiAgentDataset) -> None:
+    from comat_core.train import train
+
+    model = ModelConfig.for_env(medium.env_spec(), n_embd=32, n_layer=1, n_head=2, n_bins=32, context_len=1,
+                                horizon=0, dropout=0.0)
+    cfg = TrainConfig(batch_size=64, max_steps=400, learning_rate=3e-3, action_weight=5.0, short_history=0.2,
+                      eval_every=400, checkpoint_every=400, val_fraction=0.0, precision="fp32")
+    train(medium, model, cfg, tmp_path, progress=False)
+    got, floor = mean_return(Planner(load_artifact(tmp_path))), float(np.mean([random_return(s) for s in SEEDS]))
+    assert got > floor + MARGIN, (got, floor)
+
+
+def test_bc_mlp_beats_random_actions_and_round_trips(tmp_path: Path, medium: MultiAgentDataset) -> None:
+    result = train_bc_mlp(medium, BCConfig(hidden=64, max_steps=600, eval_every=300, val_fraction=0.25), tmp_path,
+                          progress=False)
+    assert result.metrics["val_loss"] < 0.05  # mean squared error on held-out episodes' actions
+    policy = BCPolicy.load(tmp_path)
+    assert mean_return(policy) > float(np.mean([random_return(s) for s in SEEDS])) + MARGIN
+    (tmp_path / "bc_mlp.safetensors").write_bytes(b"\x80\x04not safetensors")  # a pickle's first bytes
+    with pytest.raises(ArtifactError, match="not a readable BC-MLP artifact"):
+        BCPolicy.load(tmp_path)
