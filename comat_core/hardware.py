@@ -54,4 +54,5 @@ def describe() -> str:
     """One line for benchmark headers: the CPU and what decided the precision."""
     model, _ = cpu_info()
     fast = cpu_bf16()
-    return f"{model}; bf16 hardware: {', '.join(fast) if fast else 'none'} -> auto precision {resolve_precision('auto')}"
+    flags = ", ".join(fast) if fast else "none"
+    return f"{model}; bf16 hardware: {flags} -> auto precision {resolve_precision('auto')}"
