@@ -130,7 +130,7 @@ def evaluate(model: COMAT, sampler: WindowSampler, train: TrainConfig, device: t
         index = torch.arange(b * train.batch_size, min(len(sampler), (b + 1) * train.batch_size))
         batch = sampler.gather(index).to(device)
         with autocast(train, device):
-            _, loss = model(batch.tokens, batch.step_valid, weights)
+            _, loss = model(batch.tokens, batch.step_valid, weights, all_logits=False)
         losses.append(float(loss))
     model.train(was_training)
     return float(np.mean(losses))
@@ -255,7 +255,7 @@ class _Loop:
         mine = slice(env.rank, None, env.world)
         batch = self.data.train.gather(index[mine], None if drops is None else drops[mine]).to(env.device)
         with autocast(cfg, env.device):
-            _, loss = self.wrapped(batch.tokens, batch.step_valid, self.weights)
+            _, loss = self.wrapped(batch.tokens, batch.step_valid, self.weights, all_logits=False)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.grad_clip)

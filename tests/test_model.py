@@ -22,7 +22,7 @@ from comat_core.config import EnvSpec, ModelConfig
 from comat_core.errors import ArtifactError
 from comat_core.model import COMAT
 from comat_core.tokenizer import Tokenizer
-from comat_core.windows import loss_mask
+from comat_core.windows import column_weights, loss_mask
 
 CONTEXTS = ["attention", "mlp", "none"]
 
@@ -357,3 +357,20 @@ def test_weights_of_another_config_are_refused(tmp_path: Path) -> None:
     (path / WEIGHTS_FILE).unlink()
     with pytest.raises(ArtifactError, match=r"missing model\.safetensors"):
         load_artifact(path)
+
+
+@pytest.mark.parametrize("context", ["attention", "mlp", "none"])
+def test_training_forward_decodes_only_the_loss_span_with_the_same_loss(context: str) -> None:
+    config = tiny_config(3, context=context, context_len=2, horizon=2)
+    model = tiny_model(config)
+    tokens = random_tokens(config, batch=3, seed=4)
+    valid = all_valid(config, 3)
+    valid[0, :2] = False  # an episode start
+    weights = column_weights(config, action=3.0, reward=0.5, value=2.0)
+    full, loss = model(tokens, valid, weights)
+    span, fast = model(tokens, valid, weights, all_logits=False)
+    start = model.loss_start - 1
+    assert start > 0 and span.shape[2] == config.block_size - 1 - start
+    torch.testing.assert_close(span, full[:, :, start:-1])
+    torch.testing.assert_close(fast, loss)
+    torch.testing.assert_close(loss, model.loss(full, tokens, weights))

@@ -153,13 +153,16 @@ class COMAT(nn.Module):
 
     # ------------------------------------------------------------------ training forward
     def forward(
-        self, tokens: torch.Tensor, step_valid: torch.Tensor, weights: torch.Tensor | None = None
+        self, tokens: torch.Tensor, step_valid: torch.Tensor, weights: torch.Tensor | None = None,
+        all_logits: bool = True,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Full windows of every agent.
 
         ``tokens`` (B, A, L) int64 with L = block_size, ``step_valid`` (B, S) or (B, A, S) bool ->
         ``(logits (B, A, L, V), loss)``; logits at position p predict token p+1; the loss is eq. (4) summed
-        over agents and averaged over loss tokens.
+        over agents and averaged over loss tokens. With ``all_logits=False`` (training) only the positions that
+        predict a loss token are decoded, the same loss at a fraction of the decoder's cost, and the logits
+        returned are those of positions ``loss_start - 1 .. L-2``.
         """
         cfg = self.config
         b, a, length = tokens.shape
@@ -174,17 +177,30 @@ class COMAT(nn.Module):
         if self.aggregator is not None:
             msg, msg_ok = self.send_context(emb, flat_valid)
             ctx = self.receive_context(msg.view(b, a, *msg.shape[1:]), msg_ok.view(b, a, -1))
-        logits = self.decode(emb, 0, ctx).view(b, a, length, -1)  # (B, A, L, V)
+        start = 0 if all_logits else self.loss_start - 1
+        logits = self.decode(emb[:, start : length - 1], start, ctx).view(b, a, length - 1 - start, -1)
         if weights is None:
             weights = column_weights(cfg).to(tokens.device)
-        return logits, self.loss(logits, tokens, weights)
+        loss = self._loss(logits, tokens[:, :, start + 1 :], weights[start + 1 :], start + 1)
+        if all_logits:  # the last position predicts nothing inside the window
+            logits = torch.cat([logits, self.decode(emb[:, length - 1 :], length - 1, ctx).view(b, a, 1, -1)], dim=2)
+        return logits, loss
+
+    @property
+    def loss_start(self) -> int:
+        """The first window position that is a loss target (the current step's first action token)."""
+        return int(self.loss_mask.nonzero()[0])
 
     def loss(self, logits: torch.Tensor, tokens: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
-        pred = logits[:, :, :-1].float().flatten(0, 2)  # (B*A*(L-1), V)
-        target = tokens[:, :, 1:].flatten()
-        ce = F.cross_entropy(pred, target, reduction="none").view(tokens.shape[0], tokens.shape[1], -1)
-        w = (self.loss_mask[1:] * weights[1:]).to(ce.dtype)  # (L-1,)
-        return (ce * w).sum() / (w.sum() * tokens.shape[0] * tokens.shape[1])
+        """Eq. (4) of full-window logits (B, A, L, V) against tokens (B, A, L) with per-position weights (L,)."""
+        return self._loss(logits[:, :, :-1], tokens[:, :, 1:], weights[1:], 1)
+
+    def _loss(self, pred: torch.Tensor, target: torch.Tensor, weights: torch.Tensor, first: int) -> torch.Tensor:
+        """Logits (B, A, T, V) predicting ``target`` (B, A, T), the tokens at window positions first.."""
+        b, a, t = target.shape
+        ce = F.cross_entropy(pred.float().flatten(0, 2), target.flatten(), reduction="none").view(b, a, t)
+        w = (self.loss_mask[first : first + t] * weights).to(ce.dtype)  # (T,)
+        return (ce * w).sum() / (w.sum() * b * a)
 
     # ------------------------------------------------------------------ planning pieces
     def prefix(
