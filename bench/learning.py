@@ -41,7 +41,7 @@ from comat_core.envs.policies import MLPPolicy, load_shipped_policy
 from comat_core.model.bc_mlp import BCConfig, BCPolicy, train_bc_mlp
 from comat_core.planner import Planner, PlannerConfig
 from comat_core.request import AgentState
-from comat_core.rollout import run_planned_episode
+from comat_core.rollout import run_planned_episodes
 from comat_core.train import split_episodes
 
 BUCKETS = ((0, 5), (5, 25), (25, 75), (75, 10**9))
@@ -77,33 +77,32 @@ def torso_angle_index(env_name: str) -> int | None:
 
 def closed_loop(policy: Policy, cfg: PlannerConfig, env_name: str, seeds: list[int], steps: int,
                 behaviour: MLPPolicy) -> dict[str, Any]:
-    env = make_env(env_name)
-    assert isinstance(env, MaMuJoCoEnv)
+    """Every seed's episode in lockstep (one planner call per step), with the behaviour's mean action at each
+    visited state beside the action taken."""
+    envs = [make_env(env_name) for _ in seeds]
+    assert isinstance(envs[0], MaMuJoCoEnv)
     pitch = torso_angle_index(env_name)
-    returns, flips, times, errs, plan_ms = [], [], [], [], []
-    for seed in seeds:
-        rec: dict[str, Any] = {"flip": None}
+    flips: list[int | None] = [None] * len(seeds)
+    times, errs = [], []
 
-        def on_step(t: int, e: MultiAgentEnv, actions: np.ndarray, rec: dict[str, Any] = rec) -> None:
-            state = e.state()
-            assert state is not None
-            target = behaviour_mean(env, behaviour, state[None])[0]
-            times.append(t)
-            errs.append(np.asarray(actions, np.float64) - target)
-            if pitch is not None and rec["flip"] is None and abs(state[pitch]) > np.pi / 2:
-                rec["flip"] = t
+    def on_step(k: int, t: int, e: MultiAgentEnv, actions: np.ndarray) -> None:
+        state = e.state()
+        assert state is not None and isinstance(e, MaMuJoCoEnv)
+        times.append(t)
+        errs.append(np.asarray(actions, np.float64) - behaviour_mean(e, behaviour, state[None])[0])
+        if pitch is not None and flips[k] is None and abs(state[pitch]) > np.pi / 2:
+            flips[k] = t
 
-        result = run_planned_episode(env, policy, cfg, seed, steps, on_step=on_step)
-        returns.append(result.episode_return)
-        flips.append(rec["flip"])
-        plan_ms.extend(result.plan_ms)
-    env.close()
+    results = run_planned_episodes(envs, policy, cfg, seeds, steps, on_step=on_step)
+    for env in envs:
+        env.close()
+    returns = [r.episode_return for r in results]
     return {
         "returns": returns,
         "return_mean": float(np.mean(returns)),
         "return_std": float(np.std(returns)),
         "flip_step": flips,
-        "plan_ms_p50": float(np.median(plan_ms)),
+        "plan_ms_p50_per_step": float(np.median(results[0].plan_ms)),
         "closed_loop_error": errors_by_bucket(np.array(times), np.array(errs)),
     }
 
@@ -130,7 +129,7 @@ def open_loop(policy: Policy, cfg: PlannerConfig, dataset: MultiAgentDataset, ep
             for a in range(dataset.n_agents):
                 acts = dataset.actions[row - h : row, a]
                 agents.append(AgentState(dataset.observations[row, a], dataset.observations[row - h : row, a],
-                                         acts if discrete else acts.reshape(h, -1),
+                                         acts if discrete else acts.reshape(h, dataset.act_dim),
                                          dataset.rewards[row - h : row], None))
             requests.append(agents)
         plans = policy.plan(requests, cfg)
@@ -170,9 +169,9 @@ def print_table(report: dict[str, Any]) -> None:
         line = f"{r['name']:<34} {r['return_mean']:>8.0f} +-{r['return_std']:>5.0f} {flip:>6} "
         line += " ".join(f"{cl[n]:>9.5f}" if cl[n] is not None else f"{'-':>9}" for n in names)
         line += " " + " ".join(f"{ol[n]:>9.5f}" if ol[n] is not None else f"{'-':>9}" for n in names)
-        print(line + f" {r['plan_ms_p50']:>6.1f}")
+        print(line + f" {r['plan_ms_p50_per_step']:>6.1f}")
     print("flip: first step with the torso past 90 degrees (worst seed); cl/ol: closed/open-loop action MSE vs "
-          "the behaviour's mean action, by step of the episode")
+          "the behaviour's mean action, by step of the episode; ms: one planner call for every seed's episode")
 
 
 def behaviour_rung(env_name: str, behaviour: MLPPolicy, seeds: list[int], steps: int) -> dict[str, Any]:
@@ -220,7 +219,7 @@ def main(argv: list[str] | None = None) -> int:
 
     dataset = MultiAgentDataset.load(args.dataset)
     env_name = str(dataset.metadata["env"])
-    behaviour_name = next(iter(dataset.metadata.get("behaviour", {})), None)
+    behaviour_name = next(iter(dataset.metadata.get("behaviour_policy", {})), None)
     if behaviour_name is None:
         raise SystemExit(f"{args.dataset}: no behaviour policy recorded in its metadata")
     behaviour = load_shipped_policy(behaviour_name)

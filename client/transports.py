@@ -110,16 +110,26 @@ class Transport(ABC):
 
 
 class LocalTransport(Transport):
-    """The model loaded from the local registry and planned in this process (``comat-eval --local``)."""
+    """The model loaded from the local registry and planned in this process (``comat-eval --local``); ``model``
+    may also be the directory of a trained BC-MLP baseline (``comat train --method bc-mlp``)."""
 
     name = "local"
 
     def __init__(self, model: str, planner: Mapping[str, Any] | None = None, registry: Any = None,
                  device: str = "cpu") -> None:
         super().__init__(model, planner)
-        from comat_core.planner import Planner
+        from comat_core.model.bc_mlp import BCPolicy, is_bc_mlp
+        from comat_core.planner import Planner, PlannerConfig
         from comat_core.planning import planner_config
         from comat_core.registry import open_registry
+
+        self.planner_impl: Planner | BCPolicy
+        if is_bc_mlp(model):
+            self.planner_impl = BCPolicy.load(model)
+            self.config = PlannerConfig(mode="greedy")
+            spec = self.planner_impl.spec
+            self.info = ModelInfo(f"bc-mlp:{model}", 0, spec.n_agents, 0, 0, spec.discrete)
+            return
 
         registry = registry if registry is not None else open_registry()
         version = registry.resolve(model)

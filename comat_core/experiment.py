@@ -6,8 +6,11 @@ context and a planner mode (the paper's Section IV-D):
 * ``COMAT``: cross-attention context, beam-search planning.
 * ``COMAT-MLP``: the two-layer MLP context encoder (mean over neighbours), beam search.
 * ``MAT``: no context at all, beam search.
-* ``COMAT-BC``: the COMAT model of the same seed planned greedily (argmax actions, no search); it reuses that
-  trained model, so it is never trained twice.
+* ``COMAT-BC``: the COMAT model of the same seed planned greedily (no search); it reuses that trained model, so
+  it is never trained twice.
+* ``BC-MLP``: the sanity baseline, a per-agent MLP from the current local observation to the action
+  (:mod:`comat_core.model.bc_mlp`), trained on the same split and evaluated in-process through the same episode
+  loop; it is not published to the registry.
 
 For each cell the runner builds (or reuses) the dataset, trains (or reuses a finished run, resuming an
 interrupted one), publishes the model to the registry as ``exp-<env>-<quality>-<variant>-s<seed>`` with its
@@ -50,6 +53,7 @@ VARIANTS: dict[str, Variant] = {
     "COMAT-MLP": Variant("COMAT-MLP", "mlp", "beam"),
     "MAT": Variant("MAT", "none", "beam"),
     "COMAT-BC": Variant("COMAT-BC", "attention", "greedy"),
+    "BC-MLP": Variant("BC-MLP", "bc-mlp", "greedy"),
 }
 
 
@@ -73,6 +77,8 @@ class Scale:
     planner: dict[str, Any]
     """Planner overrides for the beam variants (beam_width, horizon, n_expand)."""
     notes: tuple[str, ...] = ()
+    bc_mlp: dict[str, Any] = field(default_factory=dict)
+    """BCConfig overrides of the BC-MLP baseline (hidden, layers, max_steps, ...)."""
     """How this scale departs from the paper's protocol (printed with the results)."""
 
     def to_dict(self) -> dict[str, Any]:
@@ -247,9 +253,44 @@ class Experiment:
         with open_transport(o.transport, ref, planner, url=o.url, target=o.target, device=o.device) as transport:
             return evaluate(transport, cell.env, seeds, max_steps=self.scale.eval_max_steps, progress=o.progress)
 
+    def trained_bc_mlp(self, cell: Cell, dataset: Any) -> tuple[Path, dict[str, Any]]:
+        """The BC-MLP baseline of the cell's seed, on the same split as the sequence models (reused when done)."""
+        from comat_core.model.bc_mlp import BCConfig, is_bc_mlp, train_bc_mlp
+
+        key = f"{cell.env}/{cell.quality}/bc-mlp/s{cell.seed}"
+        run_dir = self.out / "runs" / f"{cell.env}-{cell.quality}-bc-mlp-s{cell.seed}"
+        if key in self.state.trained and is_bc_mlp(run_dir):
+            return run_dir, self.state.trained[key]
+        val = float(self.scale.train.get("val_fraction", 0.1))
+        config = BCConfig(**{**self.scale.bc_mlp, "seed": cell.seed, "val_fraction": val})
+        self.options.log(f"training BC-MLP seed {cell.seed} ({config.max_steps} steps)")
+        start = time.perf_counter()
+        result = train_bc_mlp(dataset, config, run_dir, progress=self.options.progress)
+        info = {"run_dir": str(run_dir.relative_to(self.out)), "train_s": time.perf_counter() - start,
+                **{k: float(v) for k, v in result.metrics.items()}}
+        self.state.trained[key] = info
+        self._save()
+        return run_dir, info
+
+    def run_bc_mlp_cell(self, cell: Cell, dataset: Any) -> dict[str, Any]:
+        from client.evaluate import evaluate
+        from client.transports import LocalTransport
+
+        run_dir, trained = self.trained_bc_mlp(cell, dataset)
+        seeds = [EVAL_SEED_BASE + k for k in range(self.scale.eval_episodes)]
+        start = time.perf_counter()
+        with LocalTransport(str(run_dir)) as transport:
+            result = evaluate(transport, cell.env, seeds, max_steps=self.scale.eval_max_steps,
+                              progress=self.options.progress)
+        return {"model": str(run_dir.relative_to(self.out)), "val_loss": trained.get("val_loss"),
+                "train_loss": trained.get("train_loss"), "train_s": trained.get("train_s"),
+                "eval_s": time.perf_counter() - start, "eval": result}
+
     def run_cell(self, cell: Cell) -> dict[str, Any]:
         """Dataset, training, publishing, evaluation and metrics of one cell."""
         dataset = self.dataset(cell.env, cell.quality)
+        if cell.variant == "BC-MLP":
+            return self.run_bc_mlp_cell(cell, dataset)
         run_dir, trained = self.trained(cell, dataset)
         version = self.registry.publish(run_dir, cell.model_name,
                                         tags={"experiment": self.out.name, "variant": cell.variant})

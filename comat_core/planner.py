@@ -395,7 +395,10 @@ class _Search:
         self.cfg = model.config
         self.groups, self.t0 = prefix.shape
         greedy = config.mode == "greedy"
-        self.width = 1 if greedy else config.beam_width
+        # Greedy rows are all alike; each group runs _MIN_ROWS copies: over fewer rows a CPU product's rounding
+        # can change with the row count (and the native step's with the rows per group), and a plan must not
+        # depend on what shares its batch.
+        self.width = _MIN_ROWS if greedy else config.beam_width
         self.expand_by = 1 if greedy else config.n_expand
         self.n_steps = 1 if greedy else config.horizon + 1
         max_new = self.n_steps * self.cfg.transition_dim - self.cfg.obs_dim

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -15,7 +15,7 @@ from comat_core.planner import Planner, PlannerConfig
 from comat_core.planning import step_seed
 from comat_core.request import AgentState
 
-StepHook = Callable[[int, MultiAgentEnv, np.ndarray], None]
+StepHook = Callable[[int, int, MultiAgentEnv, np.ndarray], None]
 
 
 class AgentHistory:
@@ -48,33 +48,57 @@ def run_planned_episode(env: MultiAgentEnv, planner: Planner | BCPolicy, config:
                         max_steps: int | None = None, on_step: StepHook | None = None) -> EpisodeResult:
     """One episode where every agent acts with its own plan; returns the team's return and plan latencies.
 
-    ``on_step(t, env, actions)`` is called before each step is taken, with the environment still in the state
-    the actions were planned for (diagnostics read ``env.state()`` there)."""
-    spec = env.spec
+    ``on_step(episode, t, env, actions)`` is called before each step is taken, with the environment still in
+    the state the actions were planned for (diagnostics read ``env.state()`` there)."""
+    return run_planned_episodes([env], planner, config, [seed], max_steps, on_step)[0]
+
+
+def run_planned_episodes(envs: Sequence[MultiAgentEnv], planner: Planner | BCPolicy, config: PlannerConfig,
+                         seeds: Sequence[int], max_steps: int | None = None, on_step: StepHook | None = None,
+                         ) -> list[EpisodeResult]:
+    """Episodes ``seeds[k]`` on ``envs[k]`` in lockstep: one planner call per step plans every agent of every
+    episode still running. Seeded plans do not depend on what shares their batch, so each episode plays exactly
+    as it would alone (:func:`run_planned_episode`). A step's latency is recorded in every episode it planned.
+    """
+    if len(envs) != len(seeds):
+        raise ValueError(f"one environment per seed: {len(envs)} environments, {len(seeds)} seeds")
+    spec = envs[0].spec
     act_shape: tuple[int, ...] = () if spec.discrete else (spec.act_dim,)
-    histories = [AgentHistory(planner.history_len) for _ in range(spec.n_agents)]
-    obs = env.reset(seed=seed)
-    result = EpisodeResult(0.0, 0)
-    limit = max_steps or env.episode_limit
-    for t in range(limit):
-        legal = env.legal_actions()
-        agents = [h.state(obs[i], act_shape, None if legal is None else legal[i]) for i, h in enumerate(histories)]
+    histories = [[AgentHistory(planner.history_len) for _ in range(spec.n_agents)] for _ in envs]
+    obs = [env.reset(seed=seed) for env, seed in zip(envs, seeds, strict=True)]
+    results = [EpisodeResult(0.0, 0) for _ in envs]
+    limits = [max_steps or env.episode_limit for env in envs]
+    running = list(range(len(envs)))
+    t = 0
+    while running:
+        requests = []
+        for k in running:
+            legal = envs[k].legal_actions()
+            requests.append([h.state(obs[k][i], act_shape, None if legal is None else legal[i])
+                             for i, h in enumerate(histories[k])])
         # Step t of a seeded episode is seeded step_seed(seed, t), as a streaming session's steps are.
         step_cfg = config if config.seed is None else config.replace(seed=step_seed(config.seed, t))
         start = time.perf_counter()
-        plan = planner.plan([agents], step_cfg)[0]
-        result.plan_ms.append((time.perf_counter() - start) * 1e3)
-        actions = np.array([a.action for a in plan.agents])
-        if on_step is not None:
-            on_step(t, env, actions)
-        out = env.step(actions)
-        for i, h in enumerate(histories):
-            h.push(obs[i], actions[i], out.reward)
-        result.episode_return += out.reward
-        result.steps = t + 1
-        obs = out.observations
-        if out.terminated or out.truncated:
-            if "won" in out.info:
-                result.won = bool(out.info["won"])
-            break
-    return result
+        plans = planner.plan(requests, step_cfg)
+        ms = (time.perf_counter() - start) * 1e3
+        still = []
+        for k, plan in zip(running, plans, strict=True):
+            env, result = envs[k], results[k]
+            result.plan_ms.append(ms)
+            actions = np.array([a.action for a in plan.agents])
+            if on_step is not None:
+                on_step(k, t, env, actions)
+            out = env.step(actions)
+            for i, h in enumerate(histories[k]):
+                h.push(obs[k][i], actions[i], out.reward)
+            result.episode_return += out.reward
+            result.steps = t + 1
+            obs[k] = out.observations
+            if out.terminated or out.truncated:
+                if "won" in out.info:
+                    result.won = bool(out.info["won"])
+            elif t + 1 < limits[k]:
+                still.append(k)
+        running = still
+        t += 1
+    return results

@@ -36,6 +36,9 @@ def sample(logits: torch.Tensor, uniform: torch.Tensor, cdf: float | None = None
 
 
 def expectation(logits: torch.Tensor, centers: torch.Tensor) -> torch.Tensor:
-    """Expected value of (N, V) logits over per-row bin centres (N, V). Returns (N,)."""
+    """Expected value of (N, V) logits over per-row bin centres (N, V). Returns (N,) float32.
+
+    The sum runs in float64: a float32 sum's order (and so its last bit) can change with the number of rows,
+    and a row's value must not depend on what shares its batch."""
     probs = logits.float().softmax(dim=-1)
-    return (probs * centers).sum(dim=-1)
+    return (probs.double() * centers.double()).sum(dim=-1).float()

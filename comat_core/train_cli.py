@@ -6,6 +6,7 @@ import argparse
 import dataclasses
 import json
 import os
+import sys
 from pathlib import Path
 from typing import Any, get_args
 
@@ -71,6 +72,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-resume", action="store_true", help="ignore an existing checkpoint in --out")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
+    p.add_argument("--method", choices=("comat", "bc-mlp"), default="comat",
+                   help="comat: the sequence model (COMAT, COMAT-MLP or MAT by --context); bc-mlp: the baseline, a "
+                   "per-agent MLP from the current observation to the action, on the same split (uses --batch-size, "
+                   "--learning-rate, --max-steps, --val-fraction, --seed, --bc-hidden, --bc-layers)")
+    p.add_argument("--bc-hidden", type=int, default=256, help="bc-mlp: hidden width")
+    p.add_argument("--bc-layers", type=int, default=2, help="bc-mlp: hidden layers")
     _add_dataclass_flags(p.add_argument_group("model"), ModelConfig, MODEL_FLAGS, list(MODEL_FLAGS))
     _add_dataclass_flags(p.add_argument_group("training"), TrainConfig, TRAIN_HELP, None)
     p.set_defaults(func=run)
@@ -85,6 +92,8 @@ def run(args: argparse.Namespace) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     dataset = MultiAgentDataset.load(args.dataset)
+    if args.method == "bc-mlp":
+        return _run_bc_mlp(args, dataset)
     model_cfg = ModelConfig.for_env(dataset.env_spec(), **{k: getattr(args, k) for k in MODEL_FLAGS})
     train_fields = {f.name for f in dataclasses.fields(TrainConfig)} - {"betas"}
     train_cfg = TrainConfig(**{k: getattr(args, k) for k in train_fields})
@@ -97,4 +106,19 @@ def run(args: argparse.Namespace) -> int:
 
         version = open_registry().publish(result.artifact_dir, args.publish, aliases=tuple(args.alias))
         print(f"published {version.ref}")
+    return 0
+
+
+def _run_bc_mlp(args: argparse.Namespace, dataset: Any) -> int:
+    from comat_core.model.bc_mlp import BCConfig, train_bc_mlp
+
+    if args.publish:
+        print("comat train: --publish takes COMAT artifacts; evaluate a BC-MLP with comat-eval --local --model DIR",
+              file=sys.stderr)
+        return 2
+    config = BCConfig(hidden=args.bc_hidden, layers=args.bc_layers, batch_size=args.batch_size,
+                      learning_rate=args.learning_rate, max_steps=args.max_steps or BCConfig.max_steps,
+                      val_fraction=args.val_fraction, seed=args.seed)
+    result = train_bc_mlp(dataset, config, args.out, progress=not args.no_progress)
+    print(json.dumps({"artifact": str(result.artifact_dir), **result.metrics}, indent=1))
     return 0

@@ -66,3 +66,40 @@ def test_bc_mlp_beats_random_actions_and_round_trips(tmp_path: Path, medium: Mul
     (tmp_path / "bc_mlp.safetensors").write_bytes(b"\x80\x04not safetensors")  # a pickle's first bytes
     with pytest.raises(ArtifactError, match="not a readable BC-MLP artifact"):
         BCPolicy.load(tmp_path)
+
+
+@pytest.mark.parametrize("config", [PlannerConfig(mode="greedy"), PlannerConfig(beam_width=8, horizon=1, seed=3)],
+                         ids=["greedy", "beam"])
+def test_episodes_in_lockstep_play_as_they_do_alone(config: PlannerConfig) -> None:
+    from comat_core.bundled import bundled_model_dir
+    from comat_core.rollout import run_planned_episodes
+
+    with bundled_model_dir() as path:
+        assert path is not None
+        planner = Planner(load_artifact(path))
+    seeds = [10_000, 10_001, 10_002]
+    alone = [run_planned_episode(make_env("2-halfcheetah"), planner, config, s, 30) for s in seeds]
+    together = run_planned_episodes([make_env("2-halfcheetah") for _ in seeds], planner, config, seeds, 30)
+    assert [r.episode_return for r in together] == [r.episode_return for r in alone]
+    assert [r.steps for r in together] == [30, 30, 30]
+
+
+def test_cli_trains_a_bc_mlp_that_comat_eval_plays(tmp_path: Path, medium: MultiAgentDataset,
+                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    import json
+
+    from client.evaluate import main as eval_main
+    from comat_core.cli import main
+
+    medium.save(tmp_path / "medium.h5")
+    out = tmp_path / "bc"
+    assert main(["train", "--method", "bc-mlp", "--dataset", str(tmp_path / "medium.h5"), "--out", str(out),
+                 "--max-steps", "300", "--bc-hidden", "32", "--val-fraction", "0.25", "--no-progress"]) == 0
+    assert json.loads(capsys.readouterr().out)["artifact"] == str(out)
+    code = eval_main(["--local", "--model", str(out), "--env", "2-halfcheetah", "--episodes", "1", "--max-steps",
+                      "20", "--out", str(tmp_path / "eval.json")])
+    assert code == 0
+    result = json.loads((tmp_path / "eval.json").read_text())
+    assert result["n_episodes"] == 1 and result["max_steps"] == 20
+    assert main(["train", "--method", "bc-mlp", "--dataset", str(tmp_path / "medium.h5"), "--out", str(out),
+                 "--publish", "x", "--no-progress"]) == 2
