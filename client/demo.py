@@ -1,13 +1,15 @@
-"""The demo of ``make demo``: serve the bundled model and drive a short 2-halfcheetah episode through it.
+"""The demo of ``make demo``: serve the bundled model and drive a full 2-halfcheetah episode through it.
 
 1. Opens the local registry (``COMAT_HOME``, default ``~/.comat``) and publishes the bundled model as
    ``halfcheetah-medium@default`` if no model of that name is there yet.
 2. Starts ``comat-serve`` on free ports of 127.0.0.1 over that registry.
 3. Runs ``comat-eval`` over gRPC, one ``PlanStream`` per agent (each agent a client of its own), for one
-   short episode of 2-halfcheetah in real MuJoCo.
-4. Prints the return next to the shipped medium behaviour policy's over the same steps, stops the server.
+   episode of 2-halfcheetah in real MuJoCo (all 1,000 steps by default), twice: planned greedily (COMAT-BC)
+   and by beam search.
+4. Prints both returns side by side with the shipped medium behaviour policy's over the same steps, stops the
+   server.
 
-    python -m client.demo [--steps 100] [--beam-width 32] [--seed 0]
+    python -m client.demo [--steps 1000] [--beam-width 16] [--horizon 2] [--seed 0]
 """
 
 from __future__ import annotations
@@ -47,8 +49,9 @@ def behaviour_return(steps: int, seed: int) -> float:
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``python -m client.demo``."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--steps", type=int, default=100, help="environment steps of the episode")
-    p.add_argument("--beam-width", type=int, default=32, help="beam width of the planner")
+    p.add_argument("--steps", type=int, default=1000, help="environment steps of the episode (1000: all of it)")
+    p.add_argument("--beam-width", type=int, default=16, help="beam width of the beam-search run")
+    p.add_argument("--horizon", type=int, default=2, help="horizon of the beam-search run")
     p.add_argument("--seed", type=int, default=0, help="environment and planner seed")
     p.add_argument("--home", type=Path, default=None, help="registry home (default: $COMAT_HOME or ~/.comat)")
     args = p.parse_args(argv)
@@ -69,33 +72,44 @@ def main(argv: list[str] | None = None) -> int:
          "--threads", "1"]  # intra-op threads slow these small products down (docs/planner.md)
     )
     started = time.perf_counter()
+    runs = {"greedy": ["--mode", "greedy"],
+            f"beam{args.beam_width}/h{args.horizon}": ["--beam-width", str(args.beam_width), "--horizon",
+                                                      str(args.horizon)]}
+    results = {}
     try:
-        print(f"comat-serve started (pid {server.pid}); evaluating {args.steps} steps over gRPC, one stream per agent")
-        evaluation = subprocess.run(
-            [sys.executable, "-m", "client.evaluate", "--transport", "grpc", "--port-file", str(port_file),
-             "--model", f"{BUNDLED_NAME}@default", "--env", "2-halfcheetah", "--seeds", str(args.seed),
-             "--max-steps", str(args.steps), "--beam-width", str(args.beam_width), "--seed", str(args.seed),
-             "--timeout", "120", "--out", str(out)],
-            check=False,
-            stdout=subprocess.DEVNULL,  # the full result JSON; the summary below is printed instead
-        )
-        if evaluation.returncode != 0:
-            print("comat-eval failed; see its message above", file=sys.stderr)
-            return evaluation.returncode
+        for name, flags in runs.items():
+            print(f"comat-serve (pid {server.pid}): {name}, {args.steps} steps over gRPC, one stream per agent",
+                  flush=True)
+            evaluation = subprocess.run(
+                [sys.executable, "-m", "client.evaluate", "--transport", "grpc", "--port-file", str(port_file),
+                 "--model", f"{BUNDLED_NAME}@default", "--env", "2-halfcheetah", "--seeds", str(args.seed),
+                 "--max-steps", str(args.steps), *flags, "--seed", str(args.seed), "--timeout", "120",
+                 "--no-progress", "--out", str(out)],
+                check=False,
+                stdout=subprocess.DEVNULL,  # the full result JSON; the summary below is printed instead
+            )
+            if evaluation.returncode != 0:
+                print("comat-eval failed; see its message above", file=sys.stderr)
+                return evaluation.returncode
+            results[name] = json.loads(out.read_text())
     finally:
         server.send_signal(signal.SIGTERM)
         server.wait(timeout=60)
-    result = json.loads(out.read_text())
-    episode = result["episodes"][0]
-    summary = {
-        "model": f"{result['model']['name']}:{result['model']['version']}",
-        "transport": result["transport"],
-        "steps": episode["length"],
-        "return": round(episode["return"], 2),
-        "behaviour_return_same_steps": round(behaviour_return(episode["length"], args.seed), 2),
-        "plan_ms_p50": round(result["latency_ms"]["p50"], 1),
-        "wall_s": round(time.perf_counter() - started, 1),
+    first = next(iter(results.values()))
+    steps = first["episodes"][0]["length"]
+    summary: dict[str, object] = {
+        "model": f"{first['model']['name']}:{first['model']['version']}",
+        "transport": first["transport"],
+        "steps": steps,
+        "behaviour_return": round(behaviour_return(steps, args.seed), 2),
     }
+    for name, result in results.items():
+        summary[f"{name}_return"] = round(result["episodes"][0]["return"], 2)
+        summary[f"{name}_plan_ms_p50"] = round(result["latency_ms"]["p50"], 1)
+    summary["wall_s"] = round(time.perf_counter() - started, 1)
+    width = max(len(k) for k in summary)
+    for key, value in summary.items():
+        print(f"  {key:<{width}}  {value}")
     print(json.dumps(summary))
     return 0
 

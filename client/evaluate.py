@@ -286,8 +286,10 @@ def build_parser() -> argparse.ArgumentParser:
     plan.add_argument("--horizon", type=int, help="T_h: future steps searched (at most the model's)")
     plan.add_argument("--n-expand", type=int, help="samples per beam and step")
     plan.add_argument("--cdf-act", type=float, help="probability mass kept when sampling actions")
-    plan.add_argument("--mode", choices=("beam", "greedy", "naive"), help="greedy = COMAT-BC (argmax, no search)")
+    plan.add_argument("--mode", choices=("beam", "greedy", "naive"), help="greedy = COMAT-BC (no search)")
     plan.add_argument("--precision", choices=("fp32", "bf16"))
+    plan.add_argument("--decoding", choices=("expectation", "bin"),
+                      help="continuous actions: the expectation over their bins (default) or a bin centre")
     plan.add_argument("--seed", type=int, default=0, help="planner seed: episode seed s plans step t with "
                       "step_seed(step_seed(SEED, s), t)")
     out = p.add_argument_group("output")
@@ -303,7 +305,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def planner_overrides(args: argparse.Namespace) -> dict[str, Any]:
     """The planner overrides given on the command line (unset ones are left to the planner)."""
-    keys = ("beam_width", "horizon", "n_expand", "cdf_act", "mode", "precision")
+    keys = ("beam_width", "horizon", "n_expand", "cdf_act", "mode", "precision", "decoding")
     return {k: getattr(args, k) for k in keys if getattr(args, k) is not None}
 
 

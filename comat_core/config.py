@@ -214,6 +214,9 @@ class TrainConfig(_DictMixin):
     eval_every: int = 200
     eval_batches: int = 8
     checkpoint_every: int = 200
+    snapshot_every: int = 0
+    """Also keep a loadable artifact every this many steps under ``snapshots/step-NNNNNN`` (0: none), for
+    closed-loop learning curves (``bench/learning_curve.py``)."""
     seed: int = 0
     precision: Literal["auto", "fp32", "bf16"] = "auto"
     """'auto': bf16 autocast on a GPU or a CPU with bf16 hardware (AMX, AVX-512 BF16), fp32 elsewhere."""

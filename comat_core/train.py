@@ -197,7 +197,18 @@ def train(
             model, device_ids=[env.device] if env.device.type == "cuda" else None
         )
     steps = total_steps(len(data.train), train_config)
-    loop = _Loop(model, wrapped, optimizer, data, train_config, env, out, steps, history, on_log)
+    dataset_info = {
+        "name": dataset.metadata.get("name", dataset.metadata.get("env", "unknown")),
+        "quality": dataset.metadata.get("quality", "unknown"),
+        "sha256": dataset.sha256(),
+        "val_episodes": data.val_episodes,
+    }
+
+    def snapshot(step: int, metrics: dict[str, float]) -> None:
+        save_artifact(out / "snapshots" / f"step-{step:06d}", model, data.tokenizer, dataset.env_spec(),
+                      dataset=dataset_info, train_config=train_config.to_dict(), metrics=metrics)
+
+    loop = _Loop(model, wrapped, optimizer, data, train_config, env, out, steps, history, on_log, snapshot)
     try:
         final = loop.run(start, progress and env.main)
         result = TrainResult(out, final, steps)
@@ -207,12 +218,7 @@ def train(
                 model,
                 data.tokenizer,
                 dataset.env_spec(),
-                dataset={
-                    "name": dataset.metadata.get("name", dataset.metadata.get("env", "unknown")),
-                    "quality": dataset.metadata.get("quality", "unknown"),
-                    "sha256": dataset.sha256(),
-                    "val_episodes": data.val_episodes,
-                },
+                dataset=dataset_info,
                 train_config=train_config.to_dict(),
                 metrics=final,
             )
@@ -237,9 +243,11 @@ class _Loop:
         steps: int,
         history: list[dict[str, Any]],
         on_log: LogFn | None,
+        snapshot: Callable[[int, dict[str, float]], None] | None = None,
     ) -> None:
         self.model, self.wrapped, self.optimizer, self.data = model, wrapped, optimizer, data
         self.cfg, self.env, self.out, self.steps, self.history, self.on_log = cfg, env, out, steps, history, on_log
+        self.snapshot = snapshot
         self.weights = column_weights(model.config, cfg.action_weight, cfg.reward_weight, cfg.value_weight).to(
             env.device
         )
@@ -282,6 +290,7 @@ class _Loop:
         self.wrapped.train()
         bar = tqdm(total=self.steps, initial=start, disable=not progress, desc="train", unit="step", dynamic_ncols=True)
         t0, ema, tok_s = time.perf_counter(), None, 0.0
+        elapsed0 = float(self.history[-1].get("elapsed_s", 0.0)) if self.history else 0.0  # training time before
         for step in range(start, self.steps):
             t = time.perf_counter()
             loss = self.step(step)
@@ -298,8 +307,12 @@ class _Loop:
                         "val_loss": self.validate(),
                         "lr": lr_at(step, self.steps, self.cfg),
                         "tokens_per_s": tok_s,
+                        "elapsed_s": elapsed0 + time.perf_counter() - t0,
                     }
                 )
+            every = self.cfg.snapshot_every
+            if self.env.main and self.snapshot is not None and every and done % every == 0:
+                self.snapshot(done, {"step": float(done), "elapsed_s": elapsed0 + time.perf_counter() - t0})
             if self.env.main and (done % self.cfg.checkpoint_every == 0 or done == self.steps):
                 save_checkpoint(self.out / "checkpoint", self.model, self.optimizer, done, self.history, self.cfg)
         bar.close()

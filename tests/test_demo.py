@@ -25,5 +25,6 @@ def test_the_demo_serves_the_bundled_model_and_plays_an_episode() -> None:
     assert summary["model"] == "halfcheetah-medium:1"
     assert summary["transport"] == "grpc"
     assert summary["steps"] == 4
-    assert isinstance(summary["return"], float) and isinstance(summary["behaviour_return_same_steps"], float)
+    assert isinstance(summary["behaviour_return"], float)
+    assert isinstance(summary["greedy_return"], float) and isinstance(summary["beam4/h2_return"], float)
     assert (home / "registry" / "index.sqlite").is_file()
