@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any, get_args
 
 from comat_core.config import ModelConfig, TrainConfig
+from comat_core.recipes import RECIPES
 
 MODEL_FLAGS: dict[str, str] = {
     "n_embd": "embedding width d_e",
@@ -49,7 +50,7 @@ def _add_dataclass_flags(
         group.add_argument(
             f"--{f.name.replace('_', '-')}",
             type=kind,
-            default=default,
+            default=argparse.SUPPRESS,  # unset flags take the preset's value, else the config's default
             choices=choices or None,
             help=f"{helps.get(f.name, f.name.replace('_', ' '))} (default: {default})",
         )
@@ -72,6 +73,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-resume", action="store_true", help="ignore an existing checkpoint in --out")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
+    p.add_argument("--preset", choices=tuple(RECIPES), default="paper",
+                   help="settings to start from; given flags override them. "
+                   + "; ".join(f"{r.name}: {r.summary}" for r in RECIPES.values()))
     p.add_argument("--method", choices=("comat", "bc-mlp"), default="comat",
                    help="comat: the sequence model (COMAT, COMAT-MLP or MAT by --context); bc-mlp: the baseline, a "
                    "per-agent MLP from the current observation to the action, on the same split (uses --batch-size, "
@@ -94,9 +98,11 @@ def run(args: argparse.Namespace) -> int:
     dataset = MultiAgentDataset.load(args.dataset)
     if args.method == "bc-mlp":
         return _run_bc_mlp(args, dataset)
-    model_cfg = ModelConfig.for_env(dataset.env_spec(), **{k: getattr(args, k) for k in MODEL_FLAGS})
+    recipe = RECIPES[args.preset]
+    model_cfg = ModelConfig.for_env(dataset.env_spec(), **{
+        **recipe.model, **{k: getattr(args, k) for k in MODEL_FLAGS if hasattr(args, k)}})
     train_fields = {f.name for f in dataclasses.fields(TrainConfig)} - {"betas"}
-    train_cfg = TrainConfig(**{k: getattr(args, k) for k in train_fields})
+    train_cfg = TrainConfig(**{**recipe.train, **{k: getattr(args, k) for k in train_fields if hasattr(args, k)}})
     result = train(dataset, model_cfg, train_cfg, args.out, progress=not args.no_progress, resume=not args.no_resume)
     if int(os.environ.get("RANK", "0")) != 0:
         return 0
@@ -116,9 +122,10 @@ def _run_bc_mlp(args: argparse.Namespace, dataset: Any) -> int:
         print("comat train: --publish takes COMAT artifacts; evaluate a BC-MLP with comat-eval --local --model DIR",
               file=sys.stderr)
         return 2
-    config = BCConfig(hidden=args.bc_hidden, layers=args.bc_layers, batch_size=args.batch_size,
-                      learning_rate=args.learning_rate, max_steps=args.max_steps or BCConfig.max_steps,
-                      val_fraction=args.val_fraction, seed=args.seed)
+    split = {k: v for k, v in RECIPES[args.preset].train.items() if k in ("val_fraction", "seed")}  # COMAT's split
+    given = {k: getattr(args, k) for k in ("batch_size", "learning_rate", "max_steps", "val_fraction", "seed")
+             if hasattr(args, k)}
+    config = BCConfig(hidden=args.bc_hidden, layers=args.bc_layers, **{**split, **given})
     result = train_bc_mlp(dataset, config, args.out, progress=not args.no_progress)
     print(json.dumps({"artifact": str(result.artifact_dir), **result.metrics}, indent=1))
     return 0
