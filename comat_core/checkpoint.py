@@ -14,7 +14,7 @@ from comat_core.artifact import write_atomic
 from comat_core.config import ModelConfig, TrainConfig
 from comat_core.errors import ArtifactError
 
-_RESUMABLE_KEYS = ("batch_size", "seed", "rtg_discount", "val_fraction")
+_RESUMABLE_KEYS = ("batch_size", "seed", "rtg_discount", "val_fraction", "ema_decay")
 
 
 def save_checkpoint(
@@ -24,9 +24,14 @@ def save_checkpoint(
     step: int,
     history: list[dict[str, Any]],
     train_config: TrainConfig | None = None,
+    ema: torch.nn.Module | None = None,
 ) -> None:
-    """Write model, optimizer and RNG state for ``step``; the JSON is written last and marks completeness."""
+    """Write model, optimizer and RNG state for ``step`` (and the weights' moving average, if kept); the JSON is
+    written last and marks completeness."""
     path.mkdir(parents=True, exist_ok=True)
+    if ema is not None:
+        write_atomic(path / "ema.safetensors", safetensors.torch.save(
+            {k: v.detach().cpu().contiguous() for k, v in ema.state_dict().items()}))
     opt = optimizer.state_dict()
     tensors: dict[str, torch.Tensor] = {"rng.torch": torch.get_rng_state()}
     scalars: dict[str, dict[str, Any]] = {}
@@ -58,8 +63,9 @@ def load_checkpoint(
     optimizer: torch.optim.Optimizer,
     model_config: ModelConfig,
     train_config: TrainConfig,
+    ema: torch.nn.Module | None = None,
 ) -> tuple[int, list[dict[str, Any]]]:
-    """Restore a checkpoint into ``model`` and ``optimizer``; returns ``(step, history)``."""
+    """Restore a checkpoint into ``model``, ``optimizer`` and ``ema``; returns ``(step, history)``."""
     state_file = path / "state.json"
     if not state_file.exists():
         raise ArtifactError(f"{path}: incomplete checkpoint (no state.json); delete it to start afresh")
@@ -72,6 +78,9 @@ def load_checkpoint(
         raise ArtifactError(f"{path}: checkpoint was made with different {changed}; use another --out")
     device = next(model.parameters()).device
     model.load_state_dict(safetensors.torch.load_file(str(path / "model.safetensors"), device=str(device)))
+    if ema is not None:
+        source = path / ("ema.safetensors" if (path / "ema.safetensors").exists() else "model.safetensors")
+        ema.load_state_dict(safetensors.torch.load_file(str(source), device=str(device)))
     tensors = safetensors.torch.load_file(str(path / "optimizer.safetensors"))
     torch.set_rng_state(tensors.pop("rng.torch"))
     opt_state: dict[int, dict[str, Any]] = {}

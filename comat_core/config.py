@@ -227,6 +227,9 @@ class TrainConfig(_DictMixin):
     action_weight: float = 1.0
     reward_weight: float = 1.0
     value_weight: float = 1.0
+    ema_decay: float = 0.0
+    """Keep an exponential moving average of the weights with this decay (0: none), validated, snapshotted and
+    shipped in place of the last weights; the decay warms up as min(decay, (1 + t) / (10 + t))."""
     short_history: float = 0.0
     """Fraction of training windows whose oldest 1..T_p history steps are masked out as well, as at an episode
     start (where every plan begins, yet only T_p of an episode's windows are)."""
@@ -242,6 +245,8 @@ class TrainConfig(_DictMixin):
             raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
         if self.precision not in ("auto", "fp32", "bf16"):
             raise ValueError(f"precision must be 'auto', 'fp32' or 'bf16', got {self.precision!r}")
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
         if not 0.0 <= self.short_history <= 1.0:
             raise ValueError(f"short_history must be in [0, 1], got {self.short_history}")
         for name in ("action_weight", "reward_weight", "value_weight"):

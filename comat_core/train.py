@@ -7,6 +7,7 @@ DistributedDataParallel and only rank 0 writes checkpoints and the artifact.
 
 from __future__ import annotations
 
+import copy
 import functools
 import json
 import math
@@ -187,10 +188,12 @@ def train(
     data = prepare(dataset, model_config, train_config)
     model = COMAT(model_config).to(env.device)
     optimizer = make_optimizer(model, train_config)
+    ema = copy.deepcopy(model).requires_grad_(False) if train_config.ema_decay > 0 else None
     start = 0
     history: list[dict[str, Any]] = []
     if resume and (out / "checkpoint").exists():
-        start, history = load_checkpoint(out / "checkpoint", model, optimizer, model_config, train_config)
+        start, history = load_checkpoint(out / "checkpoint", model, optimizer, model_config, train_config, ema)
+    shipped = ema if ema is not None else model
     wrapped: torch.nn.Module = model
     if env.world > 1:
         wrapped = torch.nn.parallel.DistributedDataParallel(
@@ -205,17 +208,17 @@ def train(
     }
 
     def snapshot(step: int, metrics: dict[str, float]) -> None:
-        save_artifact(out / "snapshots" / f"step-{step:06d}", model, data.tokenizer, dataset.env_spec(),
+        save_artifact(out / "snapshots" / f"step-{step:06d}", shipped, data.tokenizer, dataset.env_spec(),
                       dataset=dataset_info, train_config=train_config.to_dict(), metrics=metrics)
 
-    loop = _Loop(model, wrapped, optimizer, data, train_config, env, out, steps, history, on_log, snapshot)
+    loop = _Loop(model, wrapped, optimizer, data, train_config, env, out, steps, history, on_log, snapshot, ema)
     try:
         final = loop.run(start, progress and env.main)
         result = TrainResult(out, final, steps)
         if env.main:
             save_artifact(
                 out,
-                model,
+                shipped,
                 data.tokenizer,
                 dataset.env_spec(),
                 dataset=dataset_info,
@@ -244,10 +247,14 @@ class _Loop:
         history: list[dict[str, Any]],
         on_log: LogFn | None,
         snapshot: Callable[[int, dict[str, float]], None] | None = None,
+        ema: COMAT | None = None,
     ) -> None:
         self.model, self.wrapped, self.optimizer, self.data = model, wrapped, optimizer, data
         self.cfg, self.env, self.out, self.steps, self.history, self.on_log = cfg, env, out, steps, history, on_log
-        self.snapshot = snapshot
+        self.snapshot, self.ema = snapshot, ema
+        self.ema_pairs: tuple[list[torch.Tensor], list[torch.Tensor]] | None = None
+        if ema is not None:
+            self.ema_pairs = ([p.data for p in ema.parameters()], [p.data for p in model.parameters()])
         self.weights = column_weights(model.config, cfg.action_weight, cfg.reward_weight, cfg.value_weight).to(
             env.device
         )
@@ -268,6 +275,9 @@ class _Loop:
         loss.backward()
         torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.grad_clip)
         self.optimizer.step()
+        if self.ema_pairs is not None:
+            decay = min(cfg.ema_decay, (1 + step) / (10 + step))
+            torch._foreach_lerp_(self.ema_pairs[0], self.ema_pairs[1], 1.0 - decay)
         return float(loss.detach())
 
     def log(self, record: dict[str, Any]) -> None:
@@ -281,7 +291,7 @@ class _Loop:
     def validate(self) -> float | None:
         if self.data.val is None:
             return None
-        return evaluate(self.model, self.data.val, self.cfg, self.env.device)
+        return evaluate(self.ema if self.ema is not None else self.model, self.data.val, self.cfg, self.env.device)
 
     def run(self, start: int, progress: bool) -> dict[str, float]:
         from tqdm.auto import tqdm
@@ -314,7 +324,8 @@ class _Loop:
             if self.env.main and self.snapshot is not None and every and done % every == 0:
                 self.snapshot(done, {"step": float(done), "elapsed_s": elapsed0 + time.perf_counter() - t0})
             if self.env.main and (done % self.cfg.checkpoint_every == 0 or done == self.steps):
-                save_checkpoint(self.out / "checkpoint", self.model, self.optimizer, done, self.history, self.cfg)
+                save_checkpoint(self.out / "checkpoint", self.model, self.optimizer, done, self.history, self.cfg,
+                                self.ema)
         bar.close()
         last = self.history[-1] if self.history else {}
         metrics = {"steps": float(self.steps), "wall_time_s": time.perf_counter() - t0, "tokens_per_s": tok_s}

@@ -175,3 +175,27 @@ def test_comat_beats_mat_on_the_coupled_dataset(tmp_path: Path) -> None:
         result = train(dataset, model_cfg, cfg, tmp_path / context, progress=False)
         val[context] = result.metrics["val_loss"]
     assert val["attention"] <= val["none"] - 0.04, (val, f"{time.perf_counter() - t0:.0f} s")
+
+
+def test_ema_weights_are_shipped_and_resume_exactly(tmp_path: Path, small_dataset: MultiAgentDataset) -> None:
+    """With ema_decay the artifact holds the moving average (not the last weights), and a run interrupted
+    between checkpoints ends with the same average as an uninterrupted one."""
+    model_cfg = ModelConfig.for_env(small_dataset.env_spec(), n_embd=16, n_layer=1, n_head=2, n_bins=8,
+                                    context_len=2, horizon=1, dropout=0.0)
+    cfg = TrainConfig(batch_size=8, max_steps=6, eval_every=2, checkpoint_every=2, ema_decay=0.9,
+                      short_history=0.5, precision="fp32")
+    straight = train(small_dataset, model_cfg, cfg, tmp_path / "straight", progress=False)
+
+    def crash_at_step_4(record: dict[str, Any]) -> None:
+        if record["step"] == 4:
+            raise Interrupted
+
+    with pytest.raises(Interrupted):
+        train(small_dataset, model_cfg, cfg, tmp_path / "resumed", progress=False, on_log=crash_at_step_4)
+    train(small_dataset, model_cfg, cfg, tmp_path / "resumed", progress=False)
+    shipped = load_artifact(straight.artifact_dir).model.state_dict()
+    last = safetensors.torch.load_file(str(tmp_path / "straight" / "checkpoint" / "model.safetensors"))
+    assert any(not torch.equal(shipped[k], last[k]) for k in last)  # the average, not the last weights
+    resumed = load_artifact(tmp_path / "resumed").model.state_dict()
+    for key, value in shipped.items():
+        assert torch.equal(resumed[key], value), key
