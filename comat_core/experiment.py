@@ -88,11 +88,11 @@ class Scale:
 PAPER_MODEL = dict(n_embd=128, n_layer=4, n_head=4, n_bins=100, context_len=5, horizon=3, dropout=0.1)
 PRESETS: dict[str, Scale] = {
     "tiny": Scale(
-        "tiny", ("2-halfcheetah",), ("medium",), ("COMAT", "MAT", "COMAT-BC"), (0,), dataset_episodes=2,
+        "tiny", ("2-halfcheetah",), ("medium",), ("COMAT", "MAT", "COMAT-BC", "BC-MLP"), (0,), dataset_episodes=2,
         model=dict(n_embd=16, n_layer=1, n_head=2, n_bins=11, context_len=2, horizon=1, dropout=0.0),
         train=dict(batch_size=8, max_steps=4, eval_every=4, checkpoint_every=4, eval_batches=1),
         eval_episodes=1, eval_max_steps=8, planner=dict(beam_width=4, horizon=1, n_expand=2),
-        notes=("tiny: a smoke test of the machinery, not a result",),
+        notes=("tiny: a smoke test of the machinery, not a result",), bc_mlp=dict(hidden=16, max_steps=20),
     ),
     "small": Scale(
         "small", ("2-halfcheetah",), ("medium",), ("COMAT", "MAT", "COMAT-BC"), (0, 1), dataset_episodes=50,

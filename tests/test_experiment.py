@@ -31,7 +31,7 @@ def test_the_grid_orders_trained_variants_before_the_reused_model() -> None:
     assert keys == [f"2-halfcheetah/medium/{v}/s{s}" for s in (0, 1) for v in ("COMAT", "MAT", "COMAT-BC")]
     assert {v: (VARIANTS[v].context, VARIANTS[v].mode) for v in VARIANTS} == {
         "COMAT": ("attention", "beam"), "COMAT-MLP": ("mlp", "beam"), "MAT": ("none", "beam"),
-        "COMAT-BC": ("attention", "greedy")}
+        "COMAT-BC": ("attention", "greedy"), "BC-MLP": ("bc-mlp", "greedy")}
     with pytest.raises(ComatError, match="unknown variant"):
         grid(replace(TINY, variants=("COMAT-XL",)))
 
@@ -39,19 +39,22 @@ def test_the_grid_orders_trained_variants_before_the_reused_model() -> None:
 def test_tiny_grid_writes_results_publishes_models_and_resumes(tmp_path: Path) -> None:
     out = tmp_path / "exp"
     doc, logs = run(out)
-    assert doc["complete"] and (doc["cells_done"], doc["cells_total"]) == (3, 3)
+    assert doc["complete"] and (doc["cells_done"], doc["cells_total"]) == (4, 4)
     assert json.loads((out / "results.json").read_text()) == doc
     row = doc["table"]["2-halfcheetah/medium"]
     assert row["dataset"]["transitions"] == 2 * 1000 and "behaviour_capped_mean" in row["dataset"]
-    for variant in ("COMAT", "MAT", "COMAT-BC"):
+    for variant in ("COMAT", "MAT", "COMAT-BC", "BC-MLP"):
         assert row[variant]["seeds"] == 1 and row[variant]["return"]["n"] == 1
     md = (out / "results.md").read_text()
-    assert "| Task | Dataset | Behaviour | COMAT | MAT | COMAT-BC |" in md and "(complete)" in md
+    assert "| Task | Dataset | Behaviour | COMAT | MAT | COMAT-BC | BC-MLP |" in md and "(complete)" in md
     assert "| 2-halfcheetah | medium |" in md
 
-    # COMAT-BC plans the COMAT model greedily: two trainings for three variants, the same weights
-    assert sorted(doc["trained"]) == ["2-halfcheetah/medium/attention/s0", "2-halfcheetah/medium/none/s0"]
-    assert sum(m.startswith("training") for m in logs) == 2
+    # COMAT-BC plans the COMAT model greedily: two sequence models for three variants, the same weights; and
+    # the BC-MLP baseline on the same split, evaluated in-process, not published
+    assert sorted(doc["trained"]) == ["2-halfcheetah/medium/attention/s0", "2-halfcheetah/medium/bc-mlp/s0",
+                                      "2-halfcheetah/medium/none/s0"]
+    assert sum(m.startswith("training") for m in logs) == 3
+    assert doc["cells"]["2-halfcheetah/medium/BC-MLP/s0"]["model"].endswith("bc-mlp-s0")
     registry = open_registry()
     comat, bc, mat = (registry.resolve(f"exp-2-halfcheetah-medium-{v}-s0") for v in ("COMAT", "COMAT-BC", "MAT"))
     assert comat.weights_sha256 == bc.weights_sha256 != mat.weights_sha256
@@ -65,7 +68,7 @@ def test_tiny_grid_writes_results_publishes_models_and_resumes(tmp_path: Path) -
     finished = {k: c["finished_at"] for k, c in doc["cells"].items()}
     again, logs = run(out)
     assert {k: c["finished_at"] for k, c in again["cells"].items()} == finished
-    assert "3 already done" in logs[0] and len(logs) == 1
+    assert "4 already done" in logs[0] and len(logs) == 1
     assert [v.version for v in registry.versions("exp-2-halfcheetah-medium-COMAT-s0")] == [1]
 
     # an interrupted run resumes at the first unfinished cell and reuses the trained models
@@ -73,7 +76,7 @@ def test_tiny_grid_writes_results_publishes_models_and_resumes(tmp_path: Path) -
     del state["cells"]["2-halfcheetah/medium/COMAT-BC/s0"]
     (out / "state.json").write_text(json.dumps(state))
     resumed, logs = run(out)
-    assert resumed["complete"] and logs[1] == "[3/3] 2-halfcheetah/medium/COMAT-BC/s0"
+    assert resumed["complete"] and logs[1] == "[4/4] 2-halfcheetah/medium/COMAT-BC/s0"
     assert not any(m.startswith(("training", "building")) for m in logs)
     assert resumed["cells"]["2-halfcheetah/medium/COMAT/s0"]["finished_at"] == finished["2-halfcheetah/medium/COMAT/s0"]
 
@@ -93,7 +96,7 @@ def test_partial_results_are_marked(tmp_path: Path) -> None:
     doc = experiment.write_results()
     assert not doc["complete"] and doc["cells_done"] == 1
     md = (out / "results.md").read_text()
-    assert "PARTIAL: 1 of 3 cells" in md and "(pending)" in md
+    assert "PARTIAL: 1 of 4 cells" in md and "(pending)" in md
 
 
 def test_scale_overrides_are_recorded() -> None:
