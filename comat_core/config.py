@@ -230,9 +230,20 @@ class TrainConfig(_DictMixin):
     ema_decay: float = 0.0
     """Keep an exponential moving average of the weights with this decay (0: none), validated, snapshotted and
     shipped in place of the last weights; the decay warms up as min(decay, (1 + t) / (10 + t))."""
+    start_fraction: float = 0.0
+    """Fraction of every batch drawn from windows within the first ``start_steps`` steps of their episode:
+    every episode starts at rest and must get going, but those steps are a few percent of the data."""
+    start_steps: int = 50
     short_history: float = 0.0
     """Fraction of training windows whose oldest 1..T_p history steps are masked out as well, as at an episode
     start (where every plan begins, yet only T_p of an episode's windows are)."""
+
+    def _check_sampling(self) -> None:
+        _check_fraction("ema_decay", self.ema_decay, closed=False)
+        _check_fraction("start_fraction", self.start_fraction)
+        _check_fraction("short_history", self.short_history)
+        if self.start_steps < 1:
+            raise ValueError(f"start_steps must be >= 1, got {self.start_steps}")
 
     def __post_init__(self) -> None:
         if self.batch_size < 1:
@@ -245,15 +256,17 @@ class TrainConfig(_DictMixin):
             raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
         if self.precision not in ("auto", "fp32", "bf16"):
             raise ValueError(f"precision must be 'auto', 'fp32' or 'bf16', got {self.precision!r}")
-        if not 0.0 <= self.ema_decay < 1.0:
-            raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
-        if not 0.0 <= self.short_history <= 1.0:
-            raise ValueError(f"short_history must be in [0, 1], got {self.short_history}")
+        self._check_sampling()
         for name in ("action_weight", "reward_weight", "value_weight"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if not 0.0 < self.rtg_discount <= 1.0:
             raise ValueError(f"rtg_discount must be in (0, 1], got {self.rtg_discount}")
+
+
+def _check_fraction(name: str, value: float, closed: bool = True) -> None:
+    if not (0.0 <= value <= 1.0 if closed else 0.0 <= value < 1.0):
+        raise ValueError(f"{name} must be in [0, {'1]' if closed else '1)'}, got {value}")
 
 
 def config_fields(cls: type[Any]) -> list[dataclasses.Field[Any]]:

@@ -252,6 +252,7 @@ class _Loop:
         self.model, self.wrapped, self.optimizer, self.data = model, wrapped, optimizer, data
         self.cfg, self.env, self.out, self.steps, self.history, self.on_log = cfg, env, out, steps, history, on_log
         self.snapshot, self.ema = snapshot, ema
+        self.starts = data.train.near_start(cfg.start_steps) if cfg.start_fraction > 0 else torch.zeros(0)
         self.ema_pairs: tuple[list[torch.Tensor], list[torch.Tensor]] | None = None
         if ema is not None:
             self.ema_pairs = ([p.data for p in ema.parameters()], [p.data for p in model.parameters()])
@@ -266,6 +267,9 @@ class _Loop:
             group["lr"] = lr_at(step, self.steps, cfg)
         index = batch_indices(step, cfg.batch_size, len(self.data.train), cfg.seed)
         gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step + 1)  # a pure function of (seed, step)
+        n_start = round(cfg.start_fraction * len(index))
+        if n_start and len(self.starts):
+            index[:n_start] = self.starts[torch.randint(0, len(self.starts), (n_start,), generator=gen)]
         drops = history_drops(len(index), self.model.config.context_len, cfg.short_history, gen)
         mine = slice(env.rank, None, env.world)
         batch = self.data.train.gather(index[mine], None if drops is None else drops[mine]).to(env.device)

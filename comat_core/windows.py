@@ -81,6 +81,11 @@ class WindowSampler:
     def __len__(self) -> int:
         return int(self.t_s.numel())
 
+    def near_start(self, steps: int) -> torch.Tensor:
+        """Positions (in this sampler's t_s list) of the windows whose t_s is within ``steps`` of its episode's
+        start, int64."""
+        return torch.nonzero(self.t_s - self.episode_start < steps).flatten()
+
     def gather(self, index: torch.Tensor, drop_history: torch.Tensor | None = None) -> WindowBatch:
         """The windows at positions ``index`` of this sampler's t_s list.
 
