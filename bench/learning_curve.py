@@ -74,6 +74,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
     parser.add_argument("--out", type=Path, default=None, help="JSON (default: RUN/learning_curve.json)")
     parser.add_argument("--plot", type=Path, default=None, help="also draw the curve as a PNG")
+    parser.add_argument("--reference", action="append", default=[], metavar="LABEL=RETURN",
+                        help="a return to draw as a dashed line (the behaviour policy's, BC-MLP's); repeatable")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
 
@@ -110,8 +112,9 @@ def main(argv: list[str] | None = None) -> int:
         when = f"{elapsed:8.0f}" if elapsed is not None else f"{'-':>8}"
         print(f"{step:>7} {when} " + " ".join(f"{point[n]['mean']:>14.0f} +- {point[n]['std']:>5.0f}"
                                                for n in configs), flush=True)
+    references = {label: float(value) for label, _, value in (r.partition("=") for r in args.reference)}
     report = {"benchmark": "learning_curve", "run": str(args.run), "env": env_name, "seeds": seeds,
-              "episode_steps": args.steps, "points": points}
+              "episode_steps": args.steps, "points": points, "references": references}
     out = args.out or args.run / "learning_curve.json"
     out.write_text(json.dumps(report, indent=1) + "\n")
     print(f"wrote {out}")
@@ -136,6 +139,8 @@ def plot(report: dict[str, Any], names: list[str], path: Path) -> None:
         std = np.array([p[name]["std"] for p in points])
         ax.plot(xs, mean, marker="o", label=name)
         ax.fill_between(xs, mean - std, mean + std, alpha=0.2)
+    for (label, value), style in zip(report.get("references", {}).items(), ("--", ":", "-."), strict=False):
+        ax.axhline(value, linestyle=style, linewidth=1, color="gray", label=label)
     ax.set_xlabel("training minutes" if use_time else "training steps")
     ax.set_ylabel(f"return over {report['episode_steps']} steps")
     ax.set_title(f"{report['run']}: closed loop, {len(report['seeds'])} seeds")

@@ -1,11 +1,15 @@
 """Train the small 2-halfcheetah model that ships with comat and that ``comat-serve`` publishes on first start.
 
-Builds a 2-halfcheetah medium dataset with the shipped medium behaviour policy (real MuJoCo), trains a small
-COMAT on it (resumable: the run's checkpoints live under ``--workdir``), checks the artifact loads and plans a
-short episode, and writes ``manifest.json`` + ``model.safetensors`` to ``--dest`` with the validation loss and
-the short episode's return in the manifest's metrics.
+Builds a 2-halfcheetah medium dataset with the shipped medium behaviour policy (real MuJoCo, 1,000 episodes by
+default), trains COMAT on it with the CPU recipe (``comat train --preset cpu``; resumable: the run's
+checkpoints live under ``--workdir``), plays full 1,000-step episodes on 4 environment seeds greedily (COMAT-BC)
+and with the demo's beam search, next to the behaviour policy's mean actions on the same seeds, and writes
+``manifest.json`` + ``model.safetensors`` to ``--dest`` with those returns in the manifest's metrics.
 
     OMP_WAIT_POLICY=PASSIVE python scripts/train_bundled_model.py --workdir runs/bundled
+    OMP_WAIT_POLICY=PASSIVE python scripts/train_bundled_model.py --workdir runs/bundled --from-run runs/hc
+
+``--from-run`` packages a finished recipe run instead of training one (it is evaluated all the same).
 """
 
 from __future__ import annotations
@@ -17,82 +21,84 @@ import time
 from pathlib import Path
 
 DEST = Path(__file__).resolve().parents[1] / "comat_core" / "assets" / "models" / "halfcheetah-medium"
+EVAL_SEEDS = (10_000, 10_001, 10_002, 10_003)
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--workdir", type=Path, required=True, help="dataset and training run (checkpoints: resumable)")
     p.add_argument("--dest", type=Path, default=DEST, help="where the bundled artifact is written")
-    p.add_argument("--episodes", type=int, default=30, help="behaviour episodes of the medium dataset")
-    p.add_argument("--steps", type=int, default=4000, help="optimizer steps")
-    p.add_argument("--batch-size", type=int, default=32, help="windows per optimizer step")
-    p.add_argument("--n-embd", type=int, default=64)
-    p.add_argument("--n-layer", type=int, default=2)
-    p.add_argument("--n-head", type=int, default=4)
-    p.add_argument("--precision", choices=("fp32", "bf16"), default="fp32")
+    p.add_argument("--episodes", type=int, default=1000, help="behaviour episodes of the medium dataset")
+    p.add_argument("--from-run", type=Path, default=None, help="package this finished run instead of training")
     p.add_argument("--threads", type=int, default=1, help="torch threads")
-    p.add_argument("--eval-steps", type=int, default=100, help="steps of the planned check episode")
+    p.add_argument("--eval-steps", type=int, default=1000, help="steps of each evaluation episode")
+    p.add_argument("--beam-width", type=int, default=16, help="beam width of the planned check (the demo's)")
+    p.add_argument("--horizon", type=int, default=2, help="horizon of the planned check (the demo's)")
     return p.parse_args(argv)
 
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
+    import numpy as np
     import torch
 
     from comat_core.artifact import load_artifact
     from comat_core.config import ModelConfig, TrainConfig
-    from comat_core.data.build import build_dataset
+    from comat_core.data.build import build_dataset, policy_actor
     from comat_core.data.dataset import MultiAgentDataset
     from comat_core.envs import make_env
+    from comat_core.envs.policies import load_shipped_policy
     from comat_core.manifest import MANIFEST_FILE, WEIGHTS_FILE
     from comat_core.planner import Planner, PlannerConfig
-    from comat_core.rollout import run_planned_episode
+    from comat_core.recipes import RECIPES
+    from comat_core.rollout import run_planned_episodes
     from comat_core.train import train
 
     torch.set_num_threads(args.threads)
     t0 = time.perf_counter()
-    args.workdir.mkdir(parents=True, exist_ok=True)
-    data_path = args.workdir / "2-halfcheetah-medium.h5"
-    if data_path.exists():
-        dataset = MultiAgentDataset.load(data_path)
-    else:
-        dataset = build_dataset("2-halfcheetah", "medium", episodes=args.episodes, seed=0)
-        dataset.save(data_path)
-    print(f"dataset: {dataset.n_steps} transitions, return {dataset.episode_returns().mean():.1f} per episode")
-    model_cfg = ModelConfig.for_env(
-        dataset.env_spec(), n_embd=args.n_embd, n_layer=args.n_layer, n_head=args.n_head, dropout=0.0
-    )
-    train_cfg = TrainConfig(
-        batch_size=args.batch_size,
-        max_steps=args.steps,
-        eval_every=250,
-        checkpoint_every=250,
-        precision=args.precision,
-        val_fraction=0.1,
-    )
-    run = args.workdir / "run"
-    result = train(dataset, model_cfg, train_cfg, run, progress=False, on_log=lambda r: print(json.dumps(r)))
+    run = args.from_run
+    if run is None:
+        args.workdir.mkdir(parents=True, exist_ok=True)
+        data_path = args.workdir / "2-halfcheetah-medium.h5"
+        if data_path.exists():
+            dataset = MultiAgentDataset.load(data_path)
+        else:
+            dataset = build_dataset("2-halfcheetah", "medium", episodes=args.episodes, seed=0)
+            dataset.save(data_path)
+        print(f"dataset: {dataset.n_steps} transitions, return {dataset.episode_returns().mean():.1f} per episode")
+        recipe = RECIPES["cpu"]
+        run = args.workdir / "run"
+        train(dataset, ModelConfig.for_env(dataset.env_spec(), **recipe.model), TrainConfig(**recipe.train), run,
+              progress=False, on_log=lambda r: print(json.dumps(r)))
     planner = Planner(load_artifact(run))
+    seeds = list(EVAL_SEEDS)
+    checks = {"greedy": PlannerConfig(mode="greedy"),
+              f"beam{args.beam_width}_h{args.horizon}": PlannerConfig(beam_width=args.beam_width,
+                                                                      horizon=args.horizon, seed=0)}
     n = args.eval_steps
-    checks = {"greedy": PlannerConfig(mode="greedy"), "beam16_h1": PlannerConfig(beam_width=16, horizon=1, seed=0)}
-    returns = {
-        f"return_{n}_steps_{name}": run_planned_episode(make_env("2-halfcheetah"), planner, cfg, 1, n).episode_return
-        for name, cfg in checks.items()
-    }
-    returns[f"behaviour_return_{n}_steps"] = float(dataset.rewards[:n].sum())
-    print(json.dumps(returns))
+    metrics: dict[str, float] = {}
+    for name, cfg in checks.items():
+        results = run_planned_episodes([make_env("2-halfcheetah") for _ in seeds], planner, cfg, seeds, n)
+        returns = [r.episode_return for r in results]
+        metrics[f"return_{n}_steps_{name}_mean"] = float(np.mean(returns))
+        metrics[f"return_{n}_steps_{name}_std"] = float(np.std(returns))
+    act = policy_actor(load_shipped_policy("2-halfcheetah-medium"), stochastic=False)
+    behaviour = []
+    for seed in seeds:
+        env = make_env("2-halfcheetah")
+        env.reset(seed=seed)
+        behaviour.append(sum(env.step(act(env, np.random.default_rng(seed))).reward for _ in range(n)))
+    metrics[f"behaviour_return_{n}_steps_mean"] = float(np.mean(behaviour))
+    print(json.dumps(metrics))
     args.dest.mkdir(parents=True, exist_ok=True)
     shutil.copyfile(run / WEIGHTS_FILE, args.dest / WEIGHTS_FILE)
     manifest = json.loads((run / MANIFEST_FILE).read_text())
-    manifest["metrics"].update(returns)
+    manifest["metrics"] = {k: v for k, v in manifest["metrics"].items() if not k.startswith("return_")}
+    manifest["metrics"].update(metrics)
     (args.dest / MANIFEST_FILE).write_text(json.dumps(manifest, indent=1, sort_keys=True) + "\n")
     load_artifact(args.dest)  # the bundled copy verifies (weights hash) and rebuilds
-    summary = {
-        "metrics": manifest["metrics"],
-        "weights_bytes": (args.dest / WEIGHTS_FILE).stat().st_size,
-        "steps": result.steps,
-        "wall_s": round(time.perf_counter() - t0, 1),
-    }
+    summary = {"metrics": manifest["metrics"], "weights_bytes": (args.dest / WEIGHTS_FILE).stat().st_size,
+               "wall_s": round(time.perf_counter() - t0, 1)}
     print(json.dumps(summary))
     return 0
 
