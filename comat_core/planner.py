@@ -78,7 +78,7 @@ class PlannerConfig(_DictMixin):
     cdf_act: float = 0.6
     discount: float = 1.0
     mode: Mode = "beam"
-    """'beam' (cached search), 'greedy' (COMAT-BC: argmax actions) or 'naive' (full recomputation, reference)."""
+    """'beam' (cached search), 'greedy' (COMAT-BC: no search) or 'naive' (full recomputation, reference)."""
     precision: Literal["fp32", "bf16"] = "fp32"
     decoding: Decoding = "expectation"
     """How a continuous action token becomes the value the agent acts with. 'expectation': each action
