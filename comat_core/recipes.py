@@ -26,10 +26,12 @@ RECIPES: dict[str, Recipe] = {
     "paper": Recipe("paper", summary="the paper's settings (the ModelConfig and TrainConfig defaults)"),
     "cpu": Recipe(
         "cpu",
-        model=dict(n_embd=128, n_layer=2, n_head=4, context_len=3, horizon=2, dropout=0.0),
-        train=dict(batch_size=64, learning_rate=1e-3, max_steps=3000, action_weight=10.0, short_history=0.25,
-                   val_fraction=0.05, eval_every=250, checkpoint_every=250, snapshot_every=500),
-        summary="2 CPU cores, about 30-45 minutes: 2 layers of 128, T_p 3, T_h 2, no dropout, action tokens "
-        "weighted 10, a quarter of the windows cut as at an episode start, 3,000 steps of 64 windows",
+        model=dict(n_embd=64, n_layer=2, n_head=4, context_len=3, horizon=2, dropout=0.0),
+        train=dict(batch_size=64, learning_rate=1e-3, max_steps=4500, action_weight=10.0, short_history=0.25,
+                   start_fraction=0.15, start_steps=50, val_fraction=0.05, precision="fp32", eval_every=250,
+                   checkpoint_every=250, snapshot_every=500),
+        summary="2 CPU cores, about half an hour on one thread: 2 layers of 64, T_p 3, T_h 2, no dropout, action "
+        "tokens weighted 10, a quarter of the windows cut as at an episode start, 15%% of every batch from the "
+        "first 50 steps of episodes, 4,500 steps of 64 windows",
     ),
 }
