@@ -90,6 +90,19 @@ def batch_indices(step: int, batch_size: int, n: int, seed: int) -> torch.Tensor
     return torch.tensor(out)
 
 
+def batch_windows(step: int, train: TrainConfig, n: int, starts: torch.Tensor, context_len: int
+                  ) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """Batch ``step``'s window positions, a ``start_fraction`` of them replaced by draws from ``starts`` (the
+    windows near episode starts), and how many history steps each drops (``short_history``; None: none).
+    A pure function of (seed, step, settings), so a resumed run sees the batches it would have seen."""
+    index = batch_indices(step, train.batch_size, n, train.seed)
+    gen = torch.Generator().manual_seed(train.seed * 1_000_003 + step + 1)
+    n_start = round(train.start_fraction * len(index))
+    if n_start and len(starts):
+        index[:n_start] = starts[torch.randint(0, len(starts), (n_start,), generator=gen)]
+    return index, history_drops(len(index), context_len, train.short_history, gen)
+
+
 def lr_at(step: int, total: int, train: TrainConfig) -> float:
     """Linear warm-up, then cosine decay to ``min_lr_fraction`` of the peak."""
     warmup = max(1, int(train.warmup_fraction * total))
@@ -265,12 +278,7 @@ class _Loop:
         cfg, env = self.cfg, self.env
         for group in self.optimizer.param_groups:
             group["lr"] = lr_at(step, self.steps, cfg)
-        index = batch_indices(step, cfg.batch_size, len(self.data.train), cfg.seed)
-        gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step + 1)  # a pure function of (seed, step)
-        n_start = round(cfg.start_fraction * len(index))
-        if n_start and len(self.starts):
-            index[:n_start] = self.starts[torch.randint(0, len(self.starts), (n_start,), generator=gen)]
-        drops = history_drops(len(index), self.model.config.context_len, cfg.short_history, gen)
+        index, drops = batch_windows(step, cfg, len(self.data.train), self.starts, self.model.config.context_len)
         mine = slice(env.rank, None, env.world)
         batch = self.data.train.gather(index[mine], None if drops is None else drops[mine]).to(env.device)
         with autocast(cfg, env.device):

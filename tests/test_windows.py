@@ -133,3 +133,36 @@ def test_sampler_rejects_wrong_token_shape() -> None:
     config = tiny_config()
     with pytest.raises(ValueError, match=r"expected shape \(N, n_agents, 7\), got \(4, 2, 6\)"):
         WindowSampler(np.zeros((4, 2, 6), np.int64), np.zeros(1, np.int64), np.zeros(1, np.int64), config)
+
+
+def test_short_histories_look_like_an_episode_start() -> None:
+    from comat_core.windows import history_drops
+
+    config = tiny_config(n_agents=2, context_len=3, horizon=1)
+    tokens = np.arange(40 * 2 * config.transition_dim).reshape(40, 2, config.transition_dim) % config.n_bins + 1
+    sampler = WindowSampler(tokens, np.array([10, 20, 30]), np.array([0, 0, 0]), config)
+    batch = sampler.gather(torch.tensor([0, 1, 2]), torch.tensor([0, 2, 3]))
+    assert batch.step_valid.tolist() == [[True] * 5, [False, False, True, True, True], [False] * 3 + [True] * 2]
+    c = config.transition_dim
+    assert (batch.tokens[1, :, : 2 * c] == 0).all() and (batch.tokens[1, :, 2 * c :] > 0).all()
+    assert history_drops(8, 3, 0.0, torch.Generator()) is None
+    drops = history_drops(1000, 3, 0.25, torch.Generator().manual_seed(0))
+    assert drops is not None and set(drops.tolist()) == {0, 1, 2, 3}
+    assert 0.2 < float((drops > 0).float().mean()) < 0.3
+
+
+def test_start_windows_fill_their_share_of_every_batch() -> None:
+    from comat_core.config import TrainConfig
+    from comat_core.train import batch_windows
+
+    config = tiny_config(n_agents=2, context_len=2, horizon=1)
+    t_s = np.concatenate([np.arange(0, 99), np.arange(100, 199)])
+    ep = np.concatenate([np.zeros(99, np.int64), np.full(99, 100)])
+    sampler = WindowSampler(np.zeros((200, 2, config.transition_dim), np.int64), t_s, ep, config)
+    starts = sampler.near_start(10)
+    assert sorted((t_s[starts] - ep[starts]).tolist()) == sorted(list(range(10)) * 2)
+    train = TrainConfig(batch_size=40, start_fraction=0.25, short_history=0.5, seed=3)
+    index, drops = batch_windows(7, train, len(sampler), starts, config.context_len)
+    assert set(index[:10].tolist()) <= set(starts.tolist()) and drops is not None and len(drops) == 40
+    again, _ = batch_windows(7, train, len(sampler), starts, config.context_len)
+    assert torch.equal(index, again)  # a pure function of (seed, step)
