@@ -82,8 +82,8 @@ def main(argv: list[str] | None = None) -> int:
     run = load_artifact(args.run) if (args.run / "manifest.json").exists() else None
     snaps = sorted((p for p in (args.run / "snapshots").glob("step-*") if (p / "model.safetensors").exists()),
                    key=lambda p: int(p.name.split("-")[1]))
-    if run is not None:
-        snaps.append(args.run)
+    if run is not None and not any(int(p.name.split("-")[1]) == int(run.manifest["metrics"]["steps"]) for p in snaps):
+        snaps.append(args.run)  # the run's own artifact, unless its last step was kept as a snapshot too
     env_name = str((run or load_snapshot(snaps[0], None)).env_spec.name)
     seeds = [EVAL_SEED_BASE + i for i in range(args.seeds)]
     configs = {"greedy": PlannerConfig(mode="greedy")}
