@@ -77,9 +77,9 @@ class Scale:
     planner: dict[str, Any]
     """Planner overrides for the beam variants (beam_width, horizon, n_expand)."""
     notes: tuple[str, ...] = ()
+    """How this scale departs from the paper's protocol (printed with the results)."""
     bc_mlp: dict[str, Any] = field(default_factory=dict)
     """BCConfig overrides of the BC-MLP baseline (hidden, layers, max_steps, ...)."""
-    """How this scale departs from the paper's protocol (printed with the results)."""
 
     def to_dict(self) -> dict[str, Any]:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in self.__dict__.items()}

@@ -58,6 +58,8 @@ class COMAT(nn.Module):
         self.register_buffer("is_rtg", torch.arange(c) == c - 1, persistent=False)
         self.register_buffer("head_mask", self._head_mask(), persistent=False)
         self.register_buffer("loss_mask", loss_mask(config), persistent=False)
+        self.loss_start = int(self.loss_mask.nonzero()[0])
+        """The first window position that is a loss target (the current step's first action token)."""
         self.apply(self._init_weights)
         # The context path multiplies several projections; with GPT-style 0.02 init its signal starts ~1e-4 of
         # the residual stream and is learned far more slowly than with PyTorch's default (fan-in) init.
@@ -186,10 +188,6 @@ class COMAT(nn.Module):
             logits = torch.cat([logits, self.decode(emb[:, length - 1 :], length - 1, ctx).view(b, a, 1, -1)], dim=2)
         return logits, loss
 
-    @property
-    def loss_start(self) -> int:
-        """The first window position that is a loss target (the current step's first action token)."""
-        return int(self.loss_mask.nonzero()[0])
 
     def loss(self, logits: torch.Tensor, tokens: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
         """Eq. (4) of full-window logits (B, A, L, V) against tokens (B, A, L) with per-position weights (L,)."""
