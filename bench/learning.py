@@ -33,6 +33,7 @@ import numpy as np
 import torch
 
 from comat_core.artifact import load_artifact
+from comat_core.data.build import mean_action_return
 from comat_core.data.dataset import MultiAgentDataset
 from comat_core.envs import make_env
 from comat_core.envs.base import MultiAgentEnv
@@ -174,23 +175,9 @@ def print_table(report: dict[str, Any]) -> None:
           "the behaviour's mean action, by step of the episode; ms: one planner call for every seed's episode")
 
 
-def behaviour_rung(env_name: str, behaviour: MLPPolicy, seeds: list[int], steps: int) -> dict[str, Any]:
+def behaviour_rung(env_name: str, behaviour_name: str, seeds: list[int], steps: int) -> dict[str, Any]:
     """The behaviour policy's mean actions through the same environment adapter (the reference return)."""
-    env = make_env(env_name)
-    assert isinstance(env, MaMuJoCoEnv)
-    returns = []
-    for seed in seeds:
-        env.reset(seed=seed)
-        total = 0.0
-        for _ in range(steps):
-            state = env.state()
-            assert state is not None
-            out = env.step(behaviour_mean(env, behaviour, state[None])[0])
-            total += out.reward
-            if out.terminated or out.truncated:
-                break
-        returns.append(total)
-    env.close()
+    returns = [mean_action_return(env_name, behaviour_name, seed, steps) for seed in seeds]
     return {"returns": returns, "return_mean": float(np.mean(returns)), "return_std": float(np.std(returns))}
 
 
@@ -249,7 +236,7 @@ def main(argv: list[str] | None = None) -> int:
         "seeds": seeds, "open_loop_episodes": held_out,
         "machine": {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
                     "torch": torch.__version__, "threads": args.threads},
-        "behaviour": behaviour_rung(env_name, behaviour, seeds, args.steps),
+        "behaviour": behaviour_rung(env_name, behaviour_name, seeds, args.steps),
         "rungs": [],
     }
     chosen = rungs(models, bc, beam)

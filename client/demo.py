@@ -24,26 +24,12 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
-
 
 def behaviour_return(steps: int, seed: int) -> float:
     """The shipped medium behaviour policy's return over the first ``steps`` steps of the episode ``seed``."""
-    from comat_core.data.build import policy_actor
-    from comat_core.envs import make_env
-    from comat_core.envs.policies import load_shipped_policy
+    from comat_core.data.build import mean_action_return
 
-    env = make_env("2-halfcheetah")
-    act = policy_actor(load_shipped_policy("2-halfcheetah-medium"), stochastic=False)
-    env.reset(seed=seed)
-    total = 0.0
-    for _ in range(steps):
-        out = env.step(act(env, np.random.default_rng(seed)))
-        total += out.reward
-        if out.terminated or out.truncated:
-            break
-    env.close()
-    return total
+    return mean_action_return("2-halfcheetah", "2-halfcheetah-medium", seed, steps)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -44,10 +44,9 @@ def main(argv: list[str] | None = None) -> int:
 
     from comat_core.artifact import load_artifact
     from comat_core.config import ModelConfig, TrainConfig
-    from comat_core.data.build import build_dataset, policy_actor
+    from comat_core.data.build import build_dataset, mean_action_return
     from comat_core.data.dataset import MultiAgentDataset
     from comat_core.envs import make_env
-    from comat_core.envs.policies import load_shipped_policy
     from comat_core.manifest import MANIFEST_FILE, WEIGHTS_FILE
     from comat_core.planner import Planner, PlannerConfig
     from comat_core.recipes import RECIPES
@@ -82,12 +81,7 @@ def main(argv: list[str] | None = None) -> int:
         returns = [r.episode_return for r in results]
         metrics[f"return_{n}_steps_{name}_mean"] = float(np.mean(returns))
         metrics[f"return_{n}_steps_{name}_std"] = float(np.std(returns))
-    act = policy_actor(load_shipped_policy("2-halfcheetah-medium"), stochastic=False)
-    behaviour = []
-    for seed in seeds:
-        env = make_env("2-halfcheetah")
-        env.reset(seed=seed)
-        behaviour.append(sum(env.step(act(env, np.random.default_rng(seed))).reward for _ in range(n)))
+    behaviour = [mean_action_return("2-halfcheetah", "2-halfcheetah-medium", seed, n) for seed in seeds]
     metrics[f"behaviour_return_{n}_steps_mean"] = float(np.mean(behaviour))
     print(json.dumps(metrics))
     args.dest.mkdir(parents=True, exist_ok=True)

@@ -85,6 +85,22 @@ def policy_actor(policy: MLPPolicy, stochastic: bool = True) -> ActFn:
     return act
 
 
+def mean_action_return(env_name: str, policy: str, seed: int, steps: int) -> float:
+    """The shipped behaviour policy ``policy``'s return with its mean actions over the first ``steps`` steps of
+    the episode reset with ``seed``: the reference a model's closed-loop return is read against."""
+    env = make_env(env_name)
+    act = policy_actor(load_shipped_policy(policy), stochastic=False)
+    env.reset(seed=seed)
+    total = 0.0
+    for _ in range(steps):
+        out = env.step(act(env, np.random.default_rng(seed)))
+        total += out.reward
+        if out.terminated or out.truncated:
+            break
+    env.close()
+    return total
+
+
 def random_actor(env: MultiAgentEnv, rng: np.random.Generator) -> np.ndarray:
     """Uniform random continuous actions in the task's bounds."""
     spec = env.spec
