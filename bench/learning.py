@@ -39,10 +39,9 @@ from comat_core.envs import make_env
 from comat_core.envs.base import MultiAgentEnv
 from comat_core.envs.mamujoco import MaMuJoCoEnv
 from comat_core.envs.policies import MLPPolicy, load_shipped_policy
+from comat_core.episode import AgentState, run_planned_episodes
 from comat_core.model.bc_mlp import BCConfig, BCPolicy, train_bc_mlp
 from comat_core.planner import Planner, PlannerConfig
-from comat_core.request import AgentState
-from comat_core.rollout import run_planned_episodes
 from comat_core.train import split_episodes
 
 BUCKETS = ((0, 5), (5, 25), (25, 75), (75, 10**9))
@@ -103,7 +102,7 @@ def closed_loop(policy: Policy, cfg: PlannerConfig, env_name: str, seeds: list[i
         "return_mean": float(np.mean(returns)),
         "return_std": float(np.std(returns)),
         "flip_step": flips,
-        "plan_ms_p50_per_step": float(np.median(results[0].plan_ms)),
+        "plan_ms_p50_per_step": float(np.median(results[0].step_ms)),
         "closed_loop_error": errors_by_bucket(np.array(times), np.array(errs)),
     }
 

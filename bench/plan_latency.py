@@ -38,9 +38,9 @@ from torch.utils.flop_counter import FlopCounterMode
 from comat_core import kernels
 from comat_core.artifact import LoadedModel
 from comat_core.config import EnvSpec, ModelConfig
+from comat_core.episode import AgentState
 from comat_core.model import COMAT
 from comat_core.planner import Planner, PlannerConfig
-from comat_core.request import AgentState
 from comat_core.tokenizer import Tokenizer
 
 SHAPES = {"2-halfcheetah": (2, 12, 3), "4-ant": (4, 42, 2)}

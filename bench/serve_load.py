@@ -36,7 +36,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import numpy as np
 
 from client.http import PlannerHttpClient
-from comat_core.request import AgentState
+from comat_core.episode import AgentState
 
 REPO = Path(__file__).resolve().parents[1]
 MODEL = "halfcheetah-medium@default"

@@ -64,7 +64,8 @@ def time_tt_steps(tt_dir: Path, config: ModelConfig, threads: int, batch: int, w
     optimizer = model.configure_optimizers(SimpleNamespace(weight_decay=0.1, learning_rate=6e-4, betas=(0.9, 0.95)))
     rows = batch * config.n_agents
     seq = torch.randint(0, config.n_bins, (rows, config.block_size))
-    x, y, mask = seq[:, :-1], seq[:, 1:], torch.ones(rows, length)
+    x, y = seq[:, :-1].contiguous(), seq[:, 1:].contiguous()  # as its DataLoader hands them over
+    mask = torch.ones(rows, length)
     times = []
     for i in range(warmup + steps):
         t0 = time.perf_counter()

@@ -1,10 +1,11 @@
 """``comat-eval``: play episodes of a task with a published COMAT model and report returns, scores and latency.
 
-The episode loop is one function for every transport (:mod:`client.transports`): each step every agent gets
-its plan (in-process, over REST, or over gRPC with one stream per agent in its own thread), and the
-environment steps once every agent has answered. Step ``t`` of the episode with environment seed ``s`` is
-planned with seed ``step_seed(step_seed(planner_seed, s), t)`` (``= step_seed(s, t)`` for the default planner
-seed 0), so the same seeds give the same returns over every transport.
+The episode loop is :func:`comat_core.episode.play_episodes` for every transport (:mod:`client.transports`):
+each step every agent gets its plan (in-process, over REST, or over gRPC with one stream per agent in its own
+thread), and the environment steps once every agent has answered. In-process (``--local``) the episodes play
+in lockstep, one planner call per step for all of them (``--batch``). Step ``t`` of the episode with
+environment seed ``s`` is planned with seed ``step_seed(step_seed(planner_seed, s), t)`` (``= step_seed(s, t)``
+for the default planner seed 0), so the same seeds give the same returns over every transport.
 
 The JSON it writes (``--out``)::
 
@@ -12,7 +13,7 @@ The JSON it writes (``--out``)::
     planner_seed, max_steps, episode_limit,
     episodes [{seed, session_seed, return, length, capped, normalized_score, win}],
     n_episodes, return_mean, return_std, normalized_mean, normalized_std, normalization, win_rate,
-    latency_ms {p50, p90, p99, mean, n} (per agent decision), wall_s, frames
+    latency_ms {p50, p90, p99, mean, n} (per agent decision), wall_s, lockstep (episodes per planner call), frames
 
 ``normalized_score`` is D4RL's 100 * (return - random) / (expert - random) (null for tasks without
 references). A *capped* episode (cut by ``--max-steps`` before the task ended it) is scored on its return
@@ -32,34 +33,15 @@ import json
 import sys
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from client.transports import TRANSPORTS, Decision, Transport, open_transport
+from client.transports import TRANSPORTS, Transport, open_transport
 from comat_core.envs.base import MultiAgentEnv
+from comat_core.episode import AgentState, Decision, EpisodeResult, StepHook, play_episodes, step_seed
 from comat_core.errors import ComatError
-from comat_core.planning import step_seed
-from comat_core.rollout import AgentHistory
-
-
-@dataclass
-class EpisodeRecord:
-    """One played episode, as it appears in the JSON's ``episodes``."""
-
-    seed: int
-    session_seed: int
-    episode_return: float
-    length: int
-    capped: bool
-    normalized_score: float | None
-    win: bool | None
-
-    def to_json(self) -> dict[str, Any]:
-        out = asdict(self)
-        return {"seed": out.pop("seed"), "return": out.pop("episode_return"), **out}
 
 
 class FrameRecorder:
@@ -109,46 +91,40 @@ def _normalized(env_name: str, episode_return: float, length: int, limit: int, c
     return normalized_score(env_name, scaled)
 
 
-def play_episode(env: MultiAgentEnv, transport: Transport, seed: int, planner_seed: int = 0,
-                 max_steps: int | None = None, *, bar: Any = None, frames: FrameRecorder | None = None
-                 ) -> tuple[EpisodeRecord, list[float]]:
-    """Play one episode; returns its record and the latency (ms) of every agent decision."""
-    spec = env.spec
-    act_shape: tuple[int, ...] = () if spec.discrete else (spec.act_dim,)
-    # A streaming transport keeps the history on the server and only reads the last reward from these.
-    histories = [AgentHistory(transport.info.context_len or 1) for _ in range(spec.n_agents)]
-    limit = min(max_steps or env.episode_limit, env.episode_limit)
-    session = step_seed(planner_seed, seed)
-    obs, total, latencies, won, ended, t = env.reset(seed=seed), 0.0, [], None, False, 0
-    transport.begin_episode(session)
-    try:
-        for t in range(limit):
-            if frames is not None:
-                frames.capture(t)
-            legal = env.legal_actions()
-            agents = [h.state(obs[i], act_shape, None if legal is None else legal[i]) for i, h in enumerate(histories)]
-            decision: Decision = transport.act(t, agents)
-            latencies.extend(decision.latency_ms)
-            actions = np.array(decision.actions)  # (A, act_dim) float32 or (A,) int
-            out = env.step(actions)
-            for i, h in enumerate(histories):
-                h.push(obs[i], actions[i], out.reward)
-            total += out.reward
-            obs = out.observations
-            if bar is not None:
-                bar.update(1)
-                bar.set_postfix(ret=f"{total:.1f}")
-            if out.terminated or out.truncated:
-                ended = True
-                if spec.discrete:
-                    won = bool(out.info.get("won", False))
-                break
-    finally:
-        transport.end_episode()
-    length = t + 1
-    capped = not ended and length < env.episode_limit
-    score = _normalized(spec.name, total, length, env.episode_limit, capped)
-    return EpisodeRecord(seed, session, float(total), length, capped, score, won), latencies
+def episode_json(env: MultiAgentEnv, result: EpisodeResult) -> dict[str, Any]:
+    """One played episode as it appears in the JSON's ``episodes``."""
+    capped = not result.ended and result.length < env.episode_limit
+    return {"seed": result.seed, "session_seed": result.session_seed, "return": result.episode_return,
+            "length": result.length, "capped": capped,
+            "normalized_score": _normalized(env.spec.name, result.episode_return, result.length, env.episode_limit,
+                                            capped),
+            "win": result.won}
+
+
+def play(envs: Sequence[MultiAgentEnv], transport: Transport, seeds: Sequence[int], planner_seed: int = 0,
+         max_steps: int | None = None, *, on_step: StepHook | None = None) -> list[EpisodeResult]:
+    """Play one episode per seed through ``transport``: all in lockstep (one call per step for every episode)
+    when the transport is batched, else one after the other on ``envs[0]``."""
+    history_len = transport.info.context_len or 1  # streams keep the history on the server: only the rewards
+    if transport.batched:
+        return play_episodes(envs, seeds, transport.act_many, history_len=history_len, planner_seed=planner_seed,
+                             max_steps=max_steps, on_step=on_step)
+    results = []
+    for k, seed in enumerate(seeds):
+        transport.begin_episode(step_seed(planner_seed, seed))
+        try:
+            def act(t: int, sessions: list[int], teams: list[list[AgentState]]) -> list[Decision]:
+                return [transport.act(t, teams[0])]
+
+            def hook(_: int, t: int, env: MultiAgentEnv, actions: np.ndarray, k: int = k) -> None:
+                if on_step is not None:
+                    on_step(k, t, env, actions)
+
+            results += play_episodes([envs[0]], [seed], act, history_len=history_len, planner_seed=planner_seed,
+                                     max_steps=max_steps, on_step=hook)
+        finally:
+            transport.end_episode()
+    return results
 
 
 def _stats(values: Sequence[float]) -> tuple[float, float]:
@@ -165,11 +141,13 @@ def latency_summary(latencies: Sequence[float]) -> dict[str, float]:
     return {"p50": float(p50), "p90": float(p90), "p99": float(p99), "mean": float(arr.mean()), "n": int(arr.size)}
 
 
-def summarize(env: MultiAgentEnv, transport: Transport, records: list[EpisodeRecord], latencies: list[float],
-              planner_seed: int, max_steps: int | None, wall_s: float) -> dict[str, Any]:
+def summarize(env: MultiAgentEnv, transport: Transport, results: list[EpisodeResult], planner_seed: int,
+              max_steps: int | None, wall_s: float) -> dict[str, Any]:
     """The documented result JSON (see the module docstring)."""
-    ret_mean, ret_std = _stats([r.episode_return for r in records])
-    scores = [r.normalized_score for r in records if r.normalized_score is not None]
+    records = [episode_json(env, r) for r in results]
+    latencies = [ms for r in results for ms in r.latency_ms]
+    ret_mean, ret_std = _stats([r.episode_return for r in results])
+    scores = [r["normalized_score"] for r in records if r["normalized_score"] is not None]
     norm = _stats(scores) if scores else (None, None)
     resolved = getattr(transport, "config", None)
     return {
@@ -181,15 +159,15 @@ def summarize(env: MultiAgentEnv, transport: Transport, records: list[EpisodeRec
         "planner_seed": planner_seed,
         "max_steps": min(max_steps or env.episode_limit, env.episode_limit),
         "episode_limit": env.episode_limit,
-        "episodes": [r.to_json() for r in records],
+        "episodes": records,
         "n_episodes": len(records),
         "return_mean": ret_mean,
         "return_std": ret_std,
         "normalized_mean": norm[0],
         "normalized_std": norm[1],
         "normalization": "d4rl; capped episodes scaled to episode_limit"
-        if any(r.capped for r in records) else "d4rl",
-        "win_rate": float(np.mean([bool(r.win) for r in records])) if env.spec.discrete else None,
+        if any(r["capped"] for r in records) else "d4rl",
+        "win_rate": float(np.mean([bool(r.won) for r in results])) if env.spec.discrete else None,
         "latency_ms": latency_summary(latencies),
         "wall_s": wall_s,
     }
@@ -197,33 +175,53 @@ def summarize(env: MultiAgentEnv, transport: Transport, records: list[EpisodeRec
 
 def evaluate(transport: Transport, env_name: str, seeds: Sequence[int], *, planner_seed: int = 0,
              max_steps: int | None = None, progress: bool = True, frames_dir: Path | None = None,
-             frame_size: tuple[int, int] = (480, 320), frame_every: int = 1) -> dict[str, Any]:
-    """Play one episode per environment seed through ``transport`` and return the result JSON."""
+             frame_size: tuple[int, int] = (480, 320), frame_every: int = 1, batch: int | None = None,
+             ) -> dict[str, Any]:
+    """Play one episode per environment seed through ``transport`` and return the result JSON.
+
+    A batched transport (``--local``) plays ``batch`` episodes at a time in lockstep (default: all of them), one
+    environment each; the others play them one after the other. Both give the same returns for the same seeds.
+    """
+    from contextlib import ExitStack
+
     from tqdm.auto import tqdm
 
     from comat_core.envs import make_env
 
     if not seeds:
         raise ComatError("evaluate: no episodes to play (give at least one seed)")
+    if batch is not None and batch < 1:
+        raise ComatError(f"evaluate: batch must be at least 1, got {batch}")
     start = time.perf_counter()
-    records, latencies = [], []
-    with make_env(env_name) as env:
+    lockstep = (batch or len(seeds)) if transport.batched else 1
+    with ExitStack() as stack:
+        envs = [stack.enter_context(make_env(env_name)) for _ in range(min(lockstep, len(seeds)))]
+        env = envs[0]
         if transport.info.n_agents not in (None, env.spec.n_agents):
             raise ComatError(f"{transport.info.ref} plans for {transport.info.n_agents} agents, "
                              f"{env_name} has {env.spec.n_agents}")
         frames = FrameRecorder(env, frames_dir, *frame_size, every=frame_every) if frames_dir else None
+        if frames is not None:
+            stack.callback(frames.close)
         limit = min(max_steps or env.episode_limit, env.episode_limit)
-        for k, seed in enumerate(seeds):
-            desc = f"episode {k + 1}/{len(seeds)} seed {seed}"
-            with tqdm(total=limit, desc=desc, unit="step", disable=not progress, dynamic_ncols=True) as bar:
-                record, lat = play_episode(env, transport, seed, planner_seed, max_steps, bar=bar,
-                                           frames=frames if k == 0 else None)
-            records.append(record)
-            latencies.extend(lat)
-        result = summarize(env, transport, records, latencies, planner_seed, max_steps, time.perf_counter() - start)
-    if frames is not None:
-        frames.close()
-        result["frames"] = {"dir": str(frames_dir), "count": frames.count, "episode_seed": seeds[0]}
+        bar = stack.enter_context(tqdm(total=limit * len(seeds), desc=f"{len(seeds)} episode(s) of {env_name}",
+                                       unit="step", disable=not progress, dynamic_ncols=True))
+        results: list[EpisodeResult] = []
+
+        def on_step(k: int, t: int, e: MultiAgentEnv, actions: np.ndarray) -> None:
+            if frames is not None and k == 0 and not results:  # the first episode only
+                frames.capture(t)
+            bar.update(1)
+
+        for i in range(0, len(seeds), len(envs)):
+            chunk = list(seeds[i : i + len(envs)])
+            results += play(envs[: len(chunk)], transport, chunk, planner_seed, max_steps, on_step=on_step)
+            bar.set_postfix(ret=f"{np.mean([r.episode_return for r in results]):.1f}")
+        bar.update(bar.total - bar.n)  # episodes that ended early
+        result = summarize(env, transport, results, planner_seed, max_steps, time.perf_counter() - start)
+        result["lockstep"] = len(envs)
+        if frames is not None:
+            result["frames"] = {"dir": str(frames_dir), "count": frames.count, "episode_seed": seeds[0]}
     return result
 
 
@@ -299,6 +297,8 @@ def build_parser() -> argparse.ArgumentParser:
     out.add_argument("--frame-every", type=int, default=1, help="with --frames: keep every k-th step")
     out.add_argument("--no-progress", action="store_true", help="no progress bars")
     out.add_argument("--threads", type=int, default=1, help="torch threads for --local")
+    out.add_argument("--batch", type=int, default=None, help="--local: episodes played in lockstep, one planner "
+                     "call per step for all of them (default: every episode at once); the returns do not change")
     out.add_argument("--device", default="cpu", help="where --local plans: cpu, cuda or cuda:N")
     return p
 
@@ -341,7 +341,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     with open_transport(args.transport, args.model, planner_overrides(args), url=args.url or "", target=args.target,
                         timeout=args.timeout, device=args.device) as transport:
         result = evaluate(transport, args.env, seeds, planner_seed=args.seed, max_steps=args.max_steps,
-                          progress=not args.no_progress, frames_dir=args.frames, frame_every=args.frame_every)
+                          progress=not args.no_progress, frames_dir=args.frames, frame_every=args.frame_every,
+                          batch=args.batch)
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(result, indent=2) + "\n")

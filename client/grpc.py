@@ -15,7 +15,7 @@ from typing import Any
 import grpc
 import numpy as np
 
-from comat_core.request import AgentState
+from comat_core.episode import AgentState
 from service.grpc import convert
 from service.grpc._gen import planner_pb2 as pb
 from service.grpc._gen import planner_pb2_grpc as pb_grpc

@@ -16,8 +16,8 @@ from typing import Any
 import httpx
 import numpy as np
 
+from comat_core.episode import AgentState
 from comat_core.errors import ComatError, DeadlineExceeded, InvalidRequest, ModelNotFound, QueueFull
-from comat_core.request import AgentState
 
 
 def agent_json(agent: AgentState) -> dict[str, Any]:

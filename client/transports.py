@@ -18,11 +18,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
-
+from comat_core.episode import AgentState, Decision, as_action, planner_act, step_seed
 from comat_core.errors import ComatError, InvalidRequest, ModelNotFound
-from comat_core.planning import step_seed
-from comat_core.request import AgentState
 
 TRANSPORTS = ("local", "rest", "grpc", "grpc-unary")
 
@@ -46,28 +43,16 @@ class ModelInfo:
         return f"{self.name}:{self.version}"
 
 
-@dataclass
-class Decision:
-    """The answer for one joint step: one action per agent, in agent order."""
-
-    actions: list[np.ndarray | int]
-    predicted_returns: list[float]
-    latency_ms: list[float]
-    """Per agent: from asking to getting its action, milliseconds."""
-
-
-def _action(value: Any) -> np.ndarray | int:
-    """A planned action as the environment takes it: an (act_dim,) float32 vector, or a discrete index."""
-    if isinstance(value, int | np.integer):
-        return int(value)
-    return np.asarray(value, dtype=np.float32)
-
-
 class Transport(ABC):
-    """One way to get plans. Open, then per episode: ``begin_episode``, ``act`` per step, ``end_episode``."""
+    """One way to get plans. Open, then per episode: ``begin_episode``, ``act`` per step, ``end_episode``.
+
+    A ``batched`` transport (the in-process one) also answers ``act_many``: step t of several episodes in one
+    call, so the evaluation plays its episodes in lockstep.
+    """
 
     name: str = ""
     info: ModelInfo
+    batched: bool = False
 
     def __init__(self, model: str, planner: Mapping[str, Any] | None = None) -> None:
         self.model = model
@@ -88,6 +73,10 @@ class Transport(ABC):
         A joint transport sends the whole states; a streaming one sends each agent only its own current
         observation, the reward after the previous step and its legal mask (the server keeps the history).
         """
+
+    def act_many(self, t: int, sessions: list[int], teams: list[list[AgentState]]) -> list[Decision]:
+        """Step ``t`` of several episodes at once (``batched`` transports only)."""
+        raise NotImplementedError(f"the {self.name} transport plans one episode at a time")
 
     def end_episode(self) -> None:  # noqa: B027 (only the streaming transport has per-episode state)
         """Finish the episode (streams close their sessions)."""
@@ -140,15 +129,14 @@ class LocalTransport(Transport):
         self.info = ModelInfo(version.name, version.version, cfg.n_agents, cfg.context_len, cfg.horizon,
                               loaded.env_spec.discrete)
 
+    batched = True
+
+    def act_many(self, t: int, sessions: list[int], teams: list[list[AgentState]]) -> list[Decision]:
+        """Step ``t`` of the episodes with these session seeds, one planner call for every team."""
+        return planner_act(self.planner_impl, self.config)(t, sessions, teams)
+
     def act(self, t: int, agents: list[AgentState]) -> Decision:
-        start = time.perf_counter()
-        plan = self.planner_impl.plan([agents], self.config, seeds=[step_seed(self.session_seed, t)])[0]
-        ms = (time.perf_counter() - start) * 1e3
-        return Decision(
-            [_action(a.action) for a in plan.agents],
-            [float(a.predicted_return) for a in plan.agents],
-            [ms] * len(plan.agents),
-        )
+        return self.act_many(t, [self.session_seed], [agents])[0]
 
 
 # ------------------------------------------------------------------------------------------ remote
@@ -224,7 +212,7 @@ class _JointRemote(Transport):
             raise ComatError(f"the server planned with {got['name']}:{got['version']}, not the pinned {self.info.ref}")
         plans = sorted(response["agents"], key=lambda a: int(a["agent"]))
         return Decision(
-            [_action(a["action"]) for a in plans],
+            [as_action(a["action"]) for a in plans],
             [float(a["predicted_return"]) for a in plans],
             [ms] * len(plans),
         )
@@ -343,7 +331,7 @@ class GrpcStreamTransport(Transport):
             if reply is None or int(reply["t"]) != t:
                 raise ComatError(f"a stream answered step {None if reply is None else reply['t']}, expected {t}")
         return Decision(
-            [_action(r["action"]) for r, _, _ in replies if r is not None],
+            [as_action(r["action"]) for r, _, _ in replies if r is not None],
             [float(r["predicted_return"]) for r, _, _ in replies if r is not None],
             [ms for _, ms, _ in replies],
         )

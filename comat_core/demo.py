@@ -30,9 +30,9 @@ def run(args: argparse.Namespace) -> int:
     from comat_core.config import ModelConfig, TrainConfig
     from comat_core.data.build import build_dataset
     from comat_core.envs import make_env
+    from comat_core.episode import run_planned_episode
     from comat_core.planner import Planner, PlannerConfig
     from comat_core.registry import open_registry
-    from comat_core.rollout import run_planned_episode
     from comat_core.train import train
 
     work = args.workdir or Path(tempfile.mkdtemp(prefix="comat-demo-"))
@@ -50,8 +50,8 @@ def run(args: argparse.Namespace) -> int:
     episode = run_planned_episode(env, Planner(loaded), PlannerConfig(beam_width=args.beam_width, seed=0), seed=1,
                                   max_steps=args.eval_steps)
     behaviour = dataset.rewards[: args.eval_steps].sum()
-    median_ms = sorted(episode.plan_ms)[len(episode.plan_ms) // 2]
-    print(json.dumps({"model": version.ref, "steps": episode.steps, "return": round(episode.episode_return, 2),
+    median_ms = sorted(episode.step_ms)[len(episode.step_ms) // 2]
+    print(json.dumps({"model": version.ref, "steps": episode.length, "return": round(episode.episode_return, 2),
                       "behaviour_return_same_steps": round(float(behaviour), 2),
                       "median_plan_ms": round(median_ms, 1), "wall_s": round(time.perf_counter() - t0, 1)}))
     return 0

@@ -25,9 +25,10 @@ import torch
 from comat_core import kernels
 from comat_core.artifact import LoadedModel
 from comat_core.config import _DictMixin
+from comat_core.episode import AgentState
 from comat_core.errors import InvalidRequest
 from comat_core.model import COMAT, ContextKV, KVCache
-from comat_core.request import AgentState, encode_rows
+from comat_core.request import encode_rows
 from comat_core.sampling import expectation, sample
 from comat_core.steppers import CachedStepper, KernelStepper, NaiveStepper, Workspace, supports
 

@@ -29,25 +29,13 @@ from typing import Any, cast
 import numpy as np
 
 from comat_core.artifact import LoadedModel
+from comat_core.episode import SEED_LIMIT, AgentState
 from comat_core.errors import DeadlineExceeded, InvalidRequest, QueueFull
 from comat_core.planner import AgentPlan, Planner, PlannerConfig
 from comat_core.registry import ModelVersion, Registry
-from comat_core.request import AgentState, validate_agents
+from comat_core.request import validate_agents
 
 log = logging.getLogger(__name__)
-
-SEED_LIMIT = 2**62
-"""Seeds are integers in ``[0, SEED_LIMIT)``."""
-
-
-def step_seed(seed: int, t: int) -> int:
-    """The seed of step ``t`` of an episode whose session seed is ``seed``.
-
-    A pure function of both, so an episode planned step by step over per-agent streams draws the same actions
-    as one planned with joint requests seeded ``step_seed(seed, t)``. The result is in ``[0, 2**62)``.
-    """
-    return (seed * 1_000_003 + t) % SEED_LIMIT
-
 
 @dataclass(frozen=True)
 class ServiceConfig:

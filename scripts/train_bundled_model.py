@@ -47,10 +47,10 @@ def main(argv: list[str] | None = None) -> int:
     from comat_core.data.build import build_dataset, mean_action_return
     from comat_core.data.dataset import MultiAgentDataset
     from comat_core.envs import make_env
+    from comat_core.episode import run_planned_episodes
     from comat_core.manifest import MANIFEST_FILE, WEIGHTS_FILE
     from comat_core.planner import Planner, PlannerConfig
     from comat_core.recipes import RECIPES
-    from comat_core.rollout import run_planned_episodes
     from comat_core.train import train
 
     torch.set_num_threads(args.threads)

@@ -9,8 +9,8 @@ import torch
 
 from comat_core.artifact import LoadedModel
 from comat_core.config import EnvSpec, ModelConfig
+from comat_core.episode import AgentState
 from comat_core.model import COMAT
-from comat_core.request import AgentState
 from comat_core.tokenizer import Tokenizer
 
 

@@ -21,8 +21,8 @@ from helpers import tiny_config, tiny_model
 
 from comat_core.artifact import save_artifact
 from comat_core.config import EnvSpec, ModelConfig
+from comat_core.episode import AgentState
 from comat_core.registry import ModelVersion, Registry
-from comat_core.request import AgentState
 from comat_core.tokenizer import Tokenizer
 
 

@@ -14,18 +14,17 @@ import pytest
 from client.evaluate import evaluate, latency_summary, main
 from client.transports import LocalTransport, open_transport, resolve_remote
 from comat_core.config import ModelConfig, TrainConfig
+from comat_core.episode import AgentHistory, step_seed
 from comat_core.errors import ComatError, InvalidRequest, ModelNotFound
 from comat_core.planner import Planner, PlannerConfig
-from comat_core.planning import step_seed
 from comat_core.registry import open_registry
-from comat_core.rollout import AgentHistory
 
 pytestmark = pytest.mark.mujoco
 
 RESULT_FIELDS = {
     "env", "model", "transport", "planner", "planner_resolved", "planner_seed", "max_steps", "episode_limit",
     "episodes", "n_episodes", "return_mean", "return_std", "normalized_mean", "normalized_std", "normalization",
-    "win_rate", "latency_ms", "wall_s",
+    "win_rate", "latency_ms", "wall_s", "lockstep",
 }
 EPISODE_FIELDS = {"seed", "session_seed", "return", "length", "capped", "normalized_score", "win"}
 
@@ -91,6 +90,19 @@ def test_the_same_seeds_give_the_same_returns(model: str) -> None:
     first = returns()
     assert returns() == first
     assert first[0] != first[1]  # different environment seeds are different episodes
+
+
+@pytest.mark.parametrize("planner", [PLANNER, {"mode": "greedy"}], ids=["beam", "greedy"])
+def test_lockstep_episodes_play_as_they_do_one_after_the_other(model: str, planner: dict[str, object]) -> None:
+    """--local plays its episodes side by side, one planner call per step, with the sequential returns."""
+    seeds = [3, 4, 5]
+    with LocalTransport(model, planner) as transport:
+        alone = evaluate(transport, "2-halfcheetah", seeds, max_steps=6, progress=False, batch=1)
+        together = evaluate(transport, "2-halfcheetah", seeds, max_steps=6, progress=False)
+        pairs = evaluate(transport, "2-halfcheetah", seeds, max_steps=6, progress=False, batch=2)
+    assert (alone["lockstep"], together["lockstep"], pairs["lockstep"]) == (1, 3, 2)
+    assert together["episodes"] == alone["episodes"] == pairs["episodes"]
+    assert len({e["return"] for e in alone["episodes"]}) == 3
 
 
 def test_step_t_is_planned_with_step_seed_of_the_episode(model: str) -> None:

@@ -26,10 +26,10 @@ from servers import make_agents, publish_tiny, rest_server
 
 from client.grpc import PlannerGrpcClient
 from client.http import PlannerHttpClient
+from comat_core.episode import AgentState, step_seed
 from comat_core.errors import DeadlineExceeded, InvalidRequest, ModelNotFound, QueueFull
-from comat_core.planning import PlanningService, ServiceConfig, step_seed
+from comat_core.planning import PlanningService, ServiceConfig
 from comat_core.registry import Registry, open_registry
-from comat_core.request import AgentState
 from service.grpc import convert
 from service.grpc._gen import planner_pb2 as pb
 from service.grpc._gen import planner_pb2_grpc as pb_grpc

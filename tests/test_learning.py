@@ -13,10 +13,10 @@ from comat_core.config import ModelConfig, TrainConfig
 from comat_core.data.build import build_dataset
 from comat_core.data.dataset import MultiAgentDataset
 from comat_core.envs import make_env
+from comat_core.episode import run_planned_episode
 from comat_core.errors import ArtifactError
 from comat_core.model.bc_mlp import BCConfig, BCPolicy, train_bc_mlp
 from comat_core.planner import Planner, PlannerConfig
-from comat_core.rollout import run_planned_episode
 
 SEEDS = (10_000, 10_001)
 STEPS = 100
@@ -72,7 +72,7 @@ def test_bc_mlp_beats_random_actions_and_round_trips(tmp_path: Path, medium: Mul
                          ids=["greedy", "beam"])
 def test_episodes_in_lockstep_play_as_they_do_alone(config: PlannerConfig) -> None:
     from comat_core.bundled import bundled_model_dir
-    from comat_core.rollout import run_planned_episodes
+    from comat_core.episode import run_planned_episodes
 
     with bundled_model_dir() as path:
         assert path is not None
@@ -81,7 +81,7 @@ def test_episodes_in_lockstep_play_as_they_do_alone(config: PlannerConfig) -> No
     alone = [run_planned_episode(make_env("2-halfcheetah"), planner, config, s, 30) for s in seeds]
     together = run_planned_episodes([make_env("2-halfcheetah") for _ in seeds], planner, config, seeds, 30)
     assert [r.episode_return for r in together] == [r.episode_return for r in alone]
-    assert [r.steps for r in together] == [30, 30, 30]
+    assert [r.length for r in together] == [30, 30, 30]
 
 
 def test_cli_trains_a_bc_mlp_that_comat_eval_plays(tmp_path: Path, medium: MultiAgentDataset,

@@ -8,9 +8,9 @@ from helpers import agent_states, plan_results, planner_model
 from hypothesis import given
 from hypothesis import strategies as st
 
+from comat_core.episode import AgentState
 from comat_core.errors import InvalidRequest
 from comat_core.planner import Planner, PlannerConfig
-from comat_core.request import AgentState
 
 
 def make_planner(n_agents: int = 2, discrete: bool = False, context: str = "attention", seed: int = 0) -> Planner:

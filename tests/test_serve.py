@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from client.http import PlannerHttpClient
-from comat_core.request import AgentState
+from comat_core.episode import AgentState
 
 REPO = Path(__file__).resolve().parents[1]
 

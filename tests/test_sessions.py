@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 from servers import publish_tiny
 
+from comat_core.episode import AgentState, step_seed
 from comat_core.errors import DeadlineExceeded, InvalidRequest, ModelNotFound
-from comat_core.planning import PlanningService, ServiceConfig, step_seed
+from comat_core.planning import PlanningService, ServiceConfig
 from comat_core.registry import open_registry
-from comat_core.request import AgentState
 from service.grpc.sessions import Session, SessionAborted, SessionManager, SessionsFull
 from service.grpc.steps import OpenSpec, SessionModel, StepInput, check_step
 

@@ -30,9 +30,9 @@ from torch import nn
 
 from comat_core.config import EnvSpec, _DictMixin
 from comat_core.data.dataset import MultiAgentDataset
+from comat_core.episode import AgentState
 from comat_core.errors import ArtifactError
 from comat_core.planner import AgentPlan, JointPlan, PlannerConfig
-from comat_core.request import AgentState
 
 FORMAT = "comat.bc_mlp/1"
 WEIGHTS = "bc_mlp.safetensors"

@@ -13,11 +13,11 @@ from typing import Any
 import numpy as np
 
 from comat_core.artifact import LoadedModel
+from comat_core.episode import AgentState
 from comat_core.errors import InvalidRequest
 from comat_core.planner import AgentPlan
 from comat_core.planning import PlanResult
 from comat_core.registry import ModelSummary, ModelVersion
-from comat_core.request import AgentState
 from service.grpc._gen import planner_pb2 as pb
 from service.grpc.steps import OpenSpec, StepInput, StepOutput
 

@@ -32,10 +32,10 @@ from typing import Any, Protocol
 import numpy as np
 
 from comat_core.artifact import LoadedModel
+from comat_core.episode import AgentState, step_seed
 from comat_core.errors import ComatError, DeadlineExceeded, InvalidRequest, QueueFull
-from comat_core.planning import PlanResult, ServiceConfig, planner_config, step_seed
+from comat_core.planning import PlanResult, ServiceConfig, planner_config
 from comat_core.registry import ModelVersion
-from comat_core.request import AgentState
 from service.grpc.steps import OpenSpec, SessionModel, StepInput, StepOutput, check_step
 
 MAX_SESSION_ID = 128

@@ -7,8 +7,8 @@ from typing import Annotated, Any
 import numpy as np
 from fastapi import APIRouter, Depends, Request
 
+from comat_core.episode import AgentState
 from comat_core.planning import PlanningService, PlanResult
-from comat_core.request import AgentState
 from service.rest.deps import AppOptions, get_options, get_service
 from service.rest.schemas import AgentIn, ErrorOut, PlanRequest, PlanResponse
 
