@@ -107,10 +107,11 @@ class LocalTransport(Transport):
     def __init__(self, model: str, planner: Mapping[str, Any] | None = None, registry: Any = None,
                  device: str = "cpu") -> None:
         super().__init__(model, planner)
+        from comat_core.bundled import BUNDLED_NAME, publish_bundled
         from comat_core.model.bc_mlp import BCPolicy, is_bc_mlp
         from comat_core.planner import Planner, PlannerConfig
         from comat_core.planning import planner_config
-        from comat_core.registry import open_registry
+        from comat_core.registry import open_registry, parse_ref
 
         self.planner_impl: Planner | BCPolicy
         if is_bc_mlp(model):
@@ -121,6 +122,8 @@ class LocalTransport(Transport):
             return
 
         registry = registry if registry is not None else open_registry()
+        if parse_ref(model).name == BUNDLED_NAME:  # a fresh machine plans with the shipped model, as the server does
+            publish_bundled(registry, only_if_empty=False)
         version = registry.resolve(model)
         loaded = registry.load(version.ref, device=device)
         self.config = planner_config(self.planner, loaded)  # the same resolution of overrides as the server's

@@ -366,11 +366,20 @@ class _Part:
         )
 
     def run(self, index: torch.Tensor | None) -> _Found:
+        groups = self.prefix.shape[0] if index is None else index.numel()
+        pad = -groups % _MIN_ROWS if self.config.mode == "greedy" else 0
+        if pad:  # greedy runs one row per group: repeat the first group up to a multiple of _MIN_ROWS rows
+            index = torch.arange(groups, device=self.prefix.device) if index is None else index
+            index = torch.cat([index, index[:1].expand(pad)])
         part = self if index is None else self.select(index)
         search = _Search(part.model, part.centers, part.prefix, part.agent, part.step_valid, (part.emb, part.cache),
                          part.ctx, part.legal, part.config, part.uniforms,
                          part.workspace() if part.workspace is not None else None)
-        return search.run()
+        found = search.run()
+        if not pad:
+            return found
+        actions, values, returns, traj = found
+        return actions[:groups], values[:groups], returns[:groups], traj[:groups] if traj is not None else None
 
 
 class _Search:
@@ -396,10 +405,10 @@ class _Search:
         self.cfg = model.config
         self.groups, self.t0 = prefix.shape
         greedy = config.mode == "greedy"
-        # Greedy rows are all alike; each group runs _MIN_ROWS copies: over fewer rows a CPU product's rounding
-        # can change with the row count (and the native step's with the rows per group), and a plan must not
-        # depend on what shares its batch.
-        self.width = _MIN_ROWS if greedy else config.beam_width
+        # Greedy runs one row per group, over a multiple of _MIN_ROWS rows in all (_Part.run pads the groups):
+        # over fewer rows a CPU product's rounding can change with the row count, and a plan must not depend on
+        # what shares its batch.
+        self.width = 1 if greedy else config.beam_width
         self.expand_by = 1 if greedy else config.n_expand
         self.n_steps = 1 if greedy else config.horizon + 1
         max_new = self.n_steps * self.cfg.transition_dim - self.cfg.obs_dim
