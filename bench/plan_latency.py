@@ -39,6 +39,7 @@ from comat_core import kernels
 from comat_core.artifact import LoadedModel
 from comat_core.config import EnvSpec, ModelConfig
 from comat_core.episode import AgentState
+from comat_core.hardware import cpu_bf16, cpu_info, describe, resolve_precision
 from comat_core.model import COMAT
 from comat_core.planner import Planner, PlannerConfig
 from comat_core.tokenizer import Tokenizer
@@ -104,8 +105,12 @@ def main() -> None:
     p.add_argument("--shapes", nargs="+", default=list(SHAPES), choices=list(SHAPES))
     p.add_argument("--out", type=Path, default=Path("bench/results/plan_latency.json"))
     args = p.parse_args()
+    print(describe(), flush=True)  # the CPU and the flags that decide what precision="auto" plans in
     results: dict[str, object] = {
         "machine": platform.processor() or platform.machine(),
+        "cpu": cpu_info()[0],
+        "bf16_flags": cpu_bf16(),
+        "auto_precision": resolve_precision("auto"),
         "cpus": os.cpu_count(),
         "torch": torch.__version__,
         "kernels": kernels.status(),

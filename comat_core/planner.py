@@ -27,6 +27,7 @@ from comat_core.artifact import LoadedModel
 from comat_core.config import _DictMixin
 from comat_core.episode import AgentState
 from comat_core.errors import InvalidRequest
+from comat_core.hardware import resolve_precision
 from comat_core.model import COMAT, ContextKV, KVCache
 from comat_core.request import encode_rows
 from comat_core.sampling import expectation, sample
@@ -80,7 +81,8 @@ class PlannerConfig(_DictMixin):
     discount: float = 1.0
     mode: Mode = "beam"
     """'beam' (cached search), 'greedy' (COMAT-BC: no search) or 'naive' (full recomputation, reference)."""
-    precision: Literal["fp32", "bf16"] = "fp32"
+    precision: Literal["auto", "fp32", "bf16"] = "auto"
+    """'auto': bf16 on a GPU or a CPU with AMX / AVX-512 BF16, fp32 elsewhere (:mod:`comat_core.hardware`)."""
     decoding: Decoding = "expectation"
     """How a continuous action token becomes the value the agent acts with. 'expectation': each action
     dimension is the expected value of its predicted distribution over the bins (given the earlier dimensions
@@ -101,8 +103,8 @@ class PlannerConfig(_DictMixin):
             raise ValueError(f"discount must be in (0, 1], got {self.discount}")
         if self.mode not in ("beam", "greedy", "naive"):
             raise ValueError(f"mode must be 'beam', 'greedy' or 'naive', got {self.mode!r}")
-        if self.precision not in ("fp32", "bf16"):
-            raise ValueError(f"precision must be 'fp32' or 'bf16', got {self.precision!r}")
+        if self.precision not in ("auto", "fp32", "bf16"):
+            raise ValueError(f"precision must be 'auto', 'fp32' or 'bf16', got {self.precision!r}")
         if self.decoding not in ("expectation", "bin"):
             raise ValueError(f"decoding must be 'expectation' or 'bin', got {self.decoding!r}")
 
@@ -170,8 +172,12 @@ class Planner:
         """T_p: how many of an agent's last steps a plan reads."""
         return self.model.config.context_len
 
+    def resolve_precision(self, precision: str) -> Literal["fp32", "bf16"]:
+        """The precision a plan with ``precision`` runs in on this planner's device ('auto' resolved)."""
+        return resolve_precision(precision, self.device)
+
     def _model(self, precision: str) -> COMAT:
-        if precision == "fp32":
+        if self.resolve_precision(precision) == "fp32":
             return self.model
         if self._bf16 is None:
             self._bf16 = copy.deepcopy(self.model).to(torch.bfloat16).eval()

@@ -51,7 +51,8 @@ def test_disabled_kernels_fall_back_to_torch(fresh_kernels, monkeypatch: pytest.
     assert not Planner(loaded).native
     with pytest.raises(RuntimeError, match="native kernels requested"):
         Planner(loaded, native=True)
-    plans = Planner(loaded).plan([agent_states(loaded.model.config, 2)], PlannerConfig(beam_width=4, horizon=1, seed=0))
+    cfg = PlannerConfig(precision="fp32", beam_width=4, horizon=1, seed=0)
+    plans = Planner(loaded).plan([agent_states(loaded.model.config, 2)], cfg)
     assert len(plans[0].agents) == 2
 
 
@@ -175,7 +176,8 @@ def test_native_search_equals_torch_and_naive(n_agents, discrete, context, beam_
     cfg_m = loaded.model.config
     requests = [agent_states(cfg_m, 3, seed=1), agent_states(cfg_m, 1, seed=2)]  # one with a short history
     for decoding in ("bin", "expectation"):
-        cfg = PlannerConfig(beam_width=beam_width, horizon=horizon, seed=7, decoding=decoding)  # type: ignore[arg-type]
+        cfg = PlannerConfig(precision="fp32", beam_width=beam_width, horizon=horizon, seed=7,
+                            decoding=decoding)  # type: ignore[arg-type]
         got = plan_results(native.plan(requests, cfg))
         for other in (torch_only.plan(requests, cfg), torch_only.plan(requests, cfg.replace(mode="naive"))):
             want = plan_results(other)
@@ -225,7 +227,7 @@ def test_native_steps_give_the_torch_steppers_logits(precision: str) -> None:
 def test_native_plans_do_not_depend_on_workers_or_batch() -> None:
     loaded = _loaded(3)
     one, two = Planner(loaded, native=True), Planner(loaded, native=True, workers=2)
-    cfg = PlannerConfig(beam_width=16, horizon=1, seed=3)
+    cfg = PlannerConfig(precision="fp32", beam_width=16, horizon=1, seed=3)
     agents = agent_states(loaded.model.config, 3, seed=5)
     alone = plan_results(one.plan([agents], cfg))
     crowd = plan_results(one.plan([agent_states(loaded.model.config, 2, seed=9), agents], cfg))
@@ -247,7 +249,7 @@ def test_bundled_model_plans_the_same_natively() -> None:
     assert supports(loaded.model)
     cfg = loaded.model.config
     agents = agent_states(cfg, cfg.context_len, seed=4)
-    plan_cfg = PlannerConfig(beam_width=16, horizon=1, seed=11, decoding="bin")
+    plan_cfg = PlannerConfig(precision="fp32", beam_width=16, horizon=1, seed=11, decoding="bin")
     native = plan_results(Planner(loaded, native=True).plan([agents], plan_cfg))
     reference = plan_results(Planner(loaded, native=False).plan([agents], plan_cfg))
     np.testing.assert_array_equal(native[0], reference[0])
@@ -260,7 +262,7 @@ def test_native_search_with_a_vocabulary_wider_than_the_mlp() -> None:
     loaded = _loaded(2, n_embd=16, n_head=1, n_bins=80, n_layer=1)
     assert loaded.model.config.vocab_size > 4 * loaded.model.config.n_embd
     requests = [agent_states(loaded.model.config, 3, seed=4)]
-    cfg = PlannerConfig(beam_width=16, horizon=1, seed=2, decoding="bin")
+    cfg = PlannerConfig(precision="fp32", beam_width=16, horizon=1, seed=2, decoding="bin")
     native = plan_results(Planner(loaded, native=True).plan(requests, cfg))
     reference = plan_results(Planner(loaded, native=False).plan(requests, cfg))
     np.testing.assert_array_equal(native[0], reference[0])
@@ -273,7 +275,7 @@ def test_native_greedy_mode_equals_torch(discrete: bool) -> None:
     """COMAT-BC (argmax actions, one row per agent) through the native stepper."""
     loaded = _loaded(3, discrete)
     requests = [agent_states(loaded.model.config, 3, seed=6), agent_states(loaded.model.config, 2, seed=8)]
-    cfg = PlannerConfig(mode="greedy")
+    cfg = PlannerConfig(precision="fp32", mode="greedy")
     native = plan_results(Planner(loaded, native=True).plan(requests, cfg))
     reference = plan_results(Planner(loaded, native=False).plan(requests, cfg))
     np.testing.assert_array_equal(native[0], reference[0])

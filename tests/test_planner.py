@@ -30,7 +30,7 @@ def test_cached_search_equals_naive(n_agents: int, discrete: bool, beam_width: i
     results = {}
     for mode in ("beam", "naive"):
         for decoding in ("bin", "expectation"):
-            cfg = PlannerConfig(beam_width=beam_width, horizon=horizon, seed=7, mode=mode,  # type: ignore[arg-type]
+            cfg = PlannerConfig(precision="fp32", beam_width=beam_width, horizon=horizon, seed=7, mode=mode,  # type: ignore[arg-type]
                                 decoding=decoding)  # type: ignore[arg-type]
             results[mode, decoding] = plan_results(planner.plan(requests, cfg))
     # The chosen tokens are the same bit for bit; the expected values they decode to, up to float rounding.
@@ -167,6 +167,21 @@ def test_bf16_plans_are_finite() -> None:
     planner = make_planner(2)
     plan = planner.plan([make_agents(planner, 3)], PlannerConfig(beam_width=4, horizon=1, seed=0, precision="bf16"))
     assert all(np.isfinite(a.predicted_return) for a in plan[0].agents)
+
+
+def test_auto_precision_plans_as_the_precision_the_machine_picks(monkeypatch: pytest.MonkeyPatch) -> None:
+    """'auto' (the default) is bf16 only with bf16 hardware: the same plans as asking for that precision."""
+    from comat_core import hardware
+
+    planner = make_planner(2)
+    requests = [make_agents(planner, 3)]
+    assert PlannerConfig().precision == "auto"
+    for flags, want in ((frozenset({"avx512f"}), "fp32"), (frozenset({"avx512f", "amx_bf16"}), "bf16")):
+        monkeypatch.setattr(hardware, "cpu_info", lambda flags=flags: ("test cpu", flags))
+        assert planner.resolve_precision("auto") == want
+        auto = plan_results(planner.plan(requests, PlannerConfig(beam_width=4, horizon=1, seed=5)))
+        pinned = plan_results(planner.plan(requests, PlannerConfig(beam_width=4, horizon=1, seed=5, precision=want)))
+        assert all(np.array_equal(a, b) for a, b in zip(auto, pinned, strict=True))
 
 
 @pytest.mark.parametrize(

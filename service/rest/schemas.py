@@ -42,7 +42,7 @@ class PlannerIn(_Strict):
     cdf_act: FiniteFloat | None = None
     discount: FiniteFloat | None = None
     mode: Literal["beam", "greedy", "naive"] | None = None
-    precision: Literal["fp32", "bf16"] | None = None
+    precision: Literal["auto", "fp32", "bf16"] | None = None
     decoding: Literal["expectation", "bin"] | None = Field(
         default=None, description="continuous actions as the expectation over their bins (default) or a bin centre"
     )
