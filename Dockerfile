@@ -16,6 +16,7 @@ WORKDIR /app
 RUN pip install --no-cache-dir torch==2.13.0 --index-url https://download.pytorch.org/whl/cpu
 
 COPY pyproject.toml README.md ./
+COPY comat_wire ./comat_wire
 COPY comat_core ./comat_core
 COPY service ./service
 COPY client ./client

@@ -15,11 +15,11 @@ from typing import Any
 import grpc
 import numpy as np
 
-from comat_core.episode import AgentState
-from service.grpc import convert
-from service.grpc._gen import planner_pb2 as pb
-from service.grpc._gen import planner_pb2_grpc as pb_grpc
-from service.grpc.errors import error_from_rpc
+from comat_wire.agents import AgentState
+from comat_wire.grpc import messages as convert
+from comat_wire.grpc._gen import planner_pb2 as pb
+from comat_wire.grpc._gen import planner_pb2_grpc as pb_grpc
+from comat_wire.grpc.status import error_from_rpc
 
 
 class AgentStream:

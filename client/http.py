@@ -4,8 +4,10 @@
         plan = client.plan("halfcheetah-medium@default", agents, planner={"beam_width": 16, "seed": 0})
         actions = [a["action"] for a in plan["agents"]]
 
-Statuses map back to :mod:`comat_core.errors`: 404 ModelNotFound, 413 and 422 InvalidRequest (with its
-``field``), 429 QueueFull, 504 DeadlineExceeded; anything else unexpected is a ComatError.
+Refusals raise the error the body's code names, from the one table of :mod:`comat_wire.errors` (404
+ModelNotFound, 422 InvalidRequest with its ``field``, 429 QueueFull, 503 ServiceClosed, 504 DeadlineExceeded,
+...); 400 and 413 are InvalidRequest too, anything else unexpected a ComatError. It loads neither torch nor
+MuJoCo (the client-only install of ``docs/service.md``).
 """
 
 from __future__ import annotations
@@ -14,69 +16,23 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 import httpx
-import numpy as np
 
-from comat_core.episode import AgentState
-from comat_core.errors import ComatError, DeadlineExceeded, InvalidRequest, ModelNotFound, QueueFull
-
-
-def agent_json(agent: AgentState) -> dict[str, Any]:
-    """One AgentState as the REST request's agent object."""
-    return {
-        "observation": np.asarray(agent.observation, np.float64).tolist(),
-        "history": {
-            "observations": np.asarray(agent.history_observations, np.float64).tolist(),
-            "actions": np.asarray(agent.history_actions).tolist(),
-            "rewards": np.asarray(agent.history_rewards, np.float64).tolist(),
-        },
-        "legal": None if agent.legal is None else np.asarray(agent.legal, bool).tolist(),
-    }
-
-
-def plan_body(
-    model: str,
-    agents: Sequence[AgentState],
-    planner: Mapping[str, Any] | None = None,
-    plan_agents: Sequence[int] | None = None,
-    deadline_ms: float | None = None,
-) -> dict[str, Any]:
-    """The JSON body of ``POST /v1/plan``."""
-    body: dict[str, Any] = {"model": model, "agents": [agent_json(a) for a in agents]}
-    if planner:
-        body["planner"] = dict(planner)
-    if plan_agents is not None:
-        body["plan_agents"] = list(plan_agents)
-    if deadline_ms is not None:
-        body["deadline_ms"] = deadline_ms
-    return body
+from comat_wire.agents import AgentState
+from comat_wire.rest import error_of, plan_body
 
 
 def raise_for_error(response: httpx.Response) -> None:
-    """Raise the comat error a non-2xx response stands for."""
-    if response.is_success:
-        return
-    try:
-        err = response.json().get("error", {})
-    except ValueError:
-        err = {}
-    message = err.get("message") or f"HTTP {response.status_code}: {response.text[:200]}"
-    status = response.status_code
-    if status == 404:
-        raise ModelNotFound(message)
-    if status in (413, 422):
-        raise InvalidRequest(message, err.get("field"))
-    if status == 429:
-        raise QueueFull(message)
-    if status == 504:
-        raise DeadlineExceeded(message)
-    raise ComatError(f"HTTP {status}: {message}")
+    """Raise the comat error a non-2xx response stands for (:func:`comat_wire.rest.error_of`)."""
+    if not response.is_success:
+        raise error_of(response.status_code, response.content)
 
 
 class PlannerHttpClient:
-    """Blocking client; one connection pool, reused across calls."""
+    """Blocking client; one connection pool, reused across calls. ``token``: the server's ``--api-token``."""
 
-    def __init__(self, base_url: str, timeout: float = 30.0) -> None:
-        self._http = httpx.Client(base_url=base_url.rstrip("/"), timeout=timeout)
+    def __init__(self, base_url: str, timeout: float = 30.0, token: str | None = None) -> None:
+        headers = {"Authorization": f"Bearer {token}"} if token else None
+        self._http = httpx.Client(base_url=base_url.rstrip("/"), timeout=timeout, headers=headers)
 
     def plan(
         self,
@@ -102,9 +58,14 @@ class PlannerHttpClient:
         """One version, with its env spec and model config."""
         return self._json("GET", f"/v1/models/{name}/versions/{version}")
 
-    def set_alias(self, name: str, alias: str, version: int) -> dict[str, Any]:
-        """Point ``name@alias`` at ``version``."""
-        return self._json("PUT", f"/v1/models/{name}/aliases/{alias}", {"version": version})
+    def set_alias(self, name: str, alias: str, version: int, admin_token: str | None = None) -> dict[str, Any]:
+        """Point ``name@alias`` at ``version`` (the server must have an admin token, sent here or as ``token``)."""
+        headers = {"Authorization": f"Bearer {admin_token}"} if admin_token else None
+        response = self._http.request("PUT", f"/v1/models/{name}/aliases/{alias}", json={"version": version},
+                                      headers=headers)
+        raise_for_error(response)
+        data: dict[str, Any] = response.json()
+        return data
 
     def ready(self) -> bool:
         """Whether ``/readyz`` says the server can plan with its default model."""
@@ -132,9 +93,12 @@ class PlannerHttpClient:
 class AsyncPlannerHttpClient:
     """The same over ``httpx.AsyncClient``, for many concurrent requests from one event loop."""
 
-    def __init__(self, base_url: str, timeout: float = 30.0, max_connections: int = 256) -> None:
+    def __init__(self, base_url: str, timeout: float = 30.0, max_connections: int = 256,
+                 token: str | None = None) -> None:
         limits = httpx.Limits(max_connections=max_connections, max_keepalive_connections=max_connections)
-        self._http = httpx.AsyncClient(base_url=base_url.rstrip("/"), timeout=timeout, limits=limits)
+        headers = {"Authorization": f"Bearer {token}"} if token else None
+        self._http = httpx.AsyncClient(base_url=base_url.rstrip("/"), timeout=timeout, limits=limits,
+                                       headers=headers)
 
     async def plan(
         self,

@@ -23,6 +23,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from comat_core.envs.base import MultiAgentEnv
+from comat_wire.agents import AgentState
 
 if TYPE_CHECKING:
     from comat_core.planner import PlannerConfig
@@ -38,31 +39,6 @@ def step_seed(seed: int, t: int) -> int:
     as one planned with joint requests seeded ``step_seed(seed, t)``. The result is in ``[0, 2**62)``.
     """
     return (seed * 1_000_003 + t) % SEED_LIMIT
-
-
-@dataclass
-class AgentState:
-    """One agent's view at plan time: its current observation and its own last h <= T_p steps."""
-
-    observation: np.ndarray
-    """(obs_dim,) float."""
-    history_observations: np.ndarray
-    """(h, obs_dim) float, oldest first."""
-    history_actions: np.ndarray
-    """(h, act_dim) float, or (h,) int for discrete actions."""
-    history_rewards: np.ndarray
-    """(h,) float, the team reward after each history step."""
-    legal: np.ndarray | None = None
-    """(n_actions,) bool for discrete actions: which actions may be taken now."""
-
-    @classmethod
-    def start(
-        cls, observation: np.ndarray, legal: np.ndarray | None = None, discrete: bool = False, act_dim: int = 1
-    ) -> AgentState:
-        """An episode's first step: no history yet."""
-        obs = np.asarray(observation, dtype=np.float32)
-        acts = np.zeros((0,), np.int64) if discrete else np.zeros((0, act_dim), np.float32)
-        return cls(obs, np.zeros((0, obs.shape[-1]), np.float32), acts, np.zeros((0,), np.float32), legal)
 
 
 class AgentHistory:

@@ -30,7 +30,7 @@ import numpy as np
 
 from comat_core.artifact import LoadedModel
 from comat_core.episode import SEED_LIMIT, AgentState
-from comat_core.errors import DeadlineExceeded, InvalidRequest, QueueFull
+from comat_core.errors import DeadlineExceeded, InvalidRequest, QueueFull, ServiceClosed
 from comat_core.planner import AgentPlan, Planner, PlannerConfig
 from comat_core.registry import ModelVersion, Registry
 from comat_core.request import validate_agents
@@ -52,10 +52,16 @@ class ServiceConfig:
     device: str = "cpu"
     max_agents: int = 64
     """Requests with more agents are refused (InvalidRequest, field ``agents``)."""
-    max_beam_width: int = 1024
+    max_beam_width: int = 256
     """Largest ``planner.beam_width`` a request may ask for (memory grows with it)."""
     max_n_expand: int = 16
     """Largest ``planner.n_expand`` a request may ask for."""
+    max_search_rows: int = 16384
+    """Largest ``beam_width * n_expand * planned agents`` of one request: the rows its search carries, which
+    bound its memory and its time per token."""
+    allow_naive: bool = True
+    """Whether ``planner.mode`` 'naive' (the full-recomputation reference) is accepted; ``comat-serve`` turns it
+    off unless ``--allow-naive``."""
     idle_worker_s: float = 300.0
     """A version's worker with nothing to do for this long is retired (it restarts on the next request)."""
     search_threads: int = 1
@@ -63,7 +69,8 @@ class ServiceConfig:
     depend on it."""
 
     def __post_init__(self) -> None:
-        for name in ("max_batch", "max_queue", "max_agents", "max_beam_width", "max_n_expand", "search_threads"):
+        for name in ("max_batch", "max_queue", "max_agents", "max_beam_width", "max_n_expand", "max_search_rows",
+                     "search_threads"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if not self.max_wait_ms >= 0:
@@ -92,10 +99,6 @@ class BatchReport:
     size: int
     plan_s: float
     ok: bool
-
-
-class ServiceClosed(QueueFull):
-    """The service is shutting down and takes no more requests."""
 
 
 _FIELD_TYPES: dict[str, tuple[type, ...]] = {
@@ -162,7 +165,19 @@ def planner_config(
     for key, limit in (("beam_width", config.max_beam_width), ("n_expand", config.max_n_expand)):
         if kwargs.get(key, 0) > limit:
             raise InvalidRequest(f"planner.{key}: at most {limit} on this server, got {kwargs[key]}", f"planner.{key}")
+    if kwargs.get("mode") == "naive" and not config.allow_naive:
+        raise InvalidRequest("planner.mode: 'naive' (the full-recomputation reference) is off on this server "
+                             "(comat-serve --allow-naive turns it on)", "planner.mode")
     return PlannerConfig(**kwargs)
+
+
+def check_search_size(cfg: PlannerConfig, n_planned: int, config: ServiceConfig) -> None:
+    """Refuse a request whose search would carry more than ``config.max_search_rows`` rows."""
+    rows = (1 if cfg.mode == "greedy" else cfg.beam_width * cfg.n_expand) * n_planned
+    if rows > config.max_search_rows:
+        raise InvalidRequest(
+            f"planner.beam_width: beam_width x n_expand x planned agents = {rows} rows, at most "
+            f"{config.max_search_rows} on this server", "planner.beam_width")
 
 
 def _check_only(only: Sequence[int] | None, n_agents: int) -> list[int] | None:
@@ -181,12 +196,19 @@ def _check_only(only: Sequence[int] | None, n_agents: int) -> list[int] | None:
     return sorted(picked)
 
 
+def _is_empty(values: Any) -> bool:
+    """Whether an array, or nested lists (perhaps ragged), hold no value."""
+    if isinstance(values, list | tuple):
+        return all(_is_empty(v) for v in values)
+    return bool(np.size(values) == 0)
+
+
 def _shape_empty_histories(agents: Sequence[AgentState], loaded: LoadedModel) -> list[AgentState]:
     """Give empty histories their model's shapes: JSON and protobuf cannot tell ``[]`` from ``[[]]``."""
     cfg = loaded.config
     out = []
     for st in agents:
-        if np.size(st.history_observations) == 0 and np.size(st.history_actions) == 0:
+        if _is_empty(st.history_observations) and _is_empty(st.history_actions):
             acts = np.zeros((0,), np.int64) if loaded.env_spec.discrete else np.zeros((0, cfg.act_dim), np.float32)
             st = AgentState(
                 st.observation,
@@ -418,12 +440,14 @@ class PlanningService:
         loaded = worker.loaded
         checked = validate_agents(loaded, _shape_empty_histories(agents, loaded))
         cfg = planner_config(planner, loaded, self.config)
+        picked = _check_only(only, loaded.config.n_agents)
+        check_search_size(cfg, len(picked) if picked is not None else len(checked), self.config)
         seed = cfg.seed if cfg.seed is not None else random.getrandbits(62)
         request = _Request(
             agents=checked,
             config=cfg.replace(seed=None),
             seed=seed,
-            only=_check_only(only, loaded.config.n_agents),
+            only=picked,
             deadline=deadline,
             submitted=submitted,
         )

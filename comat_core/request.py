@@ -35,6 +35,14 @@ def _array(value: object, field: str, shape: tuple[int, ...], dtype: type = np.f
     return arr
 
 
+def _steps(history: object) -> int:
+    """How many steps a history holds (-1 for a scalar); ragged nested lists count their rows."""
+    if isinstance(history, list | tuple):
+        return len(history)
+    shape = np.shape(history)  # type: ignore[call-overload]
+    return int(shape[0]) if len(shape) >= 1 else -1
+
+
 def validate_agents(loaded: LoadedModel, agents: list[AgentState]) -> list[AgentState]:
     """Check every agent's arrays against the model's env spec; raise :class:`InvalidRequest` naming the field.
 
@@ -47,7 +55,7 @@ def validate_agents(loaded: LoadedModel, agents: list[AgentState]) -> list[Agent
     for i, st in enumerate(agents):
         f = f"agents[{i}]"
         obs = _array(st.observation, f"{f}.observation", (cfg.obs_dim,))
-        h = int(np.shape(st.history_observations)[0]) if np.ndim(st.history_observations) >= 1 else -1
+        h = _steps(st.history_observations)
         if not 0 <= h <= cfg.context_len:
             raise InvalidRequest(
                 f"{f}.history: at most {cfg.context_len} steps (the model's context_len), got {h}", f"{f}.history"

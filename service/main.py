@@ -186,7 +186,8 @@ async def _start_http(service: PlanningService, settings: Settings) -> tuple[_Uv
     from service.rest import create_app
     from service.rest.deps import AppOptions
 
-    app = create_app(service, AppOptions(default_model=settings.default_model, max_body_bytes=settings.max_body_bytes))
+    app = create_app(service, AppOptions(default_model=settings.default_model, max_body_bytes=settings.max_body_bytes,
+                                         admin_token=settings.admin_token, api_token=settings.api_token))
     config = uvicorn.Config(
         app,
         host=settings.host,

@@ -44,8 +44,20 @@ class Settings(BaseSettings):
     max_queue: int = Field(256, ge=1, description="queued requests per model version before 429 / RESOURCE_EXHAUSTED")
     batching: bool = Field(True, description="gather concurrent requests into one planner call")
     max_agents: int = Field(64, ge=1, description="largest number of agents in one request")
+    max_beam_width: int = Field(256, ge=1, le=1024, description="largest planner.beam_width a request may ask for")
+    max_n_expand: int = Field(16, ge=1, le=64, description="largest planner.n_expand a request may ask for")
+    max_search_rows: int = Field(
+        16384, ge=1,
+        description="largest beam_width x n_expand x planned agents of one request (bounds its memory and time)",
+    )
+    allow_naive: bool = Field(False, description="accept planner.mode 'naive' (the full-recomputation reference, "
+                              "hundreds of times slower): off on a server unless asked for")
     session_idle_s: float = Field(60.0, gt=0, description="gRPC streaming sessions idle this long are dropped")
     max_body_bytes: int = Field(4 * 1024 * 1024, ge=1024, description="largest request body / gRPC message, bytes")
+    admin_token: str | None = Field(
+        None, description="bearer token of the write routes (PUT /v1/models/NAME/aliases/ALIAS); unset: writes "
+        "over the network are disabled (403)")
+    api_token: str | None = Field(None, description="bearer token of the plan and model routes (unset: open)")
     default_model: str = Field("halfcheetah-medium", description="model /readyz waits for and plans default to")
     port_file: Path | None = Field(None, description="once ready, write {event, http_port, grpc_port} JSON here")
     log_level: LogLevel = Field("info", description="log level of the JSON-line logs")
@@ -62,5 +74,9 @@ class Settings(BaseSettings):
             batching=self.batching,
             device=self.device,
             max_agents=self.max_agents,
+            max_beam_width=self.max_beam_width,
+            max_n_expand=self.max_n_expand,
+            max_search_rows=self.max_search_rows,
+            allow_naive=self.allow_naive,
             search_threads=self.search_threads,
         )

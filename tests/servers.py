@@ -164,3 +164,35 @@ def rest_server(service: Any, options: Any = None) -> Iterator[RestServer]:
         yield server
     finally:
         server.stop()
+
+
+@contextlib.contextmanager
+def comat_serve(home: Path, *flags: str, timeout: float = 60.0) -> Iterator[dict[str, Any]]:
+    """``comat-serve`` as a subprocess of this environment on free ports over registry ``home``; yields
+    ``{"http_port", "grpc_port", "url", "target", "proc"}`` once it is ready, and stops it with SIGTERM."""
+    import json
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    port_file = home.parent / f"ports-{free_port()}.json"
+    env = {**os.environ, "OMP_WAIT_POLICY": "PASSIVE", "COMAT_HOME": str(home)}
+    cmd = [sys.executable, "-m", "service.main", "--http-port", "0", "--grpc-port", "0", "--port-file",
+           str(port_file), "--home", str(home), "--threads", "1", "--log-level", "warning", *flags]
+    repo = Path(__file__).resolve().parents[1]
+    proc = subprocess.Popen(cmd, cwd=repo, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    until = time.monotonic() + timeout
+    while not port_file.exists():
+        if proc.poll() is not None or time.monotonic() > until:
+            proc.kill()
+            raise AssertionError(f"comat-serve did not get ready:\n{proc.communicate()[0]}")
+        time.sleep(0.05)
+    ports = json.loads(port_file.read_text())
+    try:
+        yield {**ports, "url": f"http://127.0.0.1:{ports['http_port']}",
+               "target": f"127.0.0.1:{ports['grpc_port']}", "proc": proc}
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+        proc.communicate(timeout=30)

@@ -30,9 +30,9 @@ from comat_core.episode import AgentState, step_seed
 from comat_core.errors import DeadlineExceeded, InvalidRequest, ModelNotFound, QueueFull
 from comat_core.planning import PlanningService, ServiceConfig
 from comat_core.registry import Registry, open_registry
-from service.grpc import convert
-from service.grpc._gen import planner_pb2 as pb
-from service.grpc._gen import planner_pb2_grpc as pb_grpc
+from comat_wire.grpc import messages as convert
+from comat_wire.grpc._gen import planner_pb2 as pb
+from comat_wire.grpc._gen import planner_pb2_grpc as pb_grpc
 from service.grpc.server import GrpcServer, serve_grpc
 from service.grpc.sessions import SessionAborted
 
@@ -91,7 +91,9 @@ def start(registry: Registry) -> Iterator[Callable[..., GrpcTestServer]]:
     made: list[tuple[GrpcTestServer, PlanningService]] = []
 
     def _start(service_config: dict[str, Any] | None = None, **server_kwargs: Any) -> GrpcTestServer:
-        service = PlanningService(registry, ServiceConfig(**{"max_wait_ms": 1.0, **(service_config or {})}))
+        # HEAVY requests keep the worker busy: these services allow them (comat-serve's defaults do not)
+        wide = {"max_beam_width": 1024, "max_search_rows": 1 << 20}
+        service = PlanningService(registry, ServiceConfig(**{"max_wait_ms": 1.0, **wide, **(service_config or {})}))
         server = GrpcTestServer(service, **server_kwargs)
         made.append((server, service))
         return server
@@ -542,4 +544,4 @@ def test_generated_code_is_reproducible(tmp_path: Path) -> None:
                          capture_output=True, text=True, check=True)
     assert "planner_pb2.py" in out.stdout
     for name in ("__init__.py", "planner_pb2.py", "planner_pb2.pyi", "planner_pb2_grpc.py"):
-        assert (tmp_path / name).read_bytes() == (REPO / "service" / "grpc" / "_gen" / name).read_bytes(), name
+        assert (tmp_path / name).read_bytes() == (REPO / "comat_wire" / "grpc" / "_gen" / name).read_bytes(), name

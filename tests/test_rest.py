@@ -21,6 +21,8 @@ from comat_core.registry import Registry, open_registry
 from service.rest.deps import AppOptions
 
 FAST = {"beam_width": 4, "horizon": 1}
+ADMIN = "test-admin-token"
+AUTH = {"Authorization": f"Bearer {ADMIN}"}
 
 
 @pytest.fixture
@@ -39,7 +41,7 @@ def service(registry: Registry) -> Iterator[PlanningService]:
 
 @pytest.fixture
 def server(service: PlanningService) -> Iterator[RestServer]:
-    with rest_server(service, AppOptions(default_model="tiny", max_body_bytes=64 * 1024)) as srv:
+    with rest_server(service, AppOptions(default_model="tiny", max_body_bytes=64 * 1024, admin_token=ADMIN)) as srv:
         yield srv
 
 
@@ -207,11 +209,11 @@ def test_model_endpoints_and_alias_move(http: httpx.Client, registry: Registry, 
     assert version["env_spec"]["obs_dim"] == 3 and version["config"]["context_len"] == 2
     assert version["metrics"]["val_loss"] == 2.0
     assert http.post("/v1/plan", json=plan_json(model="tiny@default")).json()["model"]["version"] == 1
-    moved = http.put("/v1/models/tiny/aliases/default", json={"version": 2})
+    moved = http.put("/v1/models/tiny/aliases/default", json={"version": 2}, headers=AUTH)
     assert moved.status_code == 200 and "default" in moved.json()["aliases"]
     assert http.post("/v1/plan", json=plan_json(model="tiny@default")).json()["model"]["version"] == 2
-    assert http.put("/v1/models/tiny/aliases/default", json={"version": 9}).status_code == 404
-    bad = http.put("/v1/models/tiny/aliases/bad name", json={"version": 1})
+    assert http.put("/v1/models/tiny/aliases/default", json={"version": 9}, headers=AUTH).status_code == 404
+    bad = http.put("/v1/models/tiny/aliases/bad name", json={"version": 1}, headers=AUTH)
     assert bad.status_code == 422 and error_of(bad)["field"] == "alias"
 
 

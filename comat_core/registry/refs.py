@@ -15,9 +15,20 @@ from comat_core.errors import InvalidRequest
 DEFAULT_ALIAS = "default"
 """The alias a bare model name resolves through, when it exists."""
 
-_NAME = r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}"
-_NAME_RE = re.compile(rf"^{_NAME}$")
-_REF_RE = re.compile(rf"^(?P<name>{_NAME})(?::(?P<version>[0-9]+)|@(?P<alias>{_NAME}))?$")
+NAME_PATTERN = r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}"
+"""Model and alias names (matched whole: no trailing newline slips through)."""
+REF_PATTERN = rf"{NAME_PATTERN}(?::[0-9]{{1,10}}|@{NAME_PATTERN})?"
+"""``name``, ``name:VERSION`` or ``name@ALIAS``."""
+MAX_VERSION = 2**31 - 1
+"""Versions are positive 32-bit integers (the gRPC contract's ``int32``)."""
+_NAME_RE = re.compile(NAME_PATTERN)
+_REF_RE = re.compile(rf"(?P<name>{NAME_PATTERN})(?::(?P<version>[0-9]+)|@(?P<alias>{NAME_PATTERN}))?")
+
+
+def shown(value: object, limit: int = 64) -> str:
+    """``repr(value)``, cut to about ``limit`` characters: error messages never echo a huge input."""
+    text = repr(value)
+    return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters)"
 
 
 @dataclass(frozen=True)
@@ -46,9 +57,9 @@ def validate_name(value: str, what: str = "model name") -> str:
 
     Names start with a letter or digit and hold letters, digits, ``.``, ``_`` and ``-`` (at most 128).
     """
-    if not isinstance(value, str) or not _NAME_RE.match(value):
+    if not isinstance(value, str) or not _NAME_RE.fullmatch(value):
         raise InvalidRequest(
-            f"invalid {what} {value!r}: use letters, digits, '.', '_' and '-', "
+            f"invalid {what} {shown(value)}: use letters, digits, '.', '_' and '-' (at most 128), "
             "starting with a letter or digit",
             field=what.replace(" ", "_"),
         )
@@ -59,14 +70,15 @@ def parse_ref(ref: str | ModelRef) -> ModelRef:
     """Parse ``name``, ``name:VERSION`` or ``name@ALIAS``; raise ``InvalidRequest`` on anything else."""
     if isinstance(ref, ModelRef):
         return ref
-    match = _REF_RE.match(ref.strip()) if isinstance(ref, str) else None
+    match = _REF_RE.fullmatch(ref.strip()) if isinstance(ref, str) else None
     if match is None:
         raise InvalidRequest(
-            f"invalid model reference {ref!r}: expected NAME, NAME:VERSION or NAME@ALIAS", field="model"
+            f"invalid model reference {shown(ref)}: expected NAME, NAME:VERSION or NAME@ALIAS", field="model"
         )
     version = match.group("version")
-    if version is not None and int(version) < 1:
-        raise InvalidRequest(f"invalid model reference {ref!r}: versions start at 1", field="model")
+    if version is not None and not 1 <= int(version) <= MAX_VERSION:
+        raise InvalidRequest(f"invalid model reference {shown(ref)}: versions are 1 to {MAX_VERSION}",
+                             field="model")
     return ModelRef(
         name=match.group("name"),
         version=int(version) if version is not None else None,

@@ -27,7 +27,7 @@ from comat_core.registry.backend import (
 )
 from comat_core.registry.cache import ModelCache
 from comat_core.registry.local_blobs import LocalBlobStore, sha256_file
-from comat_core.registry.refs import DEFAULT_ALIAS, ModelRef, parse_ref, validate_name
+from comat_core.registry.refs import DEFAULT_ALIAS, MAX_VERSION, ModelRef, parse_ref, shown, validate_name
 from comat_core.registry.sqlite_index import SQLiteIndex
 
 Loader = Callable[[dict[str, Any], bytes, str], Any]
@@ -215,6 +215,8 @@ class Registry:
         """Point ``name@alias`` at ``version`` atomically (creating the alias if needed)."""
         validate_name(name)
         validate_name(alias, "alias")
+        if isinstance(version, bool) or not isinstance(version, int) or not 1 <= version <= MAX_VERSION:
+            raise InvalidRequest(f"version: an integer from 1 to {MAX_VERSION}, got {shown(version)}", "version")
         if self.index.get_version(name, version) is None:
             raise ModelNotFound(self._missing_version(name, version))
         self.index.set_alias(name, alias, version)

@@ -1,8 +1,8 @@
-"""Conversions between the ``comat.v1`` messages and comat's own types (AgentState, PlanResult, dicts).
+"""Server-side conversions between the ``comat.v1`` messages and comat's planning types.
 
-Pure functions used by both the servicer (message -> AgentState, PlanResult -> message) and the client
-(arguments -> message, message -> the REST-shaped dict), so the two transports answer in one shape.
-Malformed input raises :class:`~comat_core.errors.InvalidRequest` naming the field.
+Pure functions used by the servicer (message -> AgentState, PlanResult -> message). The client's side
+(arguments -> message, message -> the REST-shaped dict) is :mod:`comat_wire.grpc.messages`. Malformed input
+raises :class:`~comat_core.errors.InvalidRequest` naming the field.
 """
 
 from __future__ import annotations
@@ -18,15 +18,9 @@ from comat_core.errors import InvalidRequest
 from comat_core.planner import AgentPlan
 from comat_core.planning import PlanResult
 from comat_core.registry import ModelSummary, ModelVersion
-from service.grpc._gen import planner_pb2 as pb
+from comat_wire.grpc._gen import planner_pb2 as pb
+from comat_wire.grpc.messages import PLANNER_FIELDS, set_action
 from service.grpc.steps import OpenSpec, StepInput, StepOutput
-
-PLANNER_FIELDS = (
-    "beam_width", "horizon", "n_expand", "cdf_act", "discount", "mode", "precision", "seed", "return_trajectory",
-    "decoding",
-)
-"""Every field of ``PlannerOverrides`` (the same names as PlannerConfig's)."""
-
 
 # -- server side: messages in --
 
@@ -119,16 +113,9 @@ def timings(values: Mapping[str, float]) -> pb.Timings:
     )
 
 
-def _set_action(msg: pb.AgentPlan | pb.StreamReply, action: np.ndarray | int) -> None:
-    if isinstance(action, int | np.integer):
-        msg.discrete_action = int(action)
-    else:
-        msg.action.extend(np.asarray(action, dtype=np.float32).reshape(-1).tolist())
-
-
 def agent_plan(plan: AgentPlan) -> pb.AgentPlan:
     msg = pb.AgentPlan(agent=plan.agent, predicted_return=float(plan.predicted_return))
-    _set_action(msg, plan.action)
+    set_action(msg, plan.action)
     if plan.trajectory is not None:
         tr = plan.trajectory
         msg.trajectory.CopyFrom(pb.Trajectory(
@@ -159,7 +146,7 @@ def stream_reply(out: StepOutput) -> pb.StreamReply:
         timings=timings(out.timings),
         wait_ms=1e3 * out.wait_s,
     )
-    _set_action(msg, out.action)
+    set_action(msg, out.action)
     return msg
 
 
@@ -184,133 +171,3 @@ def model_version(version: ModelVersion, manifest: Mapping[str, Any] | None = No
             context_len=int(cfg["context_len"]), horizon=int(cfg["horizon"]),
         ))
     return msg
-
-
-# -- client side: arguments in, dicts out --
-
-
-def planner_message(planner: Mapping[str, Any] | None) -> pb.PlannerOverrides:
-    """Planner overrides as a message; an unknown key raises InvalidRequest ``planner.<key>``."""
-    msg = pb.PlannerOverrides()
-    for key, value in (planner or {}).items():
-        if key not in PLANNER_FIELDS:
-            raise InvalidRequest(
-                f"planner.{key}: unknown planner setting (known: {', '.join(sorted(PLANNER_FIELDS))})",
-                f"planner.{key}",
-            )
-        if value is not None:
-            try:
-                setattr(msg, key, value)
-            except (TypeError, ValueError) as exc:
-                raise InvalidRequest(f"planner.{key}: {exc}", f"planner.{key}") from exc
-    return msg
-
-
-def agent_input(state: AgentState) -> pb.AgentInput:
-    """An :class:`AgentState` as an ``AgentInput`` (discrete histories go to ``discrete_actions``)."""
-    acts = np.asarray(state.history_actions)
-    hist = pb.History(
-        observations=np.asarray(state.history_observations, np.float32).reshape(-1).tolist(),
-        rewards=np.asarray(state.history_rewards, np.float32).reshape(-1).tolist(),
-    )
-    if acts.ndim == 1 and acts.dtype.kind in "iu":
-        hist.discrete_actions.extend(acts.tolist())
-    else:
-        hist.actions.extend(acts.astype(np.float32).reshape(-1).tolist())
-    legal = [] if state.legal is None else np.asarray(state.legal, bool).reshape(-1).tolist()
-    return pb.AgentInput(
-        observation=np.asarray(state.observation, np.float32).reshape(-1).tolist(), history=hist, legal=legal
-    )
-
-
-def plan_request(
-    model: str,
-    agents: Sequence[AgentState],
-    planner: Mapping[str, Any] | None = None,
-    plan_agents: Sequence[int] | None = None,
-) -> pb.PlanRequest:
-    """The arguments of a plan call as a ``PlanRequest``."""
-    return pb.PlanRequest(
-        model=model,
-        agents=[agent_input(a) for a in agents],
-        plan_agents=list(plan_agents or []),
-        planner=planner_message(planner),
-    )
-
-
-def _action(msg: pb.AgentPlan | pb.StreamReply) -> list[float] | int:
-    return int(msg.discrete_action) if msg.HasField("discrete_action") else list(msg.action)
-
-
-def _timings_dict(msg: pb.Timings) -> dict[str, float]:
-    return {"queue_ms": msg.queue_ms, "plan_ms": msg.plan_ms, "total_ms": msg.total_ms,
-            "batch_size": msg.batch_size}
-
-
-def _trajectory_dict(msg: pb.Trajectory) -> dict[str, Any]:
-    n = len(msg.rewards)
-    return {
-        "observations": np.asarray(msg.observations).reshape(n, -1).tolist() if n else [],
-        "actions": np.asarray(msg.actions).reshape(n, -1).tolist() if n else [],
-        "rewards": list(msg.rewards),
-        "values": list(msg.values),
-    }
-
-
-def response_dict(msg: pb.PlanResponse) -> dict[str, Any]:
-    """A ``PlanResponse`` shaped exactly like the REST ``POST /v1/plan`` response JSON."""
-    return {
-        "model": {"name": msg.model.name, "version": msg.model.version},
-        "agents": [
-            {
-                "agent": a.agent,
-                "action": _action(a),
-                "predicted_return": a.predicted_return,
-                "trajectory": _trajectory_dict(a.trajectory) if a.HasField("trajectory") else None,
-            }
-            for a in msg.agents
-        ],
-        "timings": _timings_dict(msg.timings),
-    }
-
-
-def reply_dict(msg: pb.StreamReply) -> dict[str, Any]:
-    """A ``StreamReply`` as the streaming client's step dict."""
-    return {
-        "t": msg.t,
-        "agent": msg.agent,
-        "action": _action(msg),
-        "predicted_return": msg.predicted_return,
-        "model": {"name": msg.model.name, "version": msg.model.version},
-        "timings": {**_timings_dict(msg.timings), "wait_ms": msg.wait_ms},
-    }
-
-
-def summary_dict(msg: pb.ModelSummary) -> dict[str, Any]:
-    return {
-        "name": msg.name,
-        "n_versions": msg.n_versions,
-        "latest_version": msg.latest_version or None,
-        "aliases": dict(msg.aliases),
-        "updated_at": msg.updated_at,
-    }
-
-
-def version_dict(msg: pb.ModelVersionInfo) -> dict[str, Any]:
-    """Shaped like ``ModelVersion.to_dict()``."""
-    return {
-        "name": msg.name,
-        "version": msg.version,
-        "weights_sha256": msg.weights_sha256,
-        "manifest_sha256": msg.manifest_sha256,
-        "weights_size": msg.weights_size,
-        "created_at": msg.created_at,
-        "aliases": list(msg.aliases),
-        "tags": dict(msg.tags),
-        "metrics": dict(msg.metrics),
-        "shape": {
-            "n_agents": msg.shape.n_agents, "obs_dim": msg.shape.obs_dim, "act_dim": msg.shape.act_dim,
-            "n_actions": msg.shape.n_actions, "discrete": msg.shape.discrete,
-            "context_len": msg.shape.context_len, "horizon": msg.shape.horizon,
-        } if msg.HasField("shape") else None,
-    }

@@ -17,8 +17,8 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
 from comat_core.planning import PlanningService
-from service.grpc._gen import planner_pb2 as pb
-from service.grpc._gen import planner_pb2_grpc as pb_grpc
+from comat_wire.grpc._gen import planner_pb2 as pb
+from comat_wire.grpc._gen import planner_pb2_grpc as pb_grpc
 from service.grpc.servicer import PlannerServicer
 from service.grpc.sessions import SessionManager
 

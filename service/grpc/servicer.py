@@ -1,6 +1,6 @@
 """The ``comat.v1.Planner`` servicer: decode, call the planning service or a session, encode. Nothing else.
 
-Every comat error leaves as the status of :mod:`service.grpc.errors`; deadlines come from the call's gRPC
+Every comat error leaves as the status of :mod:`comat_wire.grpc.status`; deadlines come from the call's gRPC
 deadline (``context.time_remaining()``) and are passed on as the planning service's absolute deadline.
 """
 
@@ -14,10 +14,11 @@ import grpc
 
 from comat_core.errors import ComatError, InvalidRequest
 from comat_core.planning import PlanningService
+from comat_wire.grpc._gen import planner_pb2 as pb
+from comat_wire.grpc._gen import planner_pb2_grpc as pb_grpc
+from comat_wire.grpc.status import status_of
 from service.grpc import convert
-from service.grpc._gen import planner_pb2 as pb
-from service.grpc._gen import planner_pb2_grpc as pb_grpc
-from service.grpc.errors import abort, status_of
+from service.grpc.errors import abort
 from service.grpc.sessions import AgentHandle, SessionManager
 from service.metrics import metrics_for
 

@@ -33,16 +33,12 @@ import numpy as np
 
 from comat_core.artifact import LoadedModel
 from comat_core.episode import AgentState, step_seed
-from comat_core.errors import ComatError, DeadlineExceeded, InvalidRequest, QueueFull
+from comat_core.errors import DeadlineExceeded, InvalidRequest, QueueFull, SessionAborted
 from comat_core.planning import PlanResult, ServiceConfig, planner_config
 from comat_core.registry import ModelVersion
 from service.grpc.steps import OpenSpec, SessionModel, StepInput, StepOutput, check_step
 
 MAX_SESSION_ID = 128
-
-
-class SessionAborted(ComatError):
-    """The session this stream belongs to was closed under it (a peer left or failed, or it sat idle)."""
 
 
 class SessionsFull(QueueFull):

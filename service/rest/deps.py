@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+import hmac
 from dataclasses import dataclass
 
-from fastapi import Request
+from fastapi import HTTPException, Request
 
 from comat_core.planning import PlanningService
 from service.metrics import Metrics
@@ -18,6 +19,39 @@ class AppOptions:
     """The model /readyz waits for, and that a plan request without ``model`` uses."""
     max_body_bytes: int = 4 * 1024 * 1024
     """Bigger request bodies are refused with 413."""
+    admin_token: str | None = None
+    """Bearer token of the write routes (alias moves); None: those routes are disabled (403)."""
+    api_token: str | None = None
+    """Bearer token of the plan and model routes; None: they are open. Health and metrics stay open."""
+
+
+def _bearer(request: Request) -> str | None:
+    scheme, _, token = request.headers.get("authorization", "").partition(" ")
+    return token.strip() if scheme.lower() == "bearer" and token.strip() else None
+
+
+def _check(request: Request, expected: str, what: str) -> None:
+    given = _bearer(request)
+    if given is None or not hmac.compare_digest(given.encode(), expected.encode()):
+        raise HTTPException(401, f"{what}: send 'Authorization: Bearer <token>'"
+                            + (" (this token is not it)" if given is not None else ""),
+                            headers={"WWW-Authenticate": "Bearer"})
+
+
+def require_api(request: Request) -> None:
+    """Plans and model reads: open unless the server has an API token."""
+    token = get_options(request).api_token
+    if token:
+        _check(request, token, "this server needs its API token")
+
+
+def require_admin(request: Request) -> None:
+    """Writes: refused (403) unless the server has an admin token, and then only with it (401 otherwise)."""
+    token = get_options(request).admin_token
+    if not token:
+        raise HTTPException(403, "writes are disabled on this server: start comat-serve with --admin-token "
+                            "(or COMAT_ADMIN_TOKEN) to allow them")
+    _check(request, token, "writes need the admin token")
 
 
 def get_service(request: Request) -> PlanningService:

@@ -1,18 +1,10 @@
-"""The REST error table: every refusal is a JSON body ``{"error": {"code", "message", "field"}}``.
+"""REST errors: every refusal is a JSON body ``{"error": {"code", "message", "field"}}``.
 
-========================  ======  =====================
-exception                 status  code
-========================  ======  =====================
-ModelNotFound             404     model_not_found
-InvalidRequest            422     invalid_request
-(pydantic validation)     422     invalid_request
-(body over the limit)     413     payload_too_large
-QueueFull                 429     queue_full
-ServiceClosed             503     unavailable
-DeadlineExceeded          504     deadline_exceeded
-RegistryError             409     conflict
-any other error           500     internal
-========================  ======  =====================
+comat's own errors take the status and code of the one table in :mod:`comat_wire.errors` (the gRPC servicer and
+both clients read the same table). Refusals by the HTTP layer itself: pydantic validation 422
+``invalid_request``, an unparseable body 400 ``bad_request``, a body over the limit 413 ``payload_too_large``,
+an unknown route 404 ``not_found``, a wrong method 405 ``method_not_allowed``; anything unexpected 500
+``internal``.
 
 Field paths are written the way the planning service and the gRPC transport write them:
 ``agents[0].observation``, ``agents[1].history.actions``, ``planner.beam_width``.
@@ -28,38 +20,19 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from comat_core.errors import (
-    ArtifactError,
-    ComatError,
-    DeadlineExceeded,
-    InvalidRequest,
-    ModelNotFound,
-    QueueFull,
-    RegistryError,
-)
-from comat_core.planning import ServiceClosed
+from comat_core.errors import ComatError
+from comat_wire.errors import row_of
 
 log = logging.getLogger(__name__)
 
-# Most specific first: ServiceClosed is a QueueFull.
-ERROR_TABLE: tuple[tuple[type[BaseException], int, str], ...] = (
-    (ModelNotFound, 404, "model_not_found"),
-    (InvalidRequest, 422, "invalid_request"),
-    (ServiceClosed, 503, "unavailable"),
-    (QueueFull, 429, "queue_full"),
-    (DeadlineExceeded, 504, "deadline_exceeded"),
-    (RegistryError, 409, "conflict"),
-    (ArtifactError, 500, "artifact_error"),
-)
-HTTP_CODES = {404: "not_found", 405: "method_not_allowed", 413: "payload_too_large", 422: "invalid_request"}
+HTTP_CODES = {400: "bad_request", 401: "unauthorized", 403: "forbidden", 404: "not_found",
+              405: "method_not_allowed", 413: "payload_too_large", 422: "invalid_request"}
 
 
 def status_of(exc: BaseException) -> tuple[int, str]:
-    """The HTTP status and error code of ``exc``."""
-    for kind, status, code in ERROR_TABLE:
-        if isinstance(exc, kind):
-            return status, code
-    return 500, "internal"
+    """The HTTP status and error code of ``exc`` (the table's row)."""
+    row = row_of(exc)
+    return row.http, row.code
 
 
 def error_response(status: int, code: str, message: str, field: str | None = None) -> JSONResponse:
@@ -118,7 +91,9 @@ def install(app: FastAPI) -> None:
         assert isinstance(exc, StarletteHTTPException)
         code = HTTP_CODES.get(exc.status_code, "http_error")
         _count(request, code)
-        return error_response(exc.status_code, code, str(exc.detail))
+        response = error_response(exc.status_code, code, str(exc.detail))
+        response.headers.update(exc.headers or {})  # WWW-Authenticate of a 401, Allow of a 405
+        return response
 
     async def on_unexpected(request: Request, exc: Exception) -> JSONResponse:
         log.exception("unexpected error on %s", request.url.path)

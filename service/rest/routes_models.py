@@ -7,7 +7,8 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Depends, Path
 
 from comat_core.planning import PlanningService
-from service.rest.deps import get_service
+from comat_core.registry.refs import MAX_VERSION
+from service.rest.deps import get_service, require_admin, require_api
 from service.rest.schemas import (
     AliasIn,
     ErrorOut,
@@ -17,8 +18,17 @@ from service.rest.schemas import (
     ModelVersionOut,
 )
 
-router = APIRouter(prefix="/v1/models", tags=["models"])
-NOT_FOUND: dict[int | str, dict[str, Any]] = {404: {"model": ErrorOut, "description": "unknown model or version"}}
+router = APIRouter(prefix="/v1/models", tags=["models"], dependencies=[Depends(require_api)])
+NOT_FOUND: dict[int | str, dict[str, Any]] = {
+    401: {"model": ErrorOut, "description": "the server has an API token and the request did not send it"},
+    404: {"model": ErrorOut, "description": "unknown model or version"},
+    422: {"model": ErrorOut, "description": "malformed name or version (the field is named)"},
+}
+WRITE: dict[int | str, dict[str, Any]] = {
+    **NOT_FOUND,
+    401: {"model": ErrorOut, "description": "no or wrong admin token (Authorization: Bearer <token>)"},
+    403: {"model": ErrorOut, "description": "writes are disabled: the server has no --admin-token"},
+}
 Service = Annotated[PlanningService, Depends(get_service)]
 
 # Registry calls are blocking SQLite reads: plain `def` handlers run in FastAPI's thread pool.
@@ -50,7 +60,8 @@ def get_model(name: str, service: Service) -> dict[str, Any]:
 @router.get(
     "/{name}/versions/{version}", response_model=ModelVersionDetailOut, responses=NOT_FOUND, summary="One version"
 )
-def get_version(name: str, version: Annotated[int, Path(ge=1)], service: Service) -> dict[str, Any]:
+def get_version(name: Annotated[str, Path(max_length=128)], version: Annotated[int, Path(ge=1, le=MAX_VERSION)],
+                service: Service) -> dict[str, Any]:
     ref = f"{name}:{version}"
     found = service.registry.resolve(ref)
     manifest = service.registry.manifest(ref)
@@ -60,8 +71,9 @@ def get_version(name: str, version: Annotated[int, Path(ge=1)], service: Service
 @router.put(
     "/{name}/aliases/{alias}",
     response_model=ModelVersionOut,
-    responses=NOT_FOUND,
-    summary="Point an alias at a version",
+    responses=WRITE,
+    summary="Point an alias at a version (needs the admin token)",
+    dependencies=[Depends(require_admin)],
 )
 def set_alias(name: str, alias: str, body: AliasIn, service: Service) -> dict[str, Any]:
     """Moves ``name@alias`` atomically: the next plan request for it uses the new version."""

@@ -9,16 +9,18 @@ from fastapi import APIRouter, Depends, Request
 
 from comat_core.episode import AgentState
 from comat_core.planning import PlanningService, PlanResult
-from service.rest.deps import AppOptions, get_options, get_service
+from service.rest.deps import AppOptions, get_options, get_service, require_api
 from service.rest.schemas import AgentIn, ErrorOut, PlanRequest, PlanResponse
 
-router = APIRouter(tags=["plan"])
+router = APIRouter(tags=["plan"], dependencies=[Depends(require_api)])
 
 ERRORS: dict[int | str, dict[str, Any]] = {
+    401: {"model": ErrorOut, "description": "the server has an API token and the request did not send it"},
     404: {"model": ErrorOut, "description": "unknown model, version or alias"},
     413: {"model": ErrorOut, "description": "request body too large"},
     422: {"model": ErrorOut, "description": "malformed request (the field is named)"},
     429: {"model": ErrorOut, "description": "planning queue full: retry later"},
+    503: {"model": ErrorOut, "description": "the server is shutting down"},
     504: {"model": ErrorOut, "description": "deadline passed before the plan was ready"},
 }
 

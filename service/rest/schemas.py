@@ -6,9 +6,18 @@ shapes depend on the model and are checked by the planning service (``agents[0].
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, FiniteFloat, NonNegativeFloat
+from pydantic import BaseModel, ConfigDict, Field, FiniteFloat
+
+from comat_core.registry.refs import MAX_VERSION, NAME_PATTERN, REF_PATTERN
+
+MAX_VALUES = 4096
+"""Longest observation, history or legal mask a request may carry (the server checks shapes against the
+model's)."""
+ActionIndex = Annotated[int, Field(ge=0, le=2**31 - 1)]
+AgentIndex = Annotated[int, Field(ge=0, le=1023)]
+Name = Annotated[str, Field(pattern=rf"^{NAME_PATTERN}$", max_length=128)]
 
 
 class _Strict(BaseModel):
@@ -18,35 +27,42 @@ class _Strict(BaseModel):
 class HistoryIn(_Strict):
     """An agent's own last h <= T_p steps, oldest first (empty at an episode's start)."""
 
-    observations: list[list[FiniteFloat]] = Field(default_factory=list, description="(h, obs_dim)")
-    actions: list[list[FiniteFloat]] | list[int] = Field(
-        default_factory=list, description="(h, act_dim) continuous, or (h,) action indices for discrete actions"
+    observations: list[Annotated[list[FiniteFloat], Field(max_length=MAX_VALUES)]] = Field(
+        default_factory=list, max_length=MAX_VALUES, description="(h, obs_dim)")
+    actions: list[Annotated[list[FiniteFloat], Field(max_length=MAX_VALUES)]] | list[ActionIndex] = Field(
+        default_factory=list, max_length=MAX_VALUES,
+        description="(h, act_dim) continuous, or (h,) action indices for discrete actions",
     )
-    rewards: list[FiniteFloat] = Field(default_factory=list, description="(h,) team reward after each step")
+    rewards: list[FiniteFloat] = Field(default_factory=list, max_length=MAX_VALUES,
+                                       description="(h,) team reward after each step")
 
 
 class AgentIn(_Strict):
     """One agent's view at plan time."""
 
-    observation: list[FiniteFloat] = Field(description="(obs_dim,) current observation")
+    observation: list[FiniteFloat] = Field(max_length=MAX_VALUES, description="(obs_dim,) current observation")
     history: HistoryIn = Field(default_factory=HistoryIn)
-    legal: list[bool] | None = Field(default=None, description="(n_actions,) legal actions (discrete only)")
+    legal: list[bool] | None = Field(default=None, max_length=MAX_VALUES,
+                                     description="(n_actions,) legal actions (discrete only)")
 
 
 class PlannerIn(_Strict):
     """Planner overrides; anything left out takes the server's default (the horizon is capped at the model's)."""
 
-    beam_width: int | None = None
-    horizon: int | None = None
-    n_expand: int | None = None
-    cdf_act: FiniteFloat | None = None
-    discount: FiniteFloat | None = None
+    beam_width: int | None = Field(default=None, ge=1, le=1024,
+                                   description="beams kept per agent (the server's --max-beam-width may be lower)")
+    horizon: int | None = Field(default=None, ge=0, le=64, description="future steps searched (at most the model's)")
+    n_expand: int | None = Field(default=None, ge=1, le=64,
+                                 description="samples per beam and step (the server's --max-n-expand may be lower)")
+    cdf_act: FiniteFloat | None = Field(default=None, gt=0, le=1)
+    discount: FiniteFloat | None = Field(default=None, gt=0, le=1)
     mode: Literal["beam", "greedy", "naive"] | None = None
     precision: Literal["auto", "fp32", "bf16"] | None = None
     decoding: Literal["expectation", "bin"] | None = Field(
         default=None, description="continuous actions as the expectation over their bins (default) or a bin centre"
     )
-    seed: int | None = Field(default=None, description="fixed seed: reproducible plans; null: plans vary")
+    seed: int | None = Field(default=None, ge=0, lt=2**62,
+                             description="fixed seed: reproducible plans; null: plans vary")
     return_trajectory: bool | None = None
 
     def overrides(self) -> dict[str, Any]:
@@ -58,14 +74,19 @@ class PlanRequest(_Strict):
     """``POST /v1/plan``: plan the next action of every agent (or of ``plan_agents``) of one joint step."""
 
     model: str | None = Field(
-        default=None, description="'name', 'name:version' or 'name@alias' (default: the server's default model)"
+        default=None, pattern=rf"^{REF_PATTERN}$", max_length=300,
+        description="'name', 'name:version' or 'name@alias' (default: the server's default model)",
     )
-    agents: list[AgentIn] = Field(description="every agent of the model, in agent order")
-    plan_agents: list[int] | None = Field(
-        default=None, description="agents to plan (default all); the others give their history as context only"
+    agents: list[AgentIn] = Field(min_length=1, max_length=1024,
+                                  description="every agent of the model, in agent order (the server's --max-agents "
+                                  "may be lower)")
+    plan_agents: list[AgentIndex] | None = Field(
+        default=None, min_length=1, max_length=1024,
+        description="agents to plan (default all); the others give their history as context only",
     )
     planner: PlannerIn = Field(default_factory=PlannerIn)
-    deadline_ms: NonNegativeFloat | None = Field(default=None, description="budget from arrival, milliseconds")
+    deadline_ms: FiniteFloat | None = Field(default=None, ge=0, le=600_000,
+                                            description="budget from arrival, milliseconds (at most 10 minutes)")
 
 
 class ModelRefOut(BaseModel):
@@ -129,7 +150,7 @@ class ModelVersionDetailOut(ModelVersionOut):
 
 
 class AliasIn(_Strict):
-    version: int = Field(ge=1, description="the version the alias should point to")
+    version: int = Field(ge=1, le=MAX_VERSION, description="the version the alias should point to")
 
 
 class ErrorDetail(BaseModel):

@@ -1,0 +1,32 @@
+"""One agent's view at plan time, as every transport carries it."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class AgentState:
+    """One agent's view at plan time: its current observation and its own last h <= T_p steps."""
+
+    observation: np.ndarray
+    """(obs_dim,) float."""
+    history_observations: np.ndarray
+    """(h, obs_dim) float, oldest first."""
+    history_actions: np.ndarray
+    """(h, act_dim) float, or (h,) int for discrete actions."""
+    history_rewards: np.ndarray
+    """(h,) float, the team reward after each history step."""
+    legal: np.ndarray | None = None
+    """(n_actions,) bool for discrete actions: which actions may be taken now."""
+
+    @classmethod
+    def start(
+        cls, observation: np.ndarray, legal: np.ndarray | None = None, discrete: bool = False, act_dim: int = 1
+    ) -> AgentState:
+        """An episode's first step: no history yet."""
+        obs = np.asarray(observation, dtype=np.float32)
+        acts = np.zeros((0,), np.int64) if discrete else np.zeros((0, act_dim), np.float32)
+        return cls(obs, np.zeros((0, obs.shape[-1]), np.float32), acts, np.zeros((0,), np.float32), legal)

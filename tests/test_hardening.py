@@ -1,0 +1,126 @@
+"""Inputs an attacker or a careless client sends, replayed against a real ``comat-serve`` with its defaults.
+
+Every one must come back as a 4xx / INVALID_ARGUMENT naming the field, never a 500, and the server must stay
+healthy after each. Writes need the admin token; without one they are disabled.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+from servers import agents_json, comat_serve, make_agents, publish_tiny
+
+from client.grpc import PlannerGrpcClient
+from comat_core.errors import InvalidRequest
+from comat_core.registry import open_registry
+
+ADMIN = "hardening-admin-token"
+BIG = 2**63  # one past int64
+
+
+@pytest.fixture(scope="module")
+def serve(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
+    root = tmp_path_factory.mktemp("hardening")
+    registry = open_registry(root / "home")
+    publish_tiny(registry, root)
+    publish_tiny(registry, root, seed=1, aliases=())
+    with comat_serve(root / "home", "--default-model", "tiny", "--admin-token", ADMIN) as ports:
+        yield ports
+
+
+@pytest.fixture
+def http(serve: dict[str, Any]) -> Iterator[httpx.Client]:
+    with httpx.Client(base_url=serve["url"], timeout=30.0) as client:
+        yield client
+    assert httpx.get(f"{serve['url']}/healthz", timeout=10).status_code == 200  # still standing
+
+
+def body(**overrides: Any) -> dict[str, Any]:
+    out: dict[str, Any] = {"model": "tiny", "agents": agents_json(make_agents()),
+                           "planner": {"beam_width": 4, "horizon": 1}}
+    out.update(overrides)
+    return out
+
+
+def refused(response: httpx.Response, status: int = 422) -> dict[str, Any]:
+    assert response.status_code == status, response.text
+    err: dict[str, Any] = response.json()["error"]
+    return err
+
+
+def test_a_ragged_history_is_a_422_naming_it(http: httpx.Client) -> None:
+    agents = agents_json(make_agents())
+    agents[0]["history"]["observations"] = [[0.0], [0.0, 0.0]]
+    err = refused(http.post("/v1/plan", json=body(agents=agents)))
+    assert err["field"] is not None and err["field"].startswith("agents[0].history")
+
+
+def test_integers_past_int64_are_422s(http: httpx.Client) -> None:
+    agents = agents_json(make_agents())
+    agents[0]["history"]["actions"] = [BIG]
+    assert refused(http.post("/v1/plan", json=body(agents=agents)))["field"].startswith("agents[0].history.actions")
+    assert refused(http.post("/v1/plan", json=body(plan_agents=[BIG])))["field"].startswith("plan_agents")
+    assert refused(http.post("/v1/plan", json=body(planner={"seed": BIG})))["field"] == "planner.seed"
+
+
+def test_versions_past_the_contract_are_refused_not_500(http: httpx.Client, serve: dict[str, Any]) -> None:
+    assert refused(http.get(f"/v1/models/tiny/versions/{BIG}"))["field"] == "version"
+    assert refused(http.post("/v1/plan", json=body(model=f"tiny:{BIG}")))["field"] == "model"
+    auth = {"Authorization": f"Bearer {ADMIN}"}
+    assert refused(http.put("/v1/models/tiny/aliases/x", json={"version": BIG}, headers=auth))["field"] == "version"
+    with PlannerGrpcClient(serve["target"]) as client, pytest.raises(InvalidRequest) as bad:
+        client.plan(f"tiny:{BIG}", make_agents(), planner={"beam_width": 4, "horizon": 1})
+    assert bad.value.field == "model"
+
+
+def test_one_request_cannot_ask_for_unbounded_work(http: httpx.Client) -> None:
+    heavy = {"beam_width": 1024, "n_expand": 16, "horizon": 1}
+    assert refused(http.post("/v1/plan", json=body(planner=heavy)))["field"] == "planner.beam_width"
+    assert refused(http.post("/v1/plan", json=body(planner={"n_expand": 17, "horizon": 1})))["field"] == \
+        "planner.n_expand"
+    naive = refused(http.post("/v1/plan", json=body(planner={"mode": "naive", "beam_width": 4, "horizon": 1})))
+    assert naive["field"] == "planner.mode" and "--allow-naive" in naive["message"]
+    assert refused(http.post("/v1/plan", json=body(deadline_ms=1e308)))["field"] == "deadline_ms"
+    assert http.post("/v1/plan", json=body()).status_code == 200
+
+
+def test_writes_need_the_admin_token(http: httpx.Client) -> None:
+    move = {"version": 2}
+    missing = http.put("/v1/models/tiny/aliases/canary", json=move)
+    assert refused(missing, 401)["code"] == "unauthorized" and missing.headers["www-authenticate"] == "Bearer"
+    wrong = http.put("/v1/models/tiny/aliases/canary", json=move, headers={"Authorization": "Bearer nope"})
+    assert refused(wrong, 401)["code"] == "unauthorized"
+    auth = {"Authorization": f"Bearer {ADMIN}"}
+    assert http.put("/v1/models/tiny/aliases/canary", json=move, headers=auth).status_code == 200
+    assert refused(http.put("/v1/models/tiny/aliases/prod%0A", json=move, headers=auth))["field"] == "alias"
+    assert http.post("/v1/plan", json=body(model="tiny@canary")).json()["model"]["version"] == 2
+
+
+def test_without_an_admin_token_writes_are_disabled(tmp_path: Path) -> None:
+    publish_tiny(open_registry(tmp_path / "home"), tmp_path)
+    with comat_serve(tmp_path / "home", "--default-model", "tiny", "--api-token", "reader") as ports:
+        reader = {"Authorization": "Bearer reader"}
+        put = httpx.put(f"{ports['url']}/v1/models/tiny/aliases/default", json={"version": 1}, headers=reader)
+        assert refused(put, 403)["code"] == "forbidden" and "--admin-token" in put.json()["error"]["message"]
+        # an API token guards plans and model reads; health stays open for probes
+        assert refused(httpx.post(f"{ports['url']}/v1/plan", json=body()), 401)["code"] == "unauthorized"
+        assert httpx.post(f"{ports['url']}/v1/plan", json=body(), headers=reader).status_code == 200
+        assert refused(httpx.get(f"{ports['url']}/v1/models"), 401)["code"] == "unauthorized"
+        assert httpx.get(f"{ports['url']}/healthz").status_code == 200
+
+
+def test_a_huge_model_name_gets_a_short_clear_error(http: httpx.Client, serve: dict[str, Any]) -> None:
+    name = "x" * 100_000
+    with PlannerGrpcClient(serve["target"]) as client, pytest.raises(InvalidRequest) as bad:
+        client.plan(name, make_agents(), planner={"beam_width": 4, "horizon": 1})
+    assert bad.value.field == "model" and len(str(bad.value)) < 300
+    assert refused(http.post("/v1/plan", json=body(model=name)))["field"] == "model"
+
+
+def test_a_wrong_method_says_what_is_allowed(http: httpx.Client) -> None:
+    response = http.get("/v1/plan")
+    assert refused(response, 405)["code"] == "method_not_allowed" and "POST" in response.headers["allow"]
