@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -107,6 +108,55 @@ def save_artifact(
     )
     write_atomic(out / MANIFEST_FILE, json.dumps(manifest, indent=1, sort_keys=True).encode())
     return out
+
+
+MAX_PARAMETERS = 100_000_000
+"""Largest model an artifact may hold (400 MB of fp32 weights): bounds what a load may allocate."""
+
+
+def check_artifact(manifest: dict[str, Any], weights_path: str | os.PathLike[str]) -> None:
+    """Check, without loading the weights, that an artifact can load: raise :class:`ArtifactError` naming why.
+
+    The manifest is valid and its env spec agrees with its model config; the model is at most
+    :data:`MAX_PARAMETERS`; the weights parse as safetensors (header only) and hold exactly the tensors, shapes
+    and a float dtype that the config implies; the tokenizer covers every agent and column. The expected shapes
+    come from the model built on torch's ``meta`` device, which allocates nothing.
+    """
+    validate_manifest(manifest)
+    config = ModelConfig.from_dict(manifest["model_config"])
+    spec = EnvSpec.from_dict(manifest["env_spec"])
+    wrong = [f"{key} {mine} (env_spec) vs {theirs} (model_config)" for key, mine, theirs in (
+        ("n_agents", spec.n_agents, config.n_agents), ("obs_dim", spec.obs_dim, config.obs_dim),
+        ("act_dim", spec.act_dim, config.act_dim), ("n_actions", spec.n_actions if spec.discrete else 0,
+                                                    config.n_actions or 0),
+    ) if mine != theirs]
+    if wrong:
+        raise ArtifactError(f"the env spec disagrees with the model: {'; '.join(wrong)}")
+    with torch.device("meta"):
+        expected = {k: tuple(v.shape) for k, v in COMAT(config).state_dict().items()}
+    n_params = sum(math.prod(shape) for shape in expected.values())
+    if n_params > MAX_PARAMETERS:
+        raise ArtifactError(f"the model_config asks for {n_params:,} parameters, at most {MAX_PARAMETERS:,}")
+    try:
+        with safetensors.safe_open(str(weights_path), framework="pt") as f:
+            got = {k: (tuple(f.get_slice(k).get_shape()), f.get_slice(k).get_dtype()) for k in f.keys()}  # noqa: SIM118
+    except Exception as exc:  # safetensors raises its own error types for corrupt or truncated files
+        raise ArtifactError(f"the weights are not a readable safetensors file ({exc})") from exc
+    missing, extra = sorted(set(expected) - set(got)), sorted(set(got) - set(expected))
+    shapes = [f"{k}: {list(got[k][0])} where the config needs {list(expected[k])}"
+              for k in sorted(set(expected) & set(got)) if got[k][0] != expected[k]]
+    dtypes = sorted({d for _, d in got.values()} - {"F32", "BF16", "F16"})
+    problems = ([f"missing {missing[:3]}"] if missing else []) + ([f"unexpected {extra[:3]}"] if extra else []) \
+        + shapes[:3] + ([f"dtypes {dtypes} (expected floats)"] if dtypes else [])
+    if problems:
+        raise ArtifactError(f"the weights do not fit the model_config: {'; '.join(problems)}")
+    try:
+        tok = Tokenizer.from_dict(manifest["tokenizer"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ArtifactError(f"invalid tokenizer ({exc})") from exc
+    if tok.edges.shape[:2] != (config.n_agents, config.transition_dim):
+        raise ArtifactError(f"the tokenizer has {list(tok.edges.shape[:2])} (agents, columns), the model "
+                            f"{[config.n_agents, config.transition_dim]}")
 
 
 def load_model_from_bytes(manifest: dict[str, Any], weights: bytes, device: str = "cpu") -> LoadedModel:

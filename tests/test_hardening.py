@@ -124,3 +124,70 @@ def test_a_huge_model_name_gets_a_short_clear_error(http: httpx.Client, serve: d
 def test_a_wrong_method_says_what_is_allowed(http: httpx.Client) -> None:
     response = http.get("/v1/plan")
     assert refused(response, 405)["code"] == "method_not_allowed" and "POST" in response.headers["allow"]
+
+
+# -- the registry stores only artifacts that load --
+
+
+def _rehash(art: Path) -> None:
+    """Make the manifest's weights hash match whatever the weights file now holds (as an attacker would)."""
+    import hashlib
+    import json
+
+    manifest = json.loads((art / "manifest.json").read_text())
+    manifest["weights_sha256"] = hashlib.sha256((art / "model.safetensors").read_bytes()).hexdigest()
+    (art / "manifest.json").write_text(json.dumps(manifest))
+
+
+def _edit_manifest(art: Path, section: str, **values: Any) -> None:
+    import json
+
+    manifest = json.loads((art / "manifest.json").read_text())
+    manifest[section].update(values)
+    (art / "manifest.json").write_text(json.dumps(manifest))
+
+
+def _truncated(art: Path) -> None:
+    weights = art / "model.safetensors"
+    weights.write_bytes(weights.read_bytes()[:-100])
+    _rehash(art)
+
+
+def _pickled(art: Path) -> None:
+    import pickle
+
+    (art / "model.safetensors").write_bytes(pickle.dumps({"w": [1.0, 2.0]}))
+    _rehash(art)
+
+
+@pytest.mark.parametrize(("spoil", "message"), [
+    (_truncated, "not a readable safetensors"),
+    (_pickled, "not a readable safetensors"),
+    (lambda art: _edit_manifest(art, "model_config", n_embd=32, n_head=2), "do not fit the model_config"),
+    (lambda art: _edit_manifest(art, "env_spec", obs_dim=5), "env spec disagrees"),
+    (lambda art: _edit_manifest(art, "model_config", n_embd=4096, n_layer=16, n_head=16), "parameters, at most"),
+], ids=["truncated", "pickle", "wider-config", "env-mismatch", "huge-config"])
+def test_publish_refuses_artifacts_that_cannot_load(tmp_path: Path, spoil: Any, message: str) -> None:
+    from servers import tiny_artifact
+
+    from comat_core.errors import ArtifactError
+
+    registry = open_registry(tmp_path / "home")
+    art = tiny_artifact(tmp_path / "art")
+    spoil(art)
+    with pytest.raises(ArtifactError, match=message):
+        registry.publish(art, "spoiled")
+    assert registry.list_models() == [] and registry.verify() == []
+    blobs = tmp_path / "home" / "registry" / "blobs"
+    assert not blobs.exists() or not any(blobs.iterdir())  # nothing left behind
+
+
+def test_names_match_whole(tmp_path: Path) -> None:
+    from servers import tiny_artifact
+
+    registry = open_registry(tmp_path / "home")
+    art = tiny_artifact(tmp_path / "art")
+    for bad in ("evil\n", "x" * 129, "-dash", "a b"):
+        with pytest.raises(InvalidRequest):
+            registry.publish(art, bad)
+    assert registry.publish(art, "fine.name_1-2").version == 1

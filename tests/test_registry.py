@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
-import json
 import os
 import pickle
 import re
@@ -17,7 +15,6 @@ from typing import Any
 
 import numpy as np
 import pytest
-from safetensors.numpy import save_file
 
 from comat_core.config import EnvSpec, ModelConfig
 from comat_core.errors import ArtifactError, InvalidRequest, ModelNotFound, RegistryError
@@ -26,26 +23,21 @@ from comat_core.registry import ModelRef, Registry, open_registry, parse_ref
 REPO = Path(__file__).resolve().parents[1]
 
 
-def make_artifact(path: Path, seed: int = 0, size: int = 64, metrics: dict[str, float] | None = None) -> Path:
-    """An artifact directory: a small safetensors file and a valid manifest; ``seed`` varies the content."""
-    path.mkdir(parents=True, exist_ok=True)
+def make_artifact(path: Path, seed: int = 0, size: int = 16, metrics: dict[str, float] | None = None) -> Path:
+    """A real, loadable artifact directory of a tiny seeded COMAT (``n_embd`` = ``size``); ``seed`` varies the
+    content."""
+    from helpers import tiny_config, tiny_model
+    from servers import tiny_spec
+
+    from comat_core.artifact import save_artifact
+    from comat_core.tokenizer import Tokenizer
+
+    config = tiny_config(n_embd=size)
     rng = np.random.default_rng(seed)
-    save_file({"w": rng.standard_normal(size).astype(np.float32)}, str(path / "model.safetensors"))
-    manifest: dict[str, Any] = {
-        "format": "comat.artifact/1",
-        "model_config": ModelConfig(
-            n_agents=2, obs_dim=3, act_dim=1, n_embd=16, n_layer=1, n_head=1
-        ).to_dict(),
-        "tokenizer": {},
-        "env_spec": EnvSpec(name="fake", n_agents=2, obs_dim=3, act_dim=1).to_dict(),
-        "dataset": {"name": "fake", "sha256": "0" * 64},
-        "train_config": {},
-        "metrics": metrics if metrics is not None else {"val_loss": 1.5},
-        "versions": {"comat": "0.1.0"},
-        "weights_sha256": hashlib.sha256((path / "model.safetensors").read_bytes()).hexdigest(),
-    }
-    (path / "manifest.json").write_text(json.dumps(manifest, indent=1, sort_keys=True))
-    return path
+    tok = Tokenizer.fit(rng.normal(size=(200, 2, config.transition_dim)), config.obs_dim, config.act_dim,
+                        config.n_bins)
+    return save_artifact(path, tiny_model(config, seed), tok, tiny_spec(),
+                         metrics=metrics if metrics is not None else {"val_loss": 1.5})
 
 
 def fake_loader(manifest: dict[str, Any], weights: bytes, device: str) -> dict[str, Any]:
@@ -325,7 +317,7 @@ def test_killed_publisher_leaves_no_visible_version(tmp_path: Path, point: str) 
     home = tmp_path / "home"
     reg = open_registry(home)
     reg.publish(make_artifact(tmp_path / "first", 0), "m")
-    art = make_artifact(tmp_path / "second", 1, size=4096)
+    art = make_artifact(tmp_path / "second", 1, size=256)  # a few MB: the crash points fall mid-write
     proc = subprocess.run(
         [sys.executable, "-c", _CRASHER, str(home), str(art), point],
         cwd=REPO,

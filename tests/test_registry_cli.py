@@ -48,7 +48,7 @@ def test_publish_list_show(capsys: pytest.CaptureFixture[str], tmp_path: Path) -
     code, out, _ = run(capsys, "list", "--home", home)
     assert code == 0 and "m" in out and "@staging=1" in out
     code, out, _ = run(capsys, "show", "m@staging", "--home", home)
-    assert code == 0 and "fake (2 agents" in out and "k=v" in out
+    assert code == 0 and "tiny (2 agents" in out and "k=v" in out
     code, out, _ = run(capsys, "show", "m:1", "--json", "--home", home)
     assert code == 0 and json.loads(out)["manifest"]["format"] == "comat.artifact/1"
 

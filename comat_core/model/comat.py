@@ -58,7 +58,8 @@ class COMAT(nn.Module):
         self.register_buffer("is_rtg", torch.arange(c) == c - 1, persistent=False)
         self.register_buffer("head_mask", self._head_mask(), persistent=False)
         self.register_buffer("loss_mask", loss_mask(config), persistent=False)
-        self.loss_start = int(self.loss_mask.nonzero()[0])
+        with torch.device("cpu"):  # also when the model is built on the meta device (artifact checks)
+            self.loss_start = int(loss_mask(config).nonzero()[0])
         """The first window position that is a loss target (the current step's first action token)."""
         self.apply(self._init_weights)
         # The context path multiplies several projections; with GPT-style 0.02 init its signal starts ~1e-4 of

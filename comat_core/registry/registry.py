@@ -113,6 +113,9 @@ class Registry:
                 f"{weights_path}: the weights hash to {weights_sha} "
                 f"but the manifest says {manifest['weights_sha256']}"
             )
+        from comat_core.artifact import check_artifact  # torch; only publishing and verify need it
+
+        check_artifact(manifest, weights_path)  # an artifact that cannot load is never stored
         manifest_metrics = {
             k: v for k, v in (manifest.get("metrics") or {}).items() if isinstance(v, int | float)
         }
@@ -310,7 +313,9 @@ class Registry:
     # -- maintenance --
 
     def verify(self) -> list[str]:
-        """Re-hash every blob a version uses and check the index; return the problems (empty when healthy).
+        """Re-hash every blob a version uses, check that each version can load (its weights' header against its
+        config, :func:`~comat_core.artifact.check_artifact`) and check the index; return the problems (empty
+        when healthy).
 
         Leftovers of interrupted publishes (temporary files, unreferenced blobs) are not problems: they are
         invisible to readers and :meth:`gc` removes them.
@@ -324,7 +329,7 @@ class Registry:
                 if checked[key] is not None:
                     problems.append(f"{mv.ref}: {checked[key]}")
             if checked[mv.manifest_sha256] is None:
-                problems += self._manifest_problems(mv)
+                problems += self._manifest_problems(mv, weights_ok=checked[mv.weights_sha256] is None)
         return problems
 
     def _blob_problem(self, key: str, what: str) -> str | None:
@@ -333,7 +338,7 @@ class Registry:
         actual = hashlib.sha256(self.blobs.read(key)).hexdigest()
         return None if actual == key else f"{what} blob {key} is corrupt (its bytes hash to {actual})"
 
-    def _manifest_problems(self, mv: ModelVersion) -> list[str]:
+    def _manifest_problems(self, mv: ModelVersion, weights_ok: bool) -> list[str]:
         try:
             manifest = parse_manifest(self.blobs.read(mv.manifest_sha256), mv.ref)
         except ArtifactError as exc:
@@ -343,6 +348,19 @@ class Registry:
                 f"{mv.ref}: manifest names weights {manifest['weights_sha256']}, "
                     f"the index {mv.weights_sha256}"
             ]
+        if not weights_ok:  # already reported
+            return []
+        import tempfile
+
+        from comat_core.artifact import check_artifact
+
+        with tempfile.TemporaryDirectory() as tmp:  # the blob store may not be files: check a copy
+            weights = Path(tmp) / WEIGHTS_FILE
+            weights.write_bytes(self.blobs.read(mv.weights_sha256))
+            try:
+                check_artifact(manifest, weights)
+            except ArtifactError as exc:
+                return [f"{mv.ref}: cannot load: {exc}"]
         return []
 
     def gc(self, older_than_s: float = 3600.0) -> list[str]:
