@@ -286,7 +286,7 @@ def build_parser() -> argparse.ArgumentParser:
     plan.add_argument("--cdf-act", type=float, help="probability mass kept when sampling actions")
     plan.add_argument("--mode", choices=("beam", "greedy", "naive"), help="greedy = COMAT-BC (no search)")
     plan.add_argument("--precision", choices=("auto", "fp32", "bf16"),
-                      help="auto (default): bf16 where the CPU has AMX or AVX-512 BF16 (or on a GPU), else fp32")
+                      help="fp32 (default); auto: bf16 where the CPU has AMX or AVX-512 BF16 (or on a GPU), else fp32")
     plan.add_argument("--decoding", choices=("expectation", "bin"),
                       help="continuous actions: the expectation over their bins (default) or a bin centre")
     plan.add_argument("--seed", type=int, default=0, help="planner seed: episode seed s plans step t with "

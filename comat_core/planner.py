@@ -81,8 +81,10 @@ class PlannerConfig(_DictMixin):
     discount: float = 1.0
     mode: Mode = "beam"
     """'beam' (cached search), 'greedy' (COMAT-BC: no search) or 'naive' (full recomputation, reference)."""
-    precision: Literal["auto", "fp32", "bf16"] = "auto"
-    """'auto': bf16 on a GPU or a CPU with AMX / AVX-512 BF16, fp32 elsewhere (:mod:`comat_core.hardware`)."""
+    precision: Literal["auto", "fp32", "bf16"] = "fp32"
+    """'auto': bf16 on a GPU or a CPU with AMX / AVX-512 BF16, fp32 elsewhere (:mod:`comat_core.hardware`).
+    The default stays fp32: on an AMX CPU, bf16 plans of the CPU recipe's 2-halfcheetah model flipped the cheetah
+    in 1 of 4 full episodes (greedy and beam) where fp32 kept all four upright (``docs/planner.md``)."""
     decoding: Decoding = "expectation"
     """How a continuous action token becomes the value the agent acts with. 'expectation': each action
     dimension is the expected value of its predicted distribution over the bins (given the earlier dimensions

@@ -170,12 +170,12 @@ def test_bf16_plans_are_finite() -> None:
 
 
 def test_auto_precision_plans_as_the_precision_the_machine_picks(monkeypatch: pytest.MonkeyPatch) -> None:
-    """'auto' (the default) is bf16 only with bf16 hardware: the same plans as asking for that precision."""
+    """'auto' is bf16 only with bf16 hardware: the same plans as asking for that precision (fp32 is the default)."""
     from comat_core import hardware
 
     planner = make_planner(2)
     requests = [make_agents(planner, 3)]
-    assert PlannerConfig().precision == "auto"
+    assert PlannerConfig().precision == "fp32"
     for flags, want in ((frozenset({"avx512f"}), "fp32"), (frozenset({"avx512f", "amx_bf16"}), "bf16")):
         monkeypatch.setattr(hardware, "cpu_info", lambda flags=flags: ("test cpu", flags))
         assert planner.resolve_precision("auto") == want
