@@ -179,7 +179,7 @@ def test_auto_precision_plans_as_the_precision_the_machine_picks(monkeypatch: py
     for flags, want in ((frozenset({"avx512f"}), "fp32"), (frozenset({"avx512f", "amx_bf16"}), "bf16")):
         monkeypatch.setattr(hardware, "cpu_info", lambda flags=flags: ("test cpu", flags))
         assert planner.resolve_precision("auto") == want
-        auto = plan_results(planner.plan(requests, PlannerConfig(beam_width=4, horizon=1, seed=5)))
+        auto = plan_results(planner.plan(requests, PlannerConfig(beam_width=4, horizon=1, seed=5, precision="auto")))
         pinned = plan_results(planner.plan(requests, PlannerConfig(beam_width=4, horizon=1, seed=5, precision=want)))
         assert all(np.array_equal(a, b) for a, b in zip(auto, pinned, strict=True))
 
