@@ -36,6 +36,10 @@ from comat_core.steppers import CachedStepper, KernelStepper, NaiveStepper, Work
 Mode = Literal["beam", "greedy", "naive"]
 Decoding = Literal["expectation", "bin"]
 
+class SearchStopped(Exception):
+    """A plan's ``stop`` check said to stop: the search ended between two tokens, with nothing returned."""
+
+
 _MIN_ROWS = 16
 """Below this many rows a CPU matrix product's rounding can change with the row count (above, it does not)."""
 
@@ -193,8 +197,12 @@ class Planner:
         *,
         seeds: Sequence[int | None] | None = None,
         only: Sequence[Sequence[int] | None] | None = None,
+        stop: Callable[[], bool] | None = None,
     ) -> list[JointPlan]:
         """Plan the next action of every agent of every request (each request lists all agents in order).
+
+        ``stop`` is asked before every generated token; when it answers True the search ends there and
+        :class:`SearchStopped` is raised (the planning service stops plans whose deadlines all passed).
 
         ``seeds[r]`` overrides ``config.seed`` for request r. ``only[r]`` names the agents of request r to plan
         (None: all); the others contribute their history as context only, and their current observation is
@@ -219,6 +227,7 @@ class Planner:
         if len(planned) < prefix.shape[0]:
             part = part.select(torch.as_tensor(planned, device=self.device))
         part.uniforms = self._uniforms(config, requests, planned, rows.n_agents, seeds)
+        part.stop = stop
         t1 = time.perf_counter()
         actions, values, returns, traj = self._search(part)
         t2 = time.perf_counter()
@@ -360,6 +369,8 @@ class _Part:
     uniforms: torch.Tensor | None
     workspace: Callable[[], Workspace] | None = None
     """Where the native stepper takes its buffers (called in the searching thread); None: the torch stepper."""
+    stop: Callable[[], bool] | None = None
+    """Asked before every token: True ends the search (:class:`SearchStopped`)."""
 
     def select(self, index: torch.Tensor) -> _Part:
         """The part of groups ``index``."""
@@ -371,6 +382,7 @@ class _Part:
             self.model, self.centers, self.prefix[index], self.agent[index], self.step_valid[index],
             self.emb[index], self.cache.select(index), self.ctx.select(index) if self.ctx is not None else None,
             self.legal[index] if self.legal is not None else None, self.config, uniforms, self.workspace,
+            self.stop,
         )
 
     def run(self, index: torch.Tensor | None) -> _Found:
@@ -383,6 +395,7 @@ class _Part:
         search = _Search(part.model, part.centers, part.prefix, part.agent, part.step_valid, (part.emb, part.cache),
                          part.ctx, part.legal, part.config, part.uniforms,
                          part.workspace() if part.workspace is not None else None)
+        search.stop = part.stop
         found = search.run()
         if not pad:
             return found
@@ -429,12 +442,15 @@ class _Search:
         else:
             self.stepper = CachedStepper(*args)
         self.pos = self.t0  # window position of the next token
+        self.stop: Callable[[], bool] | None = None
         self.current_obs = prefix[:, -self.cfg.obs_dim :]
 
     def _centers(self, col: int, rows: int) -> torch.Tensor:
         return self.centers[self.agent, col].repeat_interleave(rows, dim=0)  # (N, V)
 
     def _append(self, tokens: torch.Tensor, ctx: ContextKV | None) -> torch.Tensor:
+        if self.stop is not None and self.stop():
+            raise SearchStopped(f"stopped at window position {self.pos}")
         logits = self.stepper.step(tokens, self.pos, ctx)
         self.pos += 1
         return logits

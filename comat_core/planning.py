@@ -31,7 +31,7 @@ import numpy as np
 from comat_core.artifact import LoadedModel
 from comat_core.episode import SEED_LIMIT, AgentState
 from comat_core.errors import DeadlineExceeded, InvalidRequest, QueueFull, ServiceClosed
-from comat_core.planner import AgentPlan, Planner, PlannerConfig
+from comat_core.planner import AgentPlan, Planner, PlannerConfig, SearchStopped
 from comat_core.registry import ModelVersion, Registry
 from comat_core.request import validate_agents
 
@@ -249,6 +249,8 @@ class _VersionWorker:
         self.queue: deque[_Request] = deque()
         self.cond = threading.Condition()
         self.closed = False
+        self.stopping = False
+        """Set by close(): the plan in flight stops at its next token (an idle retirement only sets closed)."""
         self.in_flight = 0
         self.batches = 0
         self.planned = 0
@@ -270,8 +272,10 @@ class _VersionWorker:
             return True
 
     def close(self, reason: str) -> None:
+        """Refuse new work, fail what is queued, and stop the plan in flight at its next token."""
         with self.cond:
             self.closed = True
+            self.stopping = True
             pending = list(self.queue)
             self.queue.clear()
             self.cond.notify_all()
@@ -342,6 +346,14 @@ class _VersionWorker:
     def _plan(self, batch: list[_Request]) -> None:
         start = time.monotonic()
         ok = False
+        deadlines = [r.deadline for r in batch]
+
+        def stop() -> bool:  # between tokens: shutting down, or nobody is waiting for this plan any more
+            if self.stopping:
+                return True
+            now = time.monotonic()
+            return all(d is not None and now > d for d in deadlines)
+
         try:
             only = [r.only for r in batch]
             plans = self.planner.plan(
@@ -349,8 +361,16 @@ class _VersionWorker:
                 batch[0].config,
                 seeds=[r.seed for r in batch],
                 only=only if any(o is not None for o in only) else None,
+                stop=stop,
             )
             ok = True
+        except SearchStopped:
+            spent = (time.monotonic() - start) * 1000
+            for req in batch:
+                req.future.set_exception(
+                    ServiceClosed(f"the planning service is shutting down: the plan was stopped after {spent:.0f} ms")
+                    if self.stopping else
+                    DeadlineExceeded(f"deadline passed while planning: the plan was stopped after {spent:.0f} ms"))
         except Exception as exc:  # validated requests should never fail; if one does, fail its batch only
             log.exception("planning a batch of %d on %s failed", len(batch), self.version.ref)
             for req in batch:

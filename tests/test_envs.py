@@ -165,3 +165,16 @@ def test_smax_rejects_illegal_actions() -> None:
             env.step(bad)
         with pytest.raises(ComatError, match="integer actions"):
             env.step(np.zeros((5, 1)))
+
+
+def test_building_and_stepping_an_env_prints_no_third_party_notice() -> None:
+    """gymnasium-robotics' Adroit notice and MuJoCo's deprecation line for its model files are not shown."""
+    import subprocess
+    import sys
+
+    code = ("import numpy as np\nfrom comat_core.envs import make_env\n"
+            "with make_env('2-halfcheetah') as env:\n"
+            "    env.reset(seed=0)\n"
+            "    env.step(np.zeros((2, 3), np.float32))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
+    assert out.stderr.strip() == "" and out.stdout.strip() == "", out.stderr + out.stdout

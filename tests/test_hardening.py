@@ -88,6 +88,13 @@ def test_one_request_cannot_ask_for_unbounded_work(http: httpx.Client) -> None:
     assert http.post("/v1/plan", json=body()).status_code == 200
 
 
+def test_a_short_deadline_stops_the_plan_and_frees_the_server(http: httpx.Client) -> None:
+    wide = {"beam_width": 256, "n_expand": 16, "horizon": 1}  # within the server's limits, yet slow
+    late = http.post("/v1/plan", json=body(planner=wide, deadline_ms=50))
+    assert refused(late, 504)["code"] == "deadline_exceeded"
+    assert http.post("/v1/plan", json=body()).status_code == 200
+
+
 def test_writes_need_the_admin_token(http: httpx.Client) -> None:
     move = {"version": 2}
     missing = http.put("/v1/models/tiny/aliases/canary", json=move)

@@ -226,3 +226,38 @@ def test_plan_async_and_its_deadline(service: PlanningService) -> None:
     result, err = asyncio.run(go())
     assert len(result.agents) == 2
     assert isinstance(err, DeadlineExceeded)
+
+
+HEAVY = {"beam_width": 1024, "n_expand": 16, "horizon": 1}  # hundreds of milliseconds for the tiny model
+WIDE = ServiceConfig(max_beam_width=1024, max_search_rows=1 << 20, max_wait_ms=0.0)
+
+
+def _in_flight(svc: PlanningService) -> None:
+    until = time.monotonic() + 10.0
+    while svc.stats()["in_flight"] < 1:
+        assert time.monotonic() < until
+        time.sleep(0.005)
+
+
+def test_a_plan_past_its_deadline_is_stopped_between_tokens(registry: Registry) -> None:
+    """Nobody waits for it any more, so it stops costing anything: the next request is planned at once."""
+    with PlanningService(registry, WIDE) as svc:
+        late = svc.submit("tiny", make_agents(), HEAVY, deadline=time.monotonic() + 0.02)
+        with pytest.raises(DeadlineExceeded, match="the plan was stopped"):
+            late.result(30)
+        assert svc.plan("tiny", make_agents(), FAST).agents  # the worker is free again
+
+
+def test_closing_the_service_stops_the_plan_in_flight(registry: Registry) -> None:
+    svc = PlanningService(registry, WIDE)
+    running = svc.submit("tiny", make_agents(), HEAVY)
+    _in_flight(svc)
+    svc.close()
+    with pytest.raises(ServiceClosed, match="the plan was stopped"):
+        running.result(30)
+
+
+def test_a_plan_with_time_left_is_not_stopped(registry: Registry) -> None:
+    with PlanningService(registry, WIDE) as svc:
+        result = svc.submit("tiny", make_agents(), FAST, deadline=time.monotonic() + 60).result(30)
+    assert len(result.agents) == 2

@@ -18,6 +18,31 @@ from comat_core.config import EnvSpec
 from comat_core.envs.base import MultiAgentEnv, Step
 from comat_core.errors import ComatError
 
+_KNOWN_NOTICES = ("compiler attribute 'settotalmass' is deprecated",)
+"""MuJoCo warnings about gymnasium-robotics' own model files, printed on every environment built: not ours to fix."""
+
+
+def _mujoco_warning(message: str) -> None:
+    if not message.startswith(_KNOWN_NOTICES):
+        warnings.warn(f"MuJoCo: {message}", RuntimeWarning, stacklevel=2)
+
+
+def _quiet_imports() -> None:
+    """Silence the two notices the stack prints on every run: gymnasium-robotics' note on its Adroit hand tasks
+    (printed on import; this project uses none of them) and MuJoCo's deprecation line for the MaMuJoCo model
+    files. Every other MuJoCo warning still reaches Python's warnings."""
+    import importlib.metadata
+
+    import mujoco
+
+    try:
+        from farama_notifications import notifications
+
+        notifications.get("gymnasium_robotics", {}).pop(importlib.metadata.version("gymnasium-robotics"), None)
+    except Exception:
+        pass
+    mujoco.set_mju_user_warning(_mujoco_warning)
+
 
 class MaMuJoCoEnv(MultiAgentEnv):
     """``mamujoco_v1.parallel_env(scenario, agent_conf, agent_obsk=1)`` with arrays in agent order."""
@@ -25,6 +50,7 @@ class MaMuJoCoEnv(MultiAgentEnv):
     def __init__(self, name: str, scenario: str, agent_conf: str, agent_obsk: int = 1, **kwargs: Any) -> None:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
+            _quiet_imports()
             from gymnasium_robotics import mamujoco_v1
 
             self._env = mamujoco_v1.parallel_env(scenario, agent_conf, agent_obsk=agent_obsk, **kwargs)
