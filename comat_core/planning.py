@@ -502,8 +502,12 @@ class PlanningService:
         deadline: float | None = None,
         only: Sequence[int] | None = None,
     ) -> PlanResult:
-        """:meth:`submit` and await the result without blocking the event loop (at most until ``deadline``)."""
-        future = self.submit(model, agents, planner, deadline=deadline, only=only)
+        """:meth:`submit` and await the result without blocking the event loop (at most until ``deadline``).
+
+        The submission itself (the registry lookup, a first load of the model, validation) runs in the loop's
+        default executor, a bounded thread pool, so a slow disk never stalls the other requests.
+        """
+        future = await asyncio.to_thread(self.submit, model, agents, planner, deadline=deadline, only=only)
         waiter = asyncio.wrap_future(future)
         if deadline is None:
             return await waiter
