@@ -198,3 +198,20 @@ def test_names_match_whole(tmp_path: Path) -> None:
         with pytest.raises(InvalidRequest):
             registry.publish(art, bad)
     assert registry.publish(art, "fine.name_1-2").version == 1
+
+
+def test_grpc_bytes_that_do_not_parse_are_invalid_argument(serve: dict[str, Any]) -> None:
+    import grpc
+
+    garbage = b"\xff\xfe not a protobuf \x00"
+    with grpc.insecure_channel(serve["target"]) as channel:
+        unary = channel.unary_unary("/comat.v1.Planner/Plan")
+        with pytest.raises(grpc.RpcError) as bad:
+            unary(garbage, timeout=10)
+        assert bad.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "comat.v1.PlanRequest" in bad.value.details()
+        stream = channel.stream_stream("/comat.v1.Planner/PlanStream")
+        with pytest.raises(grpc.RpcError) as bad_stream:
+            list(stream(iter([garbage]), timeout=10))
+        assert bad_stream.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+    with PlannerGrpcClient(serve["target"]) as client:  # and the server still plans
+        assert client.plan("tiny", make_agents(), planner={"beam_width": 4, "horizon": 1})["agents"]

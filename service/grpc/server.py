@@ -10,15 +10,18 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+from collections.abc import AsyncIterator, Awaitable, Callable
 from dataclasses import dataclass
+from typing import Any
 
 import grpc
+from google.protobuf.message import DecodeError
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
 from comat_core.planning import PlanningService
 from comat_wire.grpc._gen import planner_pb2 as pb
-from comat_wire.grpc._gen import planner_pb2_grpc as pb_grpc
+from comat_wire.grpc.status import ERROR_KEY, FIELD_KEY
 from service.grpc.servicer import PlannerServicer
 from service.grpc.sessions import SessionManager
 
@@ -28,6 +31,69 @@ SERVICE_NAME: str = pb.DESCRIPTOR.services_by_name["Planner"].full_name
 """``comat.v1.Planner``."""
 
 _TASKS: set[asyncio.Task[None]] = set()
+
+
+class _Undecodable:
+    """A request whose bytes do not parse as its message (handed to the method, which refuses it)."""
+
+    def __init__(self, message: str, error: Exception) -> None:
+        self.text = f"request: not a valid {message} message ({error})"
+
+
+def _lenient(message: type[Any]) -> Callable[[bytes], Any]:
+    def parse(data: bytes) -> Any:
+        try:
+            return message.FromString(data)
+        except DecodeError as exc:
+            return _Undecodable(message.DESCRIPTOR.full_name, exc)
+
+    return parse
+
+
+def _unary(method: Callable[..., Awaitable[Any]]) -> Callable[..., Awaitable[Any]]:
+    async def handle(request: Any, context: grpc.aio.ServicerContext) -> Any:
+        if isinstance(request, _Undecodable):
+            await context.abort(grpc.StatusCode.INVALID_ARGUMENT, request.text,
+                                trailing_metadata=((ERROR_KEY, "InvalidRequest"), (FIELD_KEY, "request")))
+        return await method(request, context)
+
+    return handle
+
+
+def _streaming(method: Callable[..., AsyncIterator[Any]]) -> Callable[..., AsyncIterator[Any]]:
+    async def handle(requests: AsyncIterator[Any], context: grpc.aio.ServicerContext) -> AsyncIterator[Any]:
+        async def checked() -> AsyncIterator[Any]:
+            async for request in requests:
+                if isinstance(request, _Undecodable):
+                    await context.abort(grpc.StatusCode.INVALID_ARGUMENT, request.text,
+                                        trailing_metadata=((ERROR_KEY, "InvalidRequest"), (FIELD_KEY, "request")))
+                yield request
+
+        async for reply in method(checked(), context):
+            yield reply
+
+    return handle
+
+
+def add_planner(servicer: PlannerServicer, server: grpc.aio.Server) -> None:
+    """The generated registration, with requests that do not parse refused as INVALID_ARGUMENT naming
+    ``request`` (gRPC alone would answer INTERNAL)."""
+    handlers = {
+        "Plan": grpc.unary_unary_rpc_method_handler(
+            _unary(servicer.Plan), request_deserializer=_lenient(pb.PlanRequest),
+            response_serializer=pb.PlanResponse.SerializeToString),
+        "PlanStream": grpc.stream_stream_rpc_method_handler(
+            _streaming(servicer.PlanStream), request_deserializer=_lenient(pb.StreamRequest),
+            response_serializer=pb.StreamReply.SerializeToString),
+        "ListModels": grpc.unary_unary_rpc_method_handler(
+            _unary(servicer.ListModels), request_deserializer=_lenient(pb.ListModelsRequest),
+            response_serializer=pb.ListModelsResponse.SerializeToString),
+        "GetModel": grpc.unary_unary_rpc_method_handler(
+            _unary(servicer.GetModel), request_deserializer=_lenient(pb.GetModelRequest),
+            response_serializer=pb.GetModelResponse.SerializeToString),
+    }
+    server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(SERVICE_NAME, handlers),))
+    server.add_registered_method_handlers(SERVICE_NAME, handlers)
 
 
 @dataclass
@@ -77,7 +143,7 @@ async def serve_grpc(
         ]
     )
     sessions = SessionManager(service, idle_s=session_idle_s, max_sessions=max_sessions)
-    pb_grpc.add_PlannerServicer_to_server(PlannerServicer(service, sessions), server)
+    add_planner(PlannerServicer(service, sessions), server)
     health_servicer = health.aio.HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
     reflection.enable_server_reflection(
