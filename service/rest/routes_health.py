@@ -6,7 +6,7 @@ import asyncio
 from typing import Annotated
 
 from fastapi import APIRouter, Depends
-from fastapi.responses import JSONResponse, Response
+from fastapi.responses import JSONResponse, PlainTextResponse, Response
 
 from comat_core.errors import ComatError
 from comat_core.planning import PlanningService
@@ -35,7 +35,8 @@ async def readyz(
     return JSONResponse({"status": "ready", "detail": version.ref})
 
 
-@router.get("/metrics", summary="Prometheus metrics (comat_ prefix, seconds)")
+@router.get("/metrics", summary="Prometheus metrics (comat_ prefix, seconds)", response_class=PlainTextResponse,
+            responses={200: {"content": {"text/plain": {}}, "description": "the Prometheus text format"}})
 async def metrics(m: Annotated[Metrics, Depends(get_metrics)]) -> Response:
     data, content_type = m.render()
     return Response(data, media_type=content_type)

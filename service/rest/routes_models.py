@@ -26,6 +26,7 @@ NOT_FOUND: dict[int | str, dict[str, Any]] = {
 }
 WRITE: dict[int | str, dict[str, Any]] = {
     **NOT_FOUND,
+    400: {"model": ErrorOut, "description": "the body is not JSON"},
     401: {"model": ErrorOut, "description": "no or wrong admin token (Authorization: Bearer <token>)"},
     403: {"model": ErrorOut, "description": "writes are disabled: the server has no --admin-token"},
 }

@@ -15,6 +15,7 @@ from service.rest.schemas import AgentIn, ErrorOut, PlanRequest, PlanResponse
 router = APIRouter(tags=["plan"], dependencies=[Depends(require_api)])
 
 ERRORS: dict[int | str, dict[str, Any]] = {
+    400: {"model": ErrorOut, "description": "the body is not JSON"},
     401: {"model": ErrorOut, "description": "the server has an API token and the request did not send it"},
     404: {"model": ErrorOut, "description": "unknown model, version or alias"},
     413: {"model": ErrorOut, "description": "request body too large"},
