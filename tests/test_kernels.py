@@ -4,6 +4,7 @@ stepper's plans against the pure-torch stepper and the naive reference."""
 from __future__ import annotations
 
 import math
+import os
 
 import numpy as np
 import pytest
@@ -17,7 +18,16 @@ from comat_core.planner import Planner, PlannerConfig
 from comat_core.steppers import CachedStepper, KernelStepper, supports
 
 LIB = kernels.load()
-needs_kernels = pytest.mark.skipif(LIB is None, reason=f"native kernels unavailable: {kernels.status()}")
+REQUIRED = os.environ.get("COMAT_REQUIRE_KERNELS", "").lower() in ("1", "true", "yes")
+"""COMAT_REQUIRE_KERNELS=1: the native stepper, the default CPU path, must load here; its tests fail, never skip."""
+needs_kernels = pytest.mark.skipif(LIB is None and not REQUIRED,
+                                   reason=f"native kernels unavailable: {kernels.status()}")
+
+
+def test_the_native_stepper_loads_where_it_is_required() -> None:
+    if not REQUIRED:
+        pytest.skip("COMAT_REQUIRE_KERNELS is not set")
+    assert LIB is not None, f"the native stepper did not load: {kernels.status()}"
 TILE = 16
 
 
@@ -34,7 +44,7 @@ def fresh_kernels(monkeypatch: pytest.MonkeyPatch, tmp_path):  # type: ignore[no
 
 # ------------------------------------------------------------------------------------------ build and fallback
 def test_library_is_built_once_then_loaded_from_its_cache(fresh_kernels) -> None:  # type: ignore[no-untyped-def]
-    if kernels.load() is None:
+    if kernels.load() is None and not REQUIRED:
         pytest.skip(kernels.status())
     built = list(fresh_kernels.glob("step_attention-*.so"))
     assert len(built) == 1 and kernels.status().startswith("loaded")
