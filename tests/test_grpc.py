@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
-from servers import make_agents, publish_tiny, rest_server
+from servers import block_worker, make_agents, publish_tiny, rest_server
 
 from client.grpc import PlannerGrpcClient
 from client.http import PlannerHttpClient
@@ -38,7 +38,6 @@ from service.grpc.sessions import SessionAborted
 
 REPO = Path(__file__).resolve().parents[1]
 PLANNER = {"beam_width": 4, "horizon": 1}
-HEAVY = {"beam_width": 1024, "n_expand": 16, "horizon": 1}  # a few hundred ms per plan of the tiny model
 
 
 class GrpcTestServer:
@@ -91,9 +90,7 @@ def start(registry: Registry) -> Iterator[Callable[..., GrpcTestServer]]:
     made: list[tuple[GrpcTestServer, PlanningService]] = []
 
     def _start(service_config: dict[str, Any] | None = None, **server_kwargs: Any) -> GrpcTestServer:
-        # HEAVY requests keep the worker busy: these services allow them (comat-serve's defaults do not)
-        wide = {"max_beam_width": 1024, "max_search_rows": 1 << 20}
-        service = PlanningService(registry, ServiceConfig(**{"max_wait_ms": 1.0, **wide, **(service_config or {})}))
+        service = PlanningService(registry, ServiceConfig(**{"max_wait_ms": 1.0, **(service_config or {})}))
         server = GrpcTestServer(service, **server_kwargs)
         made.append((server, service))
         return server
@@ -290,39 +287,26 @@ def test_an_oversized_request_is_refused(start: Callable[..., GrpcTestServer]) -
     assert raw.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED  # type: ignore[attr-defined]
 
 
-def _wait_in_flight(service: PlanningService, n: int = 1) -> None:
-    until = time.monotonic() + 10.0
-    while service.stats()["in_flight"] < n:
-        assert time.monotonic() < until
-        time.sleep(0.005)
-
-
 def test_a_full_queue_is_resource_exhausted(start: Callable[..., GrpcTestServer]) -> None:
     server = start({"max_queue": 1, "batching": False})
     service = server.service
-    running = service.submit("tiny", make_agents(2), HEAVY)
-    _wait_in_flight(service)
-    queued = service.submit("tiny", make_agents(2), HEAVY)
+    release = block_worker(service)  # the worker is held after one batch: later requests stay queued
+    queued = service.submit("tiny", make_agents(2), PLANNER)
     with PlannerGrpcClient(server.target) as c, pytest.raises(QueueFull):
         c.plan("tiny", make_agents(2), PLANNER)
-    running.result(30)
+    release.set()
     queued.result(30)
 
 
 def test_an_expired_deadline_is_deadline_exceeded_and_not_planned(start: Callable[..., GrpcTestServer]) -> None:
     server = start({"batching": False})
     service = server.service
-    backlog = [service.submit("tiny", make_agents(2), HEAVY) for _ in range(2)]
-    _wait_in_flight(service)
-    with PlannerGrpcClient(server.target) as c:
-        start_t = time.monotonic()
-        with pytest.raises(DeadlineExceeded):
-            c.plan("tiny", make_agents(2), PLANNER, timeout_s=0.1)
-        assert time.monotonic() - start_t < 0.5
-    for f in backlog:
-        f.result(30)
-    time.sleep(0.05)
-    assert service.stats()["models"]["tiny:1"]["planned"] == 2  # the expired request was dropped, not planned
+    release = block_worker(service)
+    with PlannerGrpcClient(server.target) as c, pytest.raises(DeadlineExceeded):
+        c.plan("tiny", make_agents(2), PLANNER, timeout_s=0.1)  # queued behind the held worker, then expired
+    release.set()
+    assert service.plan("tiny", make_agents(2), PLANNER).agents  # queued after the expired one
+    assert service.stats()["models"]["tiny:1"]["planned"] == 2  # the held one and this one: the expired was dropped
 
 
 # -- streaming episodes --

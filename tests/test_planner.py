@@ -213,3 +213,20 @@ def test_fully_masked_agent_and_long_horizon_are_errors() -> None:
     with pytest.raises(InvalidRequest) as err:
         planner.plan([make_agents(planner, 1)], PlannerConfig(horizon=5, seed=0))
     assert err.value.field == "planner.horizon"
+
+
+def test_a_stop_check_ends_the_search_between_tokens() -> None:
+    from comat_core.planner import SearchStopped
+
+    planner = make_planner(2)
+    asked = []
+
+    def stop() -> bool:
+        asked.append(1)
+        return len(asked) > 3  # three tokens, then stop
+
+    with pytest.raises(SearchStopped):
+        planner.plan([make_agents(planner, 3)], PlannerConfig(beam_width=4, horizon=1, seed=0), stop=stop)
+    assert len(asked) == 4
+    assert planner.plan([make_agents(planner, 3)], PlannerConfig(beam_width=4, horizon=1, seed=0),
+                        stop=lambda: False)[0].agents

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import asyncio
 import json
-import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -188,11 +187,9 @@ def test_full_queue_is_429(registry: Registry) -> None:
 
 def test_deadline_is_504(registry: Registry) -> None:
     with PlanningService(registry, ServiceConfig(max_wait_ms=0.0)) as svc, rest_server(svc) as srv:
-        release = block_worker(svc)
-        start = time.monotonic()
-        response = httpx.post(f"{srv.url}/v1/plan", json=plan_json(deadline_ms=100), timeout=10)
+        release = block_worker(svc)  # held for up to 10 s: an answer within the 5 s timeout came at the deadline
+        response = httpx.post(f"{srv.url}/v1/plan", json=plan_json(deadline_ms=100), timeout=5)
         assert response.status_code == 504
-        assert time.monotonic() - start < 2.0  # answered at the deadline, not when the worker frees up
         assert error_of(response)["code"] == "deadline_exceeded"
         with PlannerHttpClient(srv.url) as client, pytest.raises(DeadlineExceeded):
             client.plan("tiny", make_agents(), FAST, deadline_ms=0)
