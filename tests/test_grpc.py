@@ -529,3 +529,20 @@ def test_generated_code_is_reproducible(tmp_path: Path) -> None:
     assert "planner_pb2.py" in out.stdout
     for name in ("__init__.py", "planner_pb2.py", "planner_pb2.pyi", "planner_pb2_grpc.py"):
         assert (tmp_path / name).read_bytes() == (REPO / "comat_wire" / "grpc" / "_gen" / name).read_bytes(), name
+
+
+def test_every_planner_override_is_named_alike_everywhere() -> None:
+    """PlannerConfig's fields are the overrides of REST's PlannerIn, the proto's PlannerOverrides, the wire
+    package's list and the planning service's type table: a field added in one place and not the others fails."""
+    import dataclasses
+
+    from comat_core.planner import PlannerConfig
+    from comat_core.planning import _FIELD_TYPES
+    from comat_wire.grpc.messages import PLANNER_FIELDS
+    from service.rest.schemas import PlannerIn
+
+    names = {f.name for f in dataclasses.fields(PlannerConfig)}
+    assert set(PLANNER_FIELDS) == names
+    assert set(PlannerIn.model_fields) == names
+    assert {f.name for f in pb.PlannerOverrides.DESCRIPTOR.fields} == names
+    assert set(_FIELD_TYPES) == names
