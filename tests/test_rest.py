@@ -266,3 +266,18 @@ def test_burst_of_concurrent_requests_all_answered(server: RestServer, service: 
         want = service.plan("tiny", agents, {**FAST, "seed": s})
         got = [a["action"] for a in answer["agents"]]
         np.testing.assert_array_equal(np.array(got, np.float32), np.array([a.action for a in want.agents]))
+
+
+def test_a_burst_of_plans_leaves_the_thread_count_bounded(server: RestServer) -> None:
+    """Plans run their submission in the loop's bounded executor; no dependency takes a worker thread."""
+    import os
+    import threading
+
+    async def burst() -> None:
+        async with AsyncPlannerHttpClient(server.url) as client:
+            await asyncio.gather(*[client.plan("tiny", make_agents(), FAST) for _ in range(50)])
+
+    asyncio.run(burst())
+    names = [t.name for t in threading.enumerate()]
+    assert not [n for n in names if n.startswith("AnyIO worker")], names
+    assert sum(n.startswith("asyncio") for n in names) <= min(32, (os.cpu_count() or 1) + 4)

@@ -1,4 +1,8 @@
-"""What the route handlers take from the app: the planning service and its metrics."""
+"""What the route handlers take from the app: the planning service, its metrics, the options, the token checks.
+
+Every dependency is ``async`` (each only reads the app's state): FastAPI runs a plain ``def`` dependency in a
+worker thread, so sync ones made every request cost a thread hop and grew the thread pool in bursts.
+"""
 
 from __future__ import annotations
 
@@ -30,7 +34,7 @@ def _bearer(request: Request) -> str | None:
     return token.strip() if scheme.lower() == "bearer" and token.strip() else None
 
 
-def _check(request: Request, expected: str, what: str) -> None:
+def _check(request: Request, expected: str, what: str) -> None:  # cheap: runs on the event loop
     given = _bearer(request)
     if given is None or not hmac.compare_digest(given.encode(), expected.encode()):
         raise HTTPException(401, f"{what}: send 'Authorization: Bearer <token>'"
@@ -38,32 +42,36 @@ def _check(request: Request, expected: str, what: str) -> None:
                             headers={"WWW-Authenticate": "Bearer"})
 
 
-def require_api(request: Request) -> None:
+async def require_api(request: Request) -> None:
     """Plans and model reads: open unless the server has an API token."""
-    token = get_options(request).api_token
+    token = _options(request).api_token
     if token:
         _check(request, token, "this server needs its API token")
 
 
-def require_admin(request: Request) -> None:
+async def require_admin(request: Request) -> None:
     """Writes: refused (403) unless the server has an admin token, and then only with it (401 otherwise)."""
-    token = get_options(request).admin_token
+    token = _options(request).admin_token
     if not token:
         raise HTTPException(403, "writes are disabled on this server: start comat-serve with --admin-token "
                             "(or COMAT_ADMIN_TOKEN) to allow them")
     _check(request, token, "writes need the admin token")
 
 
-def get_service(request: Request) -> PlanningService:
+async def get_service(request: Request) -> PlanningService:
     service: PlanningService = request.app.state.service
     return service
 
 
-def get_metrics(request: Request) -> Metrics:
+async def get_metrics(request: Request) -> Metrics:
     metrics: Metrics = request.app.state.metrics
     return metrics
 
 
-def get_options(request: Request) -> AppOptions:
+def _options(request: Request) -> AppOptions:
     options: AppOptions = request.app.state.options
     return options
+
+
+async def get_options(request: Request) -> AppOptions:
+    return _options(request)
