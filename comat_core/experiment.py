@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from comat_core.errors import ComatError
+from comat_core.recipes import RECIPES
 
 STATE_FILE = "state.json"
 EVAL_SEED_BASE = 10_000
@@ -94,18 +95,17 @@ PRESETS: dict[str, Scale] = {
         eval_episodes=1, eval_max_steps=8, planner=dict(beam_width=4, horizon=1, n_expand=2),
         notes=("tiny: a smoke test of the machinery, not a result",), bc_mlp=dict(hidden=16, max_steps=20),
     ),
-    "small": Scale(
-        "small", ("2-halfcheetah",), ("medium",), ("COMAT", "MAT", "COMAT-BC"), (0, 1), dataset_episodes=50,
-        model=dict(n_embd=64, n_layer=2, n_head=4, n_bins=100, context_len=3, horizon=2, dropout=0.1),
-        train=dict(batch_size=64, max_steps=900, eval_every=150, checkpoint_every=150, eval_batches=4),
-        eval_episodes=4, eval_max_steps=250, planner=dict(beam_width=32, horizon=2, n_expand=2),
+    "cpu": Scale(
+        "cpu", ("2-halfcheetah",), ("medium", "expert"), ("COMAT", "COMAT-MLP", "MAT", "COMAT-BC", "BC-MLP"), (0, 1),
+        dataset_episodes=1000, model=dict(RECIPES["cpu"].model),
+        train={k: v for k, v in RECIPES["cpu"].train.items() if k != "snapshot_every"},
+        eval_episodes=4, eval_max_steps=None, planner=dict(beam_width=16, horizon=2, n_expand=2),
         notes=(
-            "dataset: 50 medium episodes (50,000 transitions) instead of D4RL's 1,000",
-            "model: n_embd 64, 2 layers (paper: 128, 4), T_p 3 and T_h 2 (paper: 5 and 3)",
-            "training: 900 steps of 64 windows (about 1.3 epochs; paper: 50 epochs of 256)",
-            "evaluation: 2 training seeds x 4 episodes capped at 250 of 1,000 steps (paper: 3 x 32 full episodes)",
-            "planner: beam 32, horizon 2 (paper: beam 64, horizon 3)",
-            "normalized scores of capped episodes scale the return to 1,000 steps (return x 1000 / 250)",
+            "the CPU recipe (comat train --preset cpu, docs/training.md): n_embd 64, 2 layers, T_p 3, T_h 2, "
+            "no dropout, 4,500 steps of 64 windows (paper: 128 x 4, T_p 5, T_h 3, 50 epochs of 256)",
+            "evaluation: 2 training seeds x 4 full episodes (paper: 3 x 32)",
+            "planner: beam 16, horizon 2 (paper: beam 64, horizon 3)",
+            "about half an hour of training per cell on 2 cores",
         ),
     ),
     "full": Scale(

@@ -21,19 +21,19 @@ COMAT-BC (the COMAT model of the same seed planned greedily: it is not trained a
 
 Scales:
   tiny   seconds; a smoke test of the machinery (tests use it)
-  small  2-halfcheetah medium, COMAT / MAT / COMAT-BC, 2 seeds: within an hour on 2 CPU cores, evaluation
-         included: 33 minutes measured on a shared 2-core machine (docs/results.md); n_embd 64 x 2 layers,
-         900 training steps, beam 32 / horizon 2, 4 episodes of 250 steps
+  cpu    2-halfcheetah medium and expert (1,000 episodes each), COMAT / COMAT-MLP / MAT / COMAT-BC / BC-MLP,
+         2 seeds, with the CPU recipe (comat train --preset cpu: 64 x 2 layers, 4,500 steps, about half an
+         hour per model on 2 cores), beam 16 / horizon 2, 4 full episodes per cell (docs/results.md)
   full   the paper's protocol (both MuJoCo tasks, 4 datasets, 4 variants, 3 seeds x 32 full episodes,
          128 x 4 model, 100 bins): for a GPU (--device cuda)
 Every flag below that is given overrides the scale's value and is recorded in the results."""
 
 EPILOG = """\
 examples:
-  comat experiment --scale small --out runs/experiment-small
-  comat experiment --scale small --dry-run                      # print the grid and settings only
+  comat experiment --scale cpu --out runs/experiment-cpu
+  comat experiment --scale cpu --dry-run                        # print the grid and settings only
   comat experiment --scale full --device cuda --out runs/experiment-full
-  comat experiment --scale small --transport grpc --port-file ports.json   # evaluate through comat-serve
+  comat experiment --scale cpu --transport grpc --port-file ports.json     # evaluate through comat-serve
     (the server must serve the same registry: comat-serve --home $COMAT_HOME)"""
 
 
@@ -41,7 +41,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     """Register ``comat experiment``."""
     p = sub.add_parser("experiment", help="reproduce the paper's tables on a grid, resumable",
                        description=DESCRIPTION, epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--scale", choices=("tiny", "small", "full"), default="small", help="preset (default: small)")
+    p.add_argument("--scale", choices=("tiny", "cpu", "full"), default="cpu", help="preset (default: cpu)")
     p.add_argument("--out", type=Path, help="experiment directory (default: runs/experiment-<scale>)")
     grid = p.add_argument_group("grid (default: the scale's)")
     grid.add_argument("--envs", nargs="+", help="2-halfcheetah, 4-ant, 5m_vs_6m, 3s5z_vs_3s6z")

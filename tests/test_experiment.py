@@ -100,17 +100,19 @@ def test_partial_results_are_marked(tmp_path: Path) -> None:
 
 
 def test_scale_overrides_are_recorded() -> None:
-    scale = scale_with("small", seeds=(0,), eval_episodes=None)
-    assert scale.seeds == (0,) and scale.eval_episodes == PRESETS["small"].eval_episodes
+    scale = scale_with("cpu", seeds=(0,), eval_episodes=None)
+    assert scale.seeds == (0,) and scale.eval_episodes == PRESETS["cpu"].eval_episodes
     assert scale.notes[-1] == "overridden: seeds = (0,)"
     with pytest.raises(ComatError, match="unknown scale"):
         scale_with("huge")
 
 
 def test_cli_dry_run_and_help(capsys: pytest.CaptureFixture[str]) -> None:
-    assert comat_main(["experiment", "--scale", "small", "--dry-run", "--seeds", "3"]) == 0
+    assert comat_main(["experiment", "--scale", "cpu", "--dry-run", "--seeds", "3"]) == 0
     printed = json.loads(capsys.readouterr().out)
-    assert printed["cells"] == [f"2-halfcheetah/medium/{v}/s3" for v in ("COMAT", "MAT", "COMAT-BC")]
+    variants = ("COMAT", "COMAT-MLP", "MAT", "COMAT-BC", "BC-MLP")
+    assert printed["cells"] == [f"2-halfcheetah/{q}/{v}/s3" for q in ("medium", "expert") for v in variants]
+    assert printed["scale"]["train"]["max_steps"] == 4500 and printed["scale"]["eval_max_steps"] is None
     assert printed["scale"]["model"]["n_embd"] == 64
     with pytest.raises(SystemExit):
         comat_main(["experiment", "--help"])
