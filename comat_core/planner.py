@@ -32,9 +32,25 @@ from comat_core.model import COMAT, ContextKV, KVCache
 from comat_core.request import encode_rows
 from comat_core.sampling import expectation, sample
 from comat_core.steppers import CachedStepper, KernelStepper, NaiveStepper, Workspace, supports
+from comat_wire.agents import Message
 
 Mode = Literal["beam", "greedy", "naive"]
 Decoding = Literal["expectation", "bin"]
+
+def next_history(state: AgentState, action: Any, context_len: int) -> AgentState:
+    """``state``'s history one step on: its last ``context_len`` steps with this step (observation, ``action``,
+    reward 0: unknown yet, and read by nothing that depends on it) appended; the new observation is unknown."""
+    obs = np.concatenate([np.asarray(state.history_observations, np.float32).reshape(-1, state.observation.shape[-1]),
+                          np.asarray(state.observation, np.float32)[None]])[-context_len:]
+    acts_prev = np.asarray(state.history_actions)
+    if isinstance(action, int | np.integer):
+        acts = np.concatenate([acts_prev.reshape(-1).astype(np.int64), [int(action)]])[-context_len:]
+    else:
+        a = np.asarray(action, np.float32).reshape(1, -1)
+        acts = np.concatenate([acts_prev.reshape(-1, a.shape[1]).astype(np.float32), a])[-context_len:]
+    rews = np.concatenate([np.asarray(state.history_rewards, np.float32).reshape(-1), [0.0]])[-context_len:]
+    return AgentState(np.asarray(state.observation, np.float32), obs, acts, rews.astype(np.float32), None)
+
 
 class SearchStopped(Exception):
     """A plan's ``stop`` check said to stop: the search ended between two tokens, with nothing returned."""
@@ -198,8 +214,13 @@ class Planner:
         seeds: Sequence[int | None] | None = None,
         only: Sequence[Sequence[int] | None] | None = None,
         stop: Callable[[], bool] | None = None,
+        received: Sequence[Sequence[Message] | None] | None = None,
     ) -> list[JointPlan]:
         """Plan the next action of every agent of every request (each request lists all agents in order).
+
+        ``received[r]``, when given and not None, are the context messages the agents of request r received
+        from their neighbours (decentralized planning, :meth:`plan_agent`): they replace the messages the
+        planner would compute from the request's other agents, whose histories are then never read.
 
         ``stop`` is asked before every generated token; when it answers True the search ends there and
         :class:`SearchStopped` is raised (the planning service stops plans whose deadlines all passed).
@@ -218,7 +239,7 @@ class Planner:
         step_valid = rows.step_valid.to(self.device)
         agent = rows.agent.to(self.device)
         emb, cache = model.prefix(prefix, agent, step_valid, capacity=prefix.shape[1])
-        ctx = self._contexts(model, emb, step_valid, len(requests))  # from every agent, planned or not
+        ctx = self._contexts(model, emb, step_valid, len(requests), received)  # from every agent, planned or not
         legal = rows.legal.to(self.device) if rows.legal is not None else None
         part = _Part(
             model, (self.centers, self.inner_edges), prefix, agent, step_valid, emb, cache, ctx, legal, config, None,
@@ -282,7 +303,8 @@ class Planner:
             draws.append(torch.rand(n_draws, rows, generator=gen))
         return torch.cat(draws, dim=1).to(self.device)  # (draws, G * W * E), groups in order
 
-    def _contexts(self, model: COMAT, emb: torch.Tensor, step_valid: torch.Tensor, n_requests: int) -> ContextKV | None:
+    def _contexts(self, model: COMAT, emb: torch.Tensor, step_valid: torch.Tensor, n_requests: int,
+                  received: Sequence[Sequence[Message] | None] | None = None) -> ContextKV | None:
         """Every agent's outgoing context from its own history, delivered to its neighbours within its request.
 
         ``emb`` are the prefix embeddings; by causality their history part is what the history alone gives.
@@ -297,11 +319,88 @@ class Planner:
         reps = -(-_MIN_ROWS // n)  # ceil
         hist = emb[:, : cfg.context_len * cfg.transition_dim].repeat(reps, 1, 1)  # only the history is read
         msg, ok = model.send_context(hist, step_valid.repeat(reps, 1))
+        if received is not None:  # decentralized: what the neighbours sent replaces what their rows would give
+            msg, ok = msg.clone(), ok.clone()
+            for r, messages in enumerate(received):
+                if messages is None:
+                    continue
+                given, valid = self._message_rows(messages, msg.shape[1:], msg.dtype)
+                for rep in range(reps):
+                    rows = slice(rep * n + r * cfg.n_agents, rep * n + (r + 1) * cfg.n_agents)
+                    msg[rows], ok[rows] = given, valid
         ctx = model.receive_context(
             msg.view(n_requests * reps, cfg.n_agents, *msg.shape[1:]), ok.view(n_requests * reps, cfg.n_agents, -1)
         )
         assert ctx is not None  # the model has an aggregator
         return ContextKV(ctx.k[:n], ctx.v[:n], ctx.ok[:n])
+
+    def _message_rows(self, messages: Sequence[Message], shape: torch.Size, dtype: torch.dtype,
+                      ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Received messages as every sender's message rows (A, Tc, n_adj, D) and validity (A, Tc): sender j's
+        message to receiver i goes to j's slot for i; senders that sent nothing are invalid (zeros)."""
+        cfg = self.model.config
+        tc, n_adj, d = shape
+        msg = torch.zeros(cfg.n_agents, tc, n_adj, d, dtype=dtype, device=self.device)
+        ok = torch.zeros(cfg.n_agents, tc, dtype=torch.bool, device=self.device)
+        for m in messages:
+            j, i = int(m.sender), int(m.receiver)
+            if not (0 <= j < cfg.n_agents and 0 <= i < cfg.n_agents and i in cfg.neighbours[j]):
+                raise InvalidRequest(f"messages: agent {j} is not a neighbour of agent {i} in this model", "messages")
+            slot = cfg.neighbours[j].index(i)
+            context = torch.as_tensor(np.asarray(m.context, np.float32), device=self.device)
+            valid = torch.as_tensor(np.asarray(m.valid, bool), device=self.device)
+            if tuple(context.shape) != (tc, d) or tuple(valid.shape) != (tc,):
+                raise InvalidRequest(f"messages: a message is ({tc}, {d}) context values and {tc} valid flags, got "
+                                     f"{list(context.shape)} and {list(valid.shape)}", "messages")
+            msg[j, :, slot], ok[j] = context.to(dtype), valid
+        return msg, ok
+
+    @property
+    def message_shape(self) -> tuple[int, int] | None:
+        """(Tc, D) of one context message, or None for a model without context (MAT)."""
+        cfg = self.model.config
+        if self.model.encoder is None or cfg.n_adj == 0:
+            return None
+        return (1 if cfg.context == "mlp" else cfg.context_len, cfg.n_embd)
+
+    @torch.inference_mode()
+    def messages(self, senders: Sequence[tuple[int, AgentState]], precision: str = "fp32") -> list[list[Message]]:
+        """The messages each sender ``(agent, state)`` sends every neighbour, computed from ``state``'s history
+        alone (its current observation is never read), as the joint plan computes them from the same history."""
+        cfg = self.model.config
+        if self.message_shape is None or not senders:
+            return [[] for _ in senders]
+        requests = [[state] * cfg.n_agents for _, state in senders]  # the sender's window in every slot
+        rows = encode_rows(self.loaded, requests, 0)
+        model = self._model(precision)
+        step_valid = rows.step_valid.to(self.device)
+        emb, _ = model.prefix(rows.prefix.to(self.device), rows.agent.to(self.device), step_valid,
+                              capacity=rows.prefix.shape[1])
+        n = emb.shape[0]
+        reps = -(-_MIN_ROWS // n)  # the same rows as the joint plan's _contexts, for the same rounding
+        hist = emb[:, : cfg.context_len * cfg.transition_dim].repeat(reps, 1, 1)
+        msg, ok = model.send_context(hist, step_valid.repeat(reps, 1))
+        out = []
+        for r, (agent, _) in enumerate(senders):
+            row = r * cfg.n_agents + agent
+            out.append([Message(agent, k, msg[row, :, s].float().cpu().numpy(), ok[row].cpu().numpy())
+                        for s, k in enumerate(cfg.neighbours[agent])])
+        return out
+
+    def plan_agent(self, agent: int, state: AgentState, received: Sequence[Message], config: PlannerConfig,
+                   seed: int | None = None) -> tuple[AgentPlan, list[Message]]:
+        """Decentralized planning: agent ``agent`` plans from its own window and the messages its neighbours sent
+        for this step; returns its plan and the messages it sends them for the next step (computed from its
+        history plus this step, whose reward it does not know yet and which no message reads).
+
+        For the same seed the action is bit for bit the joint plan's (fp32)."""
+        cfg = self.model.config
+        if not 0 <= agent < cfg.n_agents:
+            raise InvalidRequest(f"agent: an index in [0, {cfg.n_agents}), got {agent}", "agent")
+        plan = self.plan([[state] * cfg.n_agents], config, seeds=[seed], only=[[agent]], received=[list(received)])
+        mine = plan[0].agents[0]
+        nxt = next_history(state, mine.action, cfg.context_len)
+        return mine, self.messages([(agent, nxt)], config.precision)[0]
 
     def _package(
         self,

@@ -30,3 +30,18 @@ class AgentState:
         obs = np.asarray(observation, dtype=np.float32)
         acts = np.zeros((0,), np.int64) if discrete else np.zeros((0, act_dim), np.float32)
         return cls(obs, np.zeros((0, obs.shape[-1]), np.float32), acts, np.zeros((0,), np.float32), legal)
+
+
+@dataclass
+class Message:
+    """The context message agent ``sender`` sends its neighbour ``receiver`` for one step (COMAT's m^{j->i}).
+
+    Computed by the sender from its own last h <= T_p steps alone; ``context`` is (Tc, D) float32 (Tc: the
+    context encoder's queries per step, T_p for COMAT's attention encoder, 1 for COMAT-MLP; D: n_embd) and
+    ``valid`` (Tc,) bool marks the entries that came from real history steps (none at an episode's start).
+    """
+
+    sender: int
+    receiver: int
+    context: np.ndarray
+    valid: np.ndarray

@@ -1,0 +1,89 @@
+"""Decentralized planning: an agent planned from its own window and the messages its neighbours sent gets, bit
+for bit in fp32, the action the joint plan gives it, at every step of an episode (t < T_p included)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from helpers import planner_model
+
+from comat_core.episode import AgentHistory, AgentState, step_seed
+from comat_core.errors import InvalidRequest
+from comat_core.planner import Planner, PlannerConfig
+from comat_wire.agents import Message
+
+STEPS = 6  # past T_p = 3: the windows fill, then slide
+
+
+def _episode(planner: Planner, config: PlannerConfig, seed: int = 0) -> None:
+    """Play a synthetic episode both ways; the joint plan's actions drive it (the decentralized ones are equal)."""
+    cfg = planner.model.config
+    rng = np.random.default_rng(seed)
+    act_shape: tuple[int, ...] = () if cfg.n_actions else (cfg.act_dim,)
+    histories = [AgentHistory(cfg.context_len) for _ in range(cfg.n_agents)]
+    inbox: list[list[Message]] = [[] for _ in range(cfg.n_agents)]  # what each agent received for this step
+    obs = rng.normal(size=(cfg.n_agents, cfg.obs_dim))
+    for t in range(STEPS):
+        states = [h.state(obs[i], act_shape, None) for i, h in enumerate(histories)]
+        s = step_seed(seed, t)
+        joint = planner.plan([states], config, seeds=[s])[0]
+        outbox: list[list[Message]] = [[] for _ in range(cfg.n_agents)]
+        for i in range(cfg.n_agents):
+            plan, sent = planner.plan_agent(i, states[i], inbox[i], config, seed=s)
+            want = joint.agents[i]
+            assert np.array_equal(np.asarray(plan.action), np.asarray(want.action)), (t, i)
+            assert plan.predicted_return == want.predicted_return, (t, i)
+            assert {m.receiver for m in sent} == (set(cfg.neighbours[i]) if planner.message_shape else set())
+            for m in sent:
+                outbox[m.receiver].append(m)
+        reward = float(rng.normal())
+        for i, h in enumerate(histories):
+            h.push(obs[i], np.asarray(joint.agents[i].action), reward)
+        inbox = outbox
+        obs = rng.normal(size=(cfg.n_agents, cfg.obs_dim))
+
+
+@pytest.mark.parametrize(("n_agents", "discrete", "context"), [
+    (2, False, "attention"), (4, False, "attention"), (2, True, "attention"), (4, True, "attention"),
+    (2, False, "mlp"), (2, False, "none"),
+])
+@pytest.mark.parametrize("mode", ["beam", "greedy"])
+def test_decentralized_plans_equal_the_joint_plan(n_agents: int, discrete: bool, context: str, mode: str) -> None:
+    planner = Planner(planner_model(n_agents, discrete, context, perturb=True))
+    _episode(planner, PlannerConfig(beam_width=4, horizon=1, mode=mode, precision="fp32"))  # type: ignore[arg-type]
+
+
+def test_the_message_shape_is_the_models() -> None:
+    planner = Planner(planner_model(2))
+    assert planner.message_shape == (3, 16)  # T_p queries of n_embd
+    assert Planner(planner_model(2, context="mlp")).message_shape == (1, 16)
+    assert Planner(planner_model(2, context="none")).message_shape is None
+
+
+def test_messages_must_come_from_a_neighbour_in_the_models_shape() -> None:
+    planner = Planner(planner_model(2))
+    state = AgentState.start(np.zeros(3), act_dim=2)
+    config = PlannerConfig(beam_width=2, horizon=1, seed=0)
+    good = np.zeros((3, 16), np.float32)
+    with pytest.raises(InvalidRequest, match="not a neighbour"):
+        planner.plan_agent(0, state, [Message(0, 0, good, np.ones(3, bool))], config)
+    with pytest.raises(InvalidRequest, match="context values"):
+        planner.plan_agent(0, state, [Message(1, 0, np.zeros((2, 16), np.float32), np.ones(2, bool))], config)
+    with pytest.raises(InvalidRequest) as bad:
+        planner.plan_agent(5, state, [], config)
+    assert bad.value.field == "agent"
+
+
+def test_the_received_messages_are_what_the_plan_reads() -> None:
+    """Without its neighbour's message an agent plans differently: the context really comes over the wire."""
+    planner = Planner(planner_model(2, perturb=True))
+    config = PlannerConfig(beam_width=4, horizon=1, precision="fp32")
+    rng = np.random.default_rng(3)
+    states = [AgentState(rng.normal(size=3), rng.normal(size=(2, 3)), rng.uniform(-1, 1, (2, 2)), rng.normal(size=2))
+              for _ in range(2)]
+    sent = planner.messages([(1, states[1])])[0]  # agent 1's message to agent 0, from agent 1's history
+    assert [m.receiver for m in sent] == [0] and sent[0].valid.tolist() == [False, True, True]  # h = 2 of T_p = 3
+    with_msg, _ = planner.plan_agent(0, states[0], sent, config, seed=1)
+    without, _ = planner.plan_agent(0, states[0], [], config, seed=1)
+    joint = planner.plan([states], config, seeds=[1])[0].agents[0]
+    assert with_msg.predicted_return == joint.predicted_return != without.predicted_return
