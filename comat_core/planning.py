@@ -31,9 +31,10 @@ import numpy as np
 from comat_core.artifact import LoadedModel
 from comat_core.episode import SEED_LIMIT, AgentState
 from comat_core.errors import DeadlineExceeded, InvalidRequest, QueueFull, ServiceClosed
-from comat_core.planner import AgentPlan, Planner, PlannerConfig, SearchStopped
+from comat_core.planner import AgentPlan, Planner, PlannerConfig, SearchStopped, next_history
 from comat_core.registry import ModelVersion, Registry
 from comat_core.request import validate_agents
+from comat_wire.agents import Message
 
 log = logging.getLogger(__name__)
 
@@ -88,6 +89,8 @@ class PlanResult:
     agents: list[AgentPlan]
     timings: dict[str, float]
     """queue_s, plan_s, total_s (seconds) and batch_size (requests in the planner call)."""
+    messages: list[Message] | None = None
+    """Decentralized requests: the messages the planned agent sends its neighbours for the next step."""
 
 
 @dataclass(frozen=True)
@@ -180,6 +183,35 @@ def check_search_size(cfg: PlannerConfig, n_planned: int, config: ServiceConfig)
             f"{config.max_search_rows} on this server", "planner.beam_width")
 
 
+def check_messages(received: Sequence[Message], picked: list[int] | None, loaded: LoadedModel) -> list[Message]:
+    """A decentralized request's messages: for its one planned agent, from its neighbours, in the model's shape
+    (InvalidRequest naming ``messages[k]`` otherwise)."""
+    cfg = loaded.config
+    if picked is None or len(picked) != 1:
+        raise InvalidRequest("agent: a decentralized request plans exactly one agent", "agent")
+    receiver = picked[0]
+    tc = 1 if cfg.context == "mlp" else cfg.context_len
+    out = []
+    for k, m in enumerate(received):
+        field = f"messages[{k}]"
+        if cfg.context == "none" or cfg.n_adj == 0:
+            raise InvalidRequest(f"{field}: this model (context 'none') exchanges no messages", field)
+        if int(m.receiver) != receiver or int(m.sender) not in cfg.neighbours[receiver]:
+            raise InvalidRequest(f"{field}: agent {receiver} receives from its neighbours "
+                                 f"{list(cfg.neighbours[receiver])}, not from agent {m.sender}", f"{field}.sender")
+        context = np.asarray(m.context, np.float32)
+        valid = np.asarray(m.valid, bool)
+        if context.shape != (tc, cfg.n_embd) or valid.shape != (tc,):
+            raise InvalidRequest(f"{field}: a message is {tc} x {cfg.n_embd} context values with {tc} valid flags, "
+                                 f"got {list(context.shape)} and {list(valid.shape)}", field)
+        if not np.isfinite(context).all():
+            raise InvalidRequest(f"{field}.context: values must be finite", f"{field}.context")
+        out.append(Message(int(m.sender), receiver, context, valid))
+    if len({m.sender for m in out}) != len(out):
+        raise InvalidRequest("messages: at most one message per neighbour", "messages")
+    return out
+
+
 def _check_only(only: Sequence[int] | None, n_agents: int) -> list[int] | None:
     if only is None:
         return None
@@ -230,6 +262,8 @@ class _Request:
     deadline: float | None
     submitted: float
     future: concurrent.futures.Future[PlanResult] = field(default_factory=concurrent.futures.Future)
+    received: list[Message] | None = None
+    """Decentralized: the messages the one planned agent received; None for a joint request."""
 
 
 class _VersionWorker:
@@ -356,13 +390,20 @@ class _VersionWorker:
 
         try:
             only = [r.only for r in batch]
+            received = [r.received for r in batch]
             plans = self.planner.plan(
                 [r.agents for r in batch],
                 batch[0].config,
                 seeds=[r.seed for r in batch],
                 only=only if any(o is not None for o in only) else None,
                 stop=stop,
+                received=received if any(m is not None for m in received) else None,
             )
+            senders = [(k, r.only[0], next_history(r.agents[r.only[0]], plans[k].agents[0].action,
+                                                   self.loaded.config.context_len))
+                       for k, r in enumerate(batch) if r.received is not None and r.only]
+            sent = self.planner.messages([(agent, nxt) for _, agent, nxt in senders], batch[0].config.precision)
+            outgoing: dict[int, list[Message]] = {k: m for (k, _, _), m in zip(senders, sent, strict=True)}
             ok = True
         except SearchStopped:
             spent = (time.monotonic() - start) * 1000
@@ -383,7 +424,7 @@ class _VersionWorker:
         self.observe(BatchReport(self.version.name, self.version.version, len(batch), end - start, ok))
         if not ok:
             return
-        for req, plan in zip(batch, plans, strict=True):
+        for k, (req, plan) in enumerate(zip(batch, plans, strict=True)):
             timings = {
                 "queue_s": start - req.submitted,
                 "plan_s": end - start,
@@ -395,7 +436,8 @@ class _VersionWorker:
                     DeadlineExceeded(f"deadline passed while planning ({timings['total_s'] * 1000:.1f} ms in all)")
                 )
             else:
-                req.future.set_result(PlanResult(self.version.name, self.version.version, plan.agents, timings))
+                req.future.set_result(PlanResult(self.version.name, self.version.version, plan.agents, timings,
+                                                 outgoing.get(k)))
 
     def stats(self) -> dict[str, Any]:
         with self.cond:
@@ -440,8 +482,13 @@ class PlanningService:
         *,
         deadline: float | None = None,
         only: Sequence[int] | None = None,
+        received: Sequence[Message] | None = None,
     ) -> concurrent.futures.Future[PlanResult]:
         """Validate and queue one request; the future holds its :class:`PlanResult`.
+
+        ``received`` makes it decentralized: ``only`` names the one agent planned, ``agents[only[0]]`` is its
+        state (the other entries are never read) and ``received`` the messages its neighbours sent it; the
+        result carries the messages it sends them for the next step.
 
         Raises synchronously: ModelNotFound (unknown ``model``), InvalidRequest (bad agents, planner overrides
         ``planner.<key>`` or ``only`` indices ``plan_agents``), QueueFull. ``deadline`` is an absolute
@@ -470,6 +517,7 @@ class PlanningService:
             only=picked,
             deadline=deadline,
             submitted=submitted,
+            received=None if received is None else check_messages(received, picked, loaded),
         )
         while not worker.enqueue(request):  # it retired between lookup and enqueue
             worker = self._worker(version, retired=worker)
@@ -483,9 +531,10 @@ class PlanningService:
         *,
         deadline: float | None = None,
         only: Sequence[int] | None = None,
+        received: Sequence[Message] | None = None,
     ) -> PlanResult:
         """:meth:`submit` and wait for the result (at most until ``deadline``)."""
-        future = self.submit(model, agents, planner, deadline=deadline, only=only)
+        future = self.submit(model, agents, planner, deadline=deadline, only=only, received=received)
         timeout = None if deadline is None else max(0.0, deadline - time.monotonic())
         try:
             return future.result(timeout)
@@ -501,13 +550,15 @@ class PlanningService:
         *,
         deadline: float | None = None,
         only: Sequence[int] | None = None,
+        received: Sequence[Message] | None = None,
     ) -> PlanResult:
         """:meth:`submit` and await the result without blocking the event loop (at most until ``deadline``).
 
         The submission itself (the registry lookup, a first load of the model, validation) runs in the loop's
         default executor, a bounded thread pool, so a slow disk never stalls the other requests.
         """
-        future = await asyncio.to_thread(self.submit, model, agents, planner, deadline=deadline, only=only)
+        future = await asyncio.to_thread(self.submit, model, agents, planner, deadline=deadline, only=only,
+                                         received=received)
         waiter = asyncio.wrap_future(future)
         if deadline is None:
             return await waiter

@@ -45,3 +45,13 @@ class Message:
     receiver: int
     context: np.ndarray
     valid: np.ndarray
+
+
+def message_shape(model_config: dict[str, object]) -> tuple[int, int] | None:
+    """(Tc, D) of the messages a model's agents exchange, from its ``model_config`` (None: no context, MAT)."""
+    context = model_config.get("context", "attention")
+    neighbours = model_config.get("neighbours") or ()
+    if context == "none" or (neighbours and not any(neighbours)):  # type: ignore[arg-type]
+        return None
+    tc = 1 if context == "mlp" else int(model_config["context_len"])  # type: ignore[call-overload]
+    return tc, int(model_config["n_embd"])  # type: ignore[call-overload]

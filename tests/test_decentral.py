@@ -3,6 +3,8 @@ for bit in fp32, the action the joint plan gives it, at every step of an episode
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from helpers import planner_model
@@ -87,3 +89,82 @@ def test_the_received_messages_are_what_the_plan_reads() -> None:
     without, _ = planner.plan_agent(0, states[0], [], config, seed=1)
     joint = planner.plan([states], config, seeds=[1])[0].agents[0]
     assert with_msg.predicted_return == joint.predicted_return != without.predicted_return
+
+
+def test_the_planning_service_plans_decentralized_requests_like_the_planner(tmp_path: Path) -> None:
+    from servers import publish_tiny
+
+    from comat_core.planning import PlanningService, ServiceConfig
+    from comat_core.registry import open_registry
+
+    registry = open_registry(tmp_path / "home")
+    publish_tiny(registry, tmp_path)
+    with PlanningService(registry, ServiceConfig(max_wait_ms=5.0)) as svc:
+        _, loaded = svc.loaded("tiny")
+        planner = Planner(loaded)
+        rng = np.random.default_rng(0)
+        states = [AgentState(rng.normal(size=3), rng.normal(size=(2, 3)), rng.uniform(-1, 1, (2, 2)),
+                             rng.normal(size=2)) for _ in range(2)]
+        planner_cfg = {"beam_width": 4, "horizon": 1, "seed": 7, "precision": "fp32"}
+        joint = svc.plan("tiny", states, planner_cfg)
+        inbox = planner.messages([(1, states[1])])[0]
+        futures = [svc.submit("tiny", [states[0]] * 2, planner_cfg, only=[0], received=inbox),
+                   svc.submit("tiny", [states[1]] * 2, planner_cfg, only=[1],
+                              received=planner.messages([(0, states[0])])[0])]
+        answers = [f.result(30) for f in futures]
+        for i, answer in enumerate(answers):
+            assert np.array_equal(answer.agents[0].action, joint.agents[i].action)
+            assert answer.messages is not None and [m.receiver for m in answer.messages] == [1 - i]
+        with pytest.raises(InvalidRequest) as bad:
+            svc.submit("tiny", [states[0]] * 2, planner_cfg, only=[0], received=[inbox[0], inbox[0]])
+        assert bad.value.field == "messages"
+
+
+def _rest_agent_body(agent: int, state: AgentState, inbox: list[dict], planner: dict) -> dict:
+    from servers import agents_json
+
+    return {"model": "tiny", "agent": agent, "state": agents_json([state])[0],
+            "messages": [{"sender": m["sender"], "context": m["context"], "valid": m["valid"]} for m in inbox],
+            "planner": planner}
+
+
+@pytest.mark.parametrize("n_agents", [2, 4])
+def test_over_rest_each_agent_plans_alone_and_gets_the_joint_action(tmp_path: Path, n_agents: int) -> None:
+    import httpx
+    from servers import agents_json, publish_tiny, rest_server
+
+    from comat_core.planning import PlanningService, ServiceConfig
+    from comat_core.registry import open_registry
+
+    registry = open_registry(tmp_path / "home")
+    publish_tiny(registry, tmp_path, n_agents=n_agents)
+    planner = {"beam_width": 4, "horizon": 1, "precision": "fp32"}
+    rng = np.random.default_rng(1)
+    histories = [AgentHistory(2) for _ in range(n_agents)]
+    inbox: list[list[dict]] = [[] for _ in range(n_agents)]
+    with PlanningService(registry, ServiceConfig(max_wait_ms=2.0)) as svc, rest_server(svc) as srv, \
+            httpx.Client(base_url=srv.url, timeout=30) as http:
+        shape = http.get("/v1/models/tiny/versions/1").json()["message_shape"]
+        assert shape == [2, 16]  # T_p 2 queries of n_embd 16
+        for t in range(4):  # past T_p = 2
+            obs = rng.normal(size=(n_agents, 3))
+            states = [h.state(obs[i], (2,), None) for i, h in enumerate(histories)]
+            seeded = {**planner, "seed": step_seed(5, t)}
+            joint = http.post("/v1/plan", json={"model": "tiny", "agents": agents_json(states), "planner": seeded})
+            assert joint.status_code == 200, joint.text
+            outbox: list[list[dict]] = [[] for _ in range(n_agents)]
+            for i in range(n_agents):
+                answer = http.post("/v1/plan/agent", json=_rest_agent_body(i, states[i], inbox[i], seeded))
+                assert answer.status_code == 200, answer.text
+                got = answer.json()
+                assert got["agent"]["action"] == joint.json()["agents"][i]["action"], (t, i)
+                for m in got["messages"]:
+                    assert np.shape(m["context"]) == tuple(shape)
+                    outbox[m["receiver"]].append({**m, "sender": i})
+            for i, h in enumerate(histories):
+                h.push(obs[i], np.asarray(joint.json()["agents"][i]["action"]), 0.5)
+            inbox = outbox
+        bad = http.post("/v1/plan/agent", json={**_rest_agent_body(0, states[0], inbox[0], planner),
+                                                "messages": [{"sender": 0, "context": [[0.0] * 16] * 2,
+                                                              "valid": [True, True]}]})
+        assert bad.status_code == 422 and bad.json()["error"]["field"].startswith("messages[0]")

@@ -8,6 +8,7 @@ from fastapi import APIRouter, Depends, Path
 
 from comat_core.planning import PlanningService
 from comat_core.registry.refs import MAX_VERSION
+from comat_wire.agents import message_shape
 from service.rest.deps import get_service, require_admin, require_api
 from service.rest.schemas import (
     AliasIn,
@@ -66,7 +67,9 @@ def get_version(name: Annotated[str, Path(max_length=128)], version: Annotated[i
     ref = f"{name}:{version}"
     found = service.registry.resolve(ref)
     manifest = service.registry.manifest(ref)
-    return {**found.to_dict(), "env_spec": manifest["env_spec"], "config": manifest["model_config"]}
+    shape = message_shape(manifest["model_config"])
+    return {**found.to_dict(), "env_spec": manifest["env_spec"], "config": manifest["model_config"],
+            "message_shape": list(shape) if shape else None}
 
 
 @router.put(

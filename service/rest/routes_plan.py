@@ -8,9 +8,11 @@ import numpy as np
 from fastapi import APIRouter, Depends, Request
 
 from comat_core.episode import AgentState
+from comat_core.errors import InvalidRequest
 from comat_core.planning import PlanningService, PlanResult
+from comat_wire.agents import Message
 from service.rest.deps import AppOptions, get_options, get_service, require_api
-from service.rest.schemas import AgentIn, ErrorOut, PlanRequest, PlanResponse
+from service.rest.schemas import AgentIn, AgentPlanRequest, AgentPlanResponse, ErrorOut, PlanRequest, PlanResponse
 
 router = APIRouter(tags=["plan"], dependencies=[Depends(require_api)])
 
@@ -48,20 +50,31 @@ def _ragged_ok(rows: list[Any], dtype: type) -> Any:
         return rows
 
 
+def _agent_json(a: Any) -> dict[str, Any]:
+    return {
+        "agent": a.agent,
+        "action": int(a.action) if isinstance(a.action, int | np.integer) else np.asarray(a.action).tolist(),
+        "predicted_return": float(a.predicted_return),
+        "trajectory": a.trajectory,
+    }
+
+
+def _timings_json(result: PlanResult) -> dict[str, Any]:
+    t = result.timings
+    return {
+        "queue_ms": t["queue_s"] * 1e3,
+        "plan_ms": t["plan_s"] * 1e3,
+        "total_ms": t["total_s"] * 1e3,
+        "batch_size": int(t["batch_size"]),
+    }
+
+
 def to_response(result: PlanResult) -> dict[str, Any]:
     """A PlanResult as the response JSON (milliseconds)."""
     t = result.timings
     return {
         "model": {"name": result.model, "version": result.version},
-        "agents": [
-            {
-                "agent": a.agent,
-                "action": int(a.action) if isinstance(a.action, int | np.integer) else np.asarray(a.action).tolist(),
-                "predicted_return": float(a.predicted_return),
-                "trajectory": a.trajectory,
-            }
-            for a in result.agents
-        ],
+        "agents": [_agent_json(a) for a in result.agents],
         "timings": {
             "queue_ms": t["queue_s"] * 1e3,
             "plan_ms": t["plan_s"] * 1e3,
@@ -90,3 +103,41 @@ async def plan(
         only=body.plan_agents,
     )
     return to_response(result)
+
+
+@router.post("/v1/plan/agent", response_model=AgentPlanResponse, responses=ERRORS,
+             summary="Plan one agent from its own window and its neighbours' messages (decentralized)")
+async def plan_agent(
+    body: AgentPlanRequest,
+    request: Request,
+    service: Annotated[PlanningService, Depends(get_service)],
+    options: Annotated[AppOptions, Depends(get_options)],
+) -> dict[str, Any]:
+    """The agent's action (bit for bit what the joint plan gives it) and the messages it sends its neighbours
+    for the next step. Needs no server-side state: any replica can answer any step."""
+    arrival: float = request.state.arrival
+    deadline = None if body.deadline_ms is None else arrival + body.deadline_ms / 1000.0
+    state = to_agent_state(body.state)
+    messages = [Message(m.sender, body.agent, np.asarray(m.context, np.float32), np.asarray(m.valid, bool))
+                for m in body.messages]
+    n_agents = await _n_agents(service, body.model or options.default_model)
+    if body.agent >= n_agents:
+        raise InvalidRequest(f"agent: an index in [0, {n_agents}), got {body.agent}", "agent")
+    result = await service.plan_async(
+        body.model or options.default_model, [state] * n_agents, body.planner.overrides(), deadline=deadline,
+        only=[body.agent], received=messages,
+    )
+    return {
+        "model": {"name": result.model, "version": result.version},
+        "agent": _agent_json(result.agents[0]),
+        "messages": [{"receiver": m.receiver, "context": np.asarray(m.context).tolist(),
+                      "valid": np.asarray(m.valid).tolist()} for m in result.messages or []],
+        "timings": _timings_json(result),
+    }
+
+
+async def _n_agents(service: PlanningService, model: str) -> int:
+    import asyncio
+
+    _, loaded = await asyncio.to_thread(service.loaded, model)
+    return int(loaded.config.n_agents)

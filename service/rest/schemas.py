@@ -89,6 +89,42 @@ class PlanRequest(_Strict):
                                             description="budget from arrival, milliseconds (at most 10 minutes)")
 
 
+class MessageIn(_Strict):
+    """A context message this agent received from a neighbour for this step (that neighbour's last answer)."""
+
+    sender: AgentIndex = Field(description="the neighbour that sent it")
+    context: list[Annotated[list[FiniteFloat], Field(max_length=MAX_VALUES)]] = Field(
+        max_length=MAX_VALUES, description="[Tc][D] floats, as the model's message_shape says")
+    valid: list[bool] = Field(max_length=MAX_VALUES, description="[Tc]: entries from real history steps")
+
+
+class AgentPlanRequest(_Strict):
+    """``POST /v1/plan/agent``: plan one agent from its own window and the messages its neighbours sent it.
+
+    Stateless: everything the plan needs is in the request, so any replica can answer any step. The answer's
+    ``messages`` go to the neighbours, who send them with their requests of the next step. At an episode's
+    start (no history yet) there are no messages: send none.
+    """
+
+    model: str | None = Field(
+        default=None, pattern=rf"^{REF_PATTERN}$", max_length=300,
+        description="'name', 'name:version' or 'name@alias' (pin a version across an episode's steps)",
+    )
+    agent: AgentIndex = Field(description="which agent of the model this is")
+    state: AgentIn = Field(description="its current observation, its own last h <= T_p steps, its legal mask")
+    messages: list[MessageIn] = Field(default_factory=list, max_length=1024,
+                                      description="the messages its neighbours sent it for this step")
+    planner: PlannerIn = Field(default_factory=PlannerIn)
+    deadline_ms: FiniteFloat | None = Field(default=None, ge=0, le=600_000,
+                                            description="budget from arrival, milliseconds (at most 10 minutes)")
+
+
+class MessageOut(BaseModel):
+    receiver: int = Field(description="the neighbour to send it to")
+    context: list[list[float]]
+    valid: list[bool]
+
+
 class ModelRefOut(BaseModel):
     name: str
     version: int
@@ -111,6 +147,13 @@ class TimingsOut(BaseModel):
 class PlanResponse(BaseModel):
     model: ModelRefOut
     agents: list[AgentPlanOut]
+    timings: TimingsOut
+
+
+class AgentPlanResponse(BaseModel):
+    model: ModelRefOut
+    agent: AgentPlanOut
+    messages: list[MessageOut] = Field(description="what this agent sends each neighbour for the next step")
     timings: TimingsOut
 
 
@@ -147,6 +190,9 @@ class ModelDetailOut(BaseModel):
 class ModelVersionDetailOut(ModelVersionOut):
     env_spec: dict[str, Any] = Field(description="the environment the model plans for (agents, dims, actions)")
     config: dict[str, Any] = Field(description="the model's ModelConfig (context_len is T_p, horizon T_h)")
+    message_shape: list[int] | None = Field(
+        default=None, description="[Tc, D] of one context message of POST /v1/plan/agent (null: the model "
+        "exchanges none, MAT)")
 
 
 class AliasIn(_Strict):
