@@ -271,11 +271,14 @@ def build_parser() -> argparse.ArgumentParser:
     net = p.add_argument_group("transport")
     net.add_argument("--transport", choices=TRANSPORTS, default="grpc",
                      help="grpc: one PlanStream per agent, each in its own thread; grpc-unary: one joint Plan per "
-                     "step; rest: POST /v1/plan per step; local: in-process (default: grpc)")
+                     "step; rest: POST /v1/plan per step; decentral: every agent in its own process, planned by "
+                     "PlanAgent from its own history and its neighbours' messages; local: in-process (default: grpc)")
     net.add_argument("--local", action="store_const", const="local", dest="transport", help="= --transport local")
     net.add_argument("--url", help="REST base URL (rest; default http://127.0.0.1:8000); the gRPC transports read "
                      "the model's shape from GetModel and need no REST")
-    net.add_argument("--target", default="127.0.0.1:50051", help="gRPC host:port")
+    net.add_argument("--target", default="127.0.0.1:50051",
+                     help="gRPC host:port; decentral: one or more, comma-separated (replicas of one registry, "
+                     "used round-robin)")
     net.add_argument("--port-file", type=Path, help="read the ports from comat-serve's --port-file (waits for it)")
     net.add_argument("--host", default="127.0.0.1", help="host for --port-file")
     net.add_argument("--timeout", type=float, default=60.0, help="seconds per plan call, and to wait for --port-file")

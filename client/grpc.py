@@ -15,7 +15,7 @@ from typing import Any
 import grpc
 import numpy as np
 
-from comat_wire.agents import AgentState
+from comat_wire.agents import AgentState, Message
 from comat_wire.grpc import messages as convert
 from comat_wire.grpc._gen import planner_pb2 as pb
 from comat_wire.grpc._gen import planner_pb2_grpc as pb_grpc
@@ -150,6 +150,24 @@ class PlannerGrpcClient:
         except grpc.RpcError as err:
             raise error_from_rpc(err) from None
         return convert.response_dict(response)
+
+    def plan_agent(
+        self,
+        model: str,
+        agent: int,
+        state: AgentState,
+        messages: Sequence[Message] = (),
+        planner: Mapping[str, Any] | None = None,
+        timeout_s: float | None = None,
+    ) -> dict[str, Any]:
+        """Decentralized: plan ``agent`` from its own ``state`` and the ``messages`` its neighbours sent it;
+        the answer (shaped like REST ``POST /v1/plan/agent``) carries the messages it sends them next."""
+        request = convert.agent_plan_request(model, agent, state, messages, planner)
+        try:
+            response = self.stub.PlanAgent(request, timeout=timeout_s)
+        except grpc.RpcError as err:
+            raise error_from_rpc(err) from None
+        return convert.agent_response_dict(response)
 
     def models(self, timeout_s: float | None = 30.0) -> list[dict[str, Any]]:
         """Every model name: ``{"name", "n_versions", "latest_version", "aliases", "updated_at"}``."""

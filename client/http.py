@@ -17,8 +17,8 @@ from typing import Any
 
 import httpx
 
-from comat_wire.agents import AgentState
-from comat_wire.rest import error_of, plan_body
+from comat_wire.agents import AgentState, Message
+from comat_wire.rest import agent_answer, agent_plan_body, error_of, plan_body
 
 
 def raise_for_error(response: httpx.Response) -> None:
@@ -44,6 +44,20 @@ class PlannerHttpClient:
     ) -> dict[str, Any]:
         """Plan one joint step; the response JSON ({"model", "agents", "timings"})."""
         return self._json("POST", "/v1/plan", plan_body(model, agents, planner, plan_agents, deadline_ms))
+
+    def plan_agent(
+        self,
+        model: str,
+        agent: int,
+        state: AgentState,
+        messages: Sequence[Message] = (),
+        planner: Mapping[str, Any] | None = None,
+        deadline_ms: float | None = None,
+    ) -> dict[str, Any]:
+        """Decentralized: plan ``agent`` from its own ``state`` and the ``messages`` its neighbours sent it; the
+        answer's ``messages`` (:class:`~comat_wire.agents.Message`) go to the neighbours for the next step."""
+        doc = self._json("POST", "/v1/plan/agent", agent_plan_body(model, agent, state, messages, planner, deadline_ms))
+        return agent_answer(doc, agent)
 
     def models(self) -> list[dict[str, Any]]:
         """Every model in the server's registry (name, n_versions, latest_version, aliases)."""

@@ -18,10 +18,12 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
+
 from comat_core.episode import AgentState, Decision, as_action, planner_act, step_seed
 from comat_core.errors import ComatError, InvalidRequest, ModelNotFound
 
-TRANSPORTS = ("local", "rest", "grpc", "grpc-unary")
+TRANSPORTS = ("local", "rest", "grpc", "grpc-unary", "decentral")
 
 
 @dataclass(frozen=True)
@@ -356,6 +358,76 @@ class GrpcStreamTransport(Transport):
         self.client.close()
 
 
+class DecentralTransport(Transport):
+    """Every agent in its own process (:func:`client.agent.run_agent_process`), planned by ``PlanAgent`` over
+    gRPC from its own history and the messages of its neighbours, which only the agents exchange (one queue per
+    receiver). The episode loop sends each agent only its observation and the last reward. With several
+    ``targets`` (replicas over one registry), each agent's calls go round-robin over them: the server keeps
+    no state between an agent's steps.
+    """
+
+    name = "decentral"
+
+    def __init__(self, model: str, targets: list[str], planner: Mapping[str, Any] | None = None, *,
+                 url: str = "", timeout: float = 60.0) -> None:
+        super().__init__(model, planner)
+        import multiprocessing
+
+        from client.grpc import PlannerGrpcClient
+
+        with PlannerGrpcClient(targets[0]) as probe:
+            self.info = _describe_grpc(probe, model, url, timeout)
+        if self.info.n_agents is None or self.info.context_len is None:
+            raise ComatError(f"{targets[0]} does not state {model}'s shape (GetModel); update the server")
+        self.timeout = timeout
+        ctx = multiprocessing.get_context("spawn")  # a fresh interpreter per agent: nothing shared but the queues
+        n = self.info.n_agents
+        # Held here: Process.start() drops its arguments, and a queue collected before a child has unpickled it
+        # takes its semaphore with it.
+        self.inboxes = inboxes = [ctx.Queue() for _ in range(n)]
+        self.commands = [ctx.Queue() for _ in range(n)]
+        self.answers = [ctx.Queue() for _ in range(n)]
+        from client.agent import run_agent_process
+
+        self.procs = [ctx.Process(target=run_agent_process, name=f"comat-agent-{i}", daemon=True,
+                                  args=(i, self.info.context_len, "grpc", list(targets), self.info.ref,
+                                        self.planner, self.commands[i], self.answers[i], inboxes))
+                      for i in range(n)]
+        for proc in self.procs:
+            proc.start()
+
+    def begin_episode(self, session_seed: int) -> None:
+        super().begin_episode(session_seed)
+        for q in self.commands:
+            q.put(("begin", session_seed))
+
+    def act(self, t: int, agents: list[AgentState]) -> Decision:
+        if len(agents) != len(self.procs):
+            raise ComatError(f"act: {len(agents)} agents but {len(self.procs)} agent processes")
+        for q, state in zip(self.commands, agents, strict=True):
+            reward = float(state.history_rewards[-1]) if t > 0 else None
+            q.put(("act", t, np.asarray(state.observation, np.float32), reward, state.legal))
+        actions, latencies = [], []
+        for i, q in enumerate(self.answers):
+            try:
+                kind, value, ms = q.get(timeout=self.timeout)
+            except queue.Empty:
+                raise ComatError(f"step {t}: agent {i} gave no action within {self.timeout:.0f} s") from None
+            if kind == "error":
+                raise ComatError(str(value))
+            actions.append(as_action(value))
+            latencies.append(float(ms))
+        return Decision(actions, [0.0] * len(actions), latencies)
+
+    def close(self) -> None:
+        for q in self.commands:
+            q.put(("stop",))
+        for proc in self.procs:
+            proc.join(timeout=10)
+            if proc.is_alive():
+                proc.kill()
+
+
 def open_transport(kind: str, model: str, planner: Mapping[str, Any] | None = None, *, url: str = "",
                    target: str = "", timeout: float = 60.0, device: str = "cpu") -> Transport:
     """Build the transport ``kind`` (one of :data:`TRANSPORTS`) for ``model``.
@@ -369,6 +441,11 @@ def open_transport(kind: str, model: str, planner: Mapping[str, Any] | None = No
         if not url:
             raise InvalidRequest("--url: the REST transport needs the server's base URL", "url")
         return HttpTransport(model, url, planner, timeout=timeout)
+    if kind == "decentral":
+        targets = [t for t in target.split(",") if t]
+        if not targets:
+            raise InvalidRequest("--target: the decentral transport needs one or more gRPC host:port", "target")
+        return DecentralTransport(model, targets, planner, url=url, timeout=timeout)
     if kind in ("grpc", "grpc-unary"):
         if not target:
             raise InvalidRequest("--target: the gRPC transport needs the server's host:port", "target")

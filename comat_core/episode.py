@@ -23,23 +23,10 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from comat_core.envs.base import MultiAgentEnv
-from comat_wire.agents import AgentState
+from comat_wire.agents import AgentState, step_seed
 
 if TYPE_CHECKING:
     from comat_core.planner import PlannerConfig
-
-SEED_LIMIT = 2**62
-"""Seeds are integers in ``[0, SEED_LIMIT)``."""
-
-
-def step_seed(seed: int, t: int) -> int:
-    """The seed of step ``t`` of an episode whose session seed is ``seed``.
-
-    A pure function of both, so an episode planned step by step over per-agent streams draws the same actions
-    as one planned with joint requests seeded ``step_seed(seed, t)``. The result is in ``[0, 2**62)``.
-    """
-    return (seed * 1_000_003 + t) % SEED_LIMIT
-
 
 class AgentHistory:
     """One agent's own last ``context_len`` (observation, action, reward) steps, oldest first."""

@@ -29,12 +29,12 @@ from typing import Any, cast
 import numpy as np
 
 from comat_core.artifact import LoadedModel
-from comat_core.episode import SEED_LIMIT, AgentState
+from comat_core.episode import AgentState
 from comat_core.errors import DeadlineExceeded, InvalidRequest, QueueFull, ServiceClosed
 from comat_core.planner import AgentPlan, Planner, PlannerConfig, SearchStopped, next_history
 from comat_core.registry import ModelVersion, Registry
 from comat_core.request import validate_agents
-from comat_wire.agents import Message
+from comat_wire.agents import SEED_LIMIT, Message
 
 log = logging.getLogger(__name__)
 

@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from comat_wire.agents import AgentState
+from comat_wire.agents import AgentState, Message
 from comat_wire.errors import ComatError, InvalidRequest, error_with_code, make_error
 
 
@@ -68,3 +68,26 @@ def error_of(status: int, body: bytes | str) -> ComatError:
     if status in (400, 413, 422):
         return InvalidRequest(message, field)
     return ComatError(f"HTTP {status}: {message}")
+
+
+def agent_plan_body(model: str, agent: int, state: AgentState, messages: Sequence[Message] = (),
+                    planner: Mapping[str, Any] | None = None, deadline_ms: float | None = None) -> dict[str, Any]:
+    """The JSON body of ``POST /v1/plan/agent``."""
+    body: dict[str, Any] = {
+        "model": model, "agent": agent, "state": agent_json(state),
+        "messages": [{"sender": int(m.sender), "context": np.asarray(m.context, np.float64).tolist(),
+                      "valid": np.asarray(m.valid, bool).tolist()} for m in messages],
+    }
+    if planner:
+        body["planner"] = dict(planner)
+    if deadline_ms is not None:
+        body["deadline_ms"] = deadline_ms
+    return body
+
+
+def agent_answer(doc: Mapping[str, Any], agent: int) -> dict[str, Any]:
+    """A ``POST /v1/plan/agent`` response with its ``messages`` as :class:`Message` objects (from ``agent``)."""
+    out = dict(doc)
+    out["messages"] = [Message(agent, int(m["receiver"]), np.asarray(m["context"], np.float32),
+                               np.asarray(m["valid"], bool)) for m in doc.get("messages", [])]
+    return out

@@ -168,3 +168,29 @@ def test_over_rest_each_agent_plans_alone_and_gets_the_joint_action(tmp_path: Pa
                                                 "messages": [{"sender": 0, "context": [[0.0] * 16] * 2,
                                                               "valid": [True, True]}]})
         assert bad.status_code == 422 and bad.json()["error"]["field"].startswith("messages[0]")
+
+
+@pytest.mark.mujoco
+@pytest.mark.slow
+def test_agents_in_their_own_processes_across_two_replicas_play_the_joint_episode(tmp_path: Path) -> None:
+    """comat-eval --transport decentral: each agent a process of its own, exchanging only messages, its calls
+    alternating between two comat-serve replicas of one registry; the returns are the joint transport's."""
+    from servers import comat_serve
+    from test_evaluate import train_tiny_halfcheetah
+
+    from client.evaluate import evaluate
+    from client.transports import open_transport
+    from comat_core.registry import open_registry
+
+    home = tmp_path / "home"
+    open_registry(home).publish(train_tiny_halfcheetah(tmp_path / "run"), "tiny-hc", aliases=("default",))
+    planner = {"beam_width": 4, "horizon": 1, "precision": "fp32"}
+    flags = ("--default-model", "tiny-hc", "--no-batching")
+    with comat_serve(home, *flags) as a, comat_serve(home, *flags) as b:
+        with open_transport("grpc-unary", "tiny-hc", planner, target=a["target"]) as joint:
+            want = evaluate(joint, "2-halfcheetah", [0, 1], max_steps=6, progress=False)
+        both = f"{a['target']},{b['target']}"
+        with open_transport("decentral", "tiny-hc", planner, target=both) as apart:
+            got = evaluate(apart, "2-halfcheetah", [0, 1], max_steps=6, progress=False)
+    assert got["transport"] == "decentral" and got["model"] == want["model"]
+    assert [e["return"] for e in got["episodes"]] == [e["return"] for e in want["episodes"]]

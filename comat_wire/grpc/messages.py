@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from comat_wire.agents import AgentState
+from comat_wire.agents import AgentState, Message
 from comat_wire.errors import InvalidRequest
 from comat_wire.grpc._gen import planner_pb2 as pb
 
@@ -154,5 +154,42 @@ def version_dict(msg: pb.ModelVersionInfo) -> dict[str, Any]:
             "n_agents": msg.shape.n_agents, "obs_dim": msg.shape.obs_dim, "act_dim": msg.shape.act_dim,
             "n_actions": msg.shape.n_actions, "discrete": msg.shape.discrete,
             "context_len": msg.shape.context_len, "horizon": msg.shape.horizon,
+            "message_shape": [msg.shape.message_len, msg.shape.message_dim] if msg.shape.message_len else None,
         } if msg.HasField("shape") else None,
+    }
+
+
+def message_to_pb(m: Message) -> pb.ContextMessage:
+    """A :class:`Message` as a ``ContextMessage`` (context flattened row-major)."""
+    return pb.ContextMessage(sender=int(m.sender), receiver=int(m.receiver),
+                             context=np.asarray(m.context, np.float32).reshape(-1).tolist(),
+                             valid=np.asarray(m.valid, bool).reshape(-1).tolist())
+
+
+def message_from_pb(msg: pb.ContextMessage) -> Message:
+    """A ``ContextMessage`` back as a :class:`Message` of (Tc, D) floats (Tc = the number of valid flags)."""
+    tc = len(msg.valid)
+    context = np.asarray(msg.context, np.float32)
+    if tc == 0 or context.size % tc:
+        raise InvalidRequest(f"messages: {context.size} context values do not split into {tc} rows", "messages")
+    return Message(int(msg.sender), int(msg.receiver), context.reshape(tc, -1), np.asarray(msg.valid, bool))
+
+
+def agent_plan_request(model: str, agent: int, state: AgentState, messages: Sequence[Message] = (),
+                       planner: Mapping[str, Any] | None = None) -> pb.AgentPlanRequest:
+    """The arguments of a decentralized plan call as an ``AgentPlanRequest``."""
+    return pb.AgentPlanRequest(model=model, agent=agent, state=agent_input(state),
+                               messages=[message_to_pb(m) for m in messages], planner=planner_message(planner))
+
+
+def agent_response_dict(msg: pb.AgentPlanResponse) -> dict[str, Any]:
+    """An ``AgentPlanResponse`` shaped like the REST ``POST /v1/plan/agent`` response (messages as
+    :class:`Message` objects, ready to hand to the neighbours)."""
+    a = msg.agent
+    return {
+        "model": {"name": msg.model.name, "version": msg.model.version},
+        "agent": {"agent": a.agent, "action": _action(a), "predicted_return": a.predicted_return,
+                  "trajectory": _trajectory_dict(a.trajectory) if a.HasField("trajectory") else None},
+        "messages": [message_from_pb(m) for m in msg.messages],
+        "timings": _timings_dict(msg.timings),
     }

@@ -18,8 +18,9 @@ from comat_core.errors import InvalidRequest
 from comat_core.planner import AgentPlan
 from comat_core.planning import PlanResult
 from comat_core.registry import ModelSummary, ModelVersion
+from comat_wire.agents import Message, message_shape
 from comat_wire.grpc._gen import planner_pb2 as pb
-from comat_wire.grpc.messages import PLANNER_FIELDS, set_action
+from comat_wire.grpc.messages import PLANNER_FIELDS, message_from_pb, message_to_pb, set_action
 from service.grpc.steps import OpenSpec, StepInput, StepOutput
 
 # -- server side: messages in --
@@ -169,5 +170,22 @@ def model_version(version: ModelVersion, manifest: Mapping[str, Any] | None = No
             n_agents=int(cfg["n_agents"]), obs_dim=int(cfg["obs_dim"]), act_dim=int(cfg["act_dim"]),
             n_actions=int(cfg.get("n_actions") or 0), discrete=spec.get("action_kind") == "discrete",
             context_len=int(cfg["context_len"]), horizon=int(cfg["horizon"]),
+            message_len=shape[0] if (shape := message_shape(cfg)) else 0, message_dim=shape[1] if shape else 0,
         ))
     return msg
+
+
+def agent_request(msg: pb.AgentPlanRequest, loaded: LoadedModel) -> tuple[AgentState, list[Message]]:
+    """A decentralized request's state and received messages (the service checks both against the model)."""
+    state = agent_state(msg.state, msg.agent, loaded)
+    return state, [message_from_pb(m) for m in msg.messages]
+
+
+def agent_plan_response(result: PlanResult) -> pb.AgentPlanResponse:
+    """A decentralized :class:`PlanResult` as an ``AgentPlanResponse``."""
+    return pb.AgentPlanResponse(
+        model=pb.ModelId(name=result.model, version=result.version),
+        agent=agent_plan(result.agents[0]),
+        messages=[message_to_pb(m) for m in result.messages or []],
+        timings=timings(result.timings),
+    )

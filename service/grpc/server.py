@@ -85,6 +85,12 @@ def add_planner(servicer: PlannerServicer, server: grpc.aio.Server) -> None:
         "PlanStream": grpc.stream_stream_rpc_method_handler(
             _streaming(servicer.PlanStream), request_deserializer=_lenient(pb.StreamRequest),
             response_serializer=pb.StreamReply.SerializeToString),
+        "PlanAgent": grpc.unary_unary_rpc_method_handler(
+            _unary(servicer.PlanAgent), request_deserializer=_lenient(pb.AgentPlanRequest),
+            response_serializer=pb.AgentPlanResponse.SerializeToString),
+        "PlanAgentStream": grpc.stream_stream_rpc_method_handler(
+            _streaming(servicer.PlanAgentStream), request_deserializer=_lenient(pb.AgentPlanRequest),
+            response_serializer=pb.AgentPlanResponse.SerializeToString),
         "ListModels": grpc.unary_unary_rpc_method_handler(
             _unary(servicer.ListModels), request_deserializer=_lenient(pb.ListModelsRequest),
             response_serializer=pb.ListModelsResponse.SerializeToString),

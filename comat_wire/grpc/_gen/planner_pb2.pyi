@@ -20,6 +20,44 @@ class PlanRequest(_message.Message):
     planner: PlannerOverrides
     def __init__(self, model: _Optional[str] = ..., agents: _Optional[_Iterable[_Union[AgentInput, _Mapping]]] = ..., plan_agents: _Optional[_Iterable[int]] = ..., planner: _Optional[_Union[PlannerOverrides, _Mapping]] = ...) -> None: ...
 
+class ContextMessage(_message.Message):
+    __slots__ = ("sender", "receiver", "context", "valid")
+    SENDER_FIELD_NUMBER: _ClassVar[int]
+    RECEIVER_FIELD_NUMBER: _ClassVar[int]
+    CONTEXT_FIELD_NUMBER: _ClassVar[int]
+    VALID_FIELD_NUMBER: _ClassVar[int]
+    sender: int
+    receiver: int
+    context: _containers.RepeatedScalarFieldContainer[float]
+    valid: _containers.RepeatedScalarFieldContainer[bool]
+    def __init__(self, sender: _Optional[int] = ..., receiver: _Optional[int] = ..., context: _Optional[_Iterable[float]] = ..., valid: _Optional[_Iterable[bool]] = ...) -> None: ...
+
+class AgentPlanRequest(_message.Message):
+    __slots__ = ("model", "agent", "state", "messages", "planner")
+    MODEL_FIELD_NUMBER: _ClassVar[int]
+    AGENT_FIELD_NUMBER: _ClassVar[int]
+    STATE_FIELD_NUMBER: _ClassVar[int]
+    MESSAGES_FIELD_NUMBER: _ClassVar[int]
+    PLANNER_FIELD_NUMBER: _ClassVar[int]
+    model: str
+    agent: int
+    state: AgentInput
+    messages: _containers.RepeatedCompositeFieldContainer[ContextMessage]
+    planner: PlannerOverrides
+    def __init__(self, model: _Optional[str] = ..., agent: _Optional[int] = ..., state: _Optional[_Union[AgentInput, _Mapping]] = ..., messages: _Optional[_Iterable[_Union[ContextMessage, _Mapping]]] = ..., planner: _Optional[_Union[PlannerOverrides, _Mapping]] = ...) -> None: ...
+
+class AgentPlanResponse(_message.Message):
+    __slots__ = ("model", "agent", "messages", "timings")
+    MODEL_FIELD_NUMBER: _ClassVar[int]
+    AGENT_FIELD_NUMBER: _ClassVar[int]
+    MESSAGES_FIELD_NUMBER: _ClassVar[int]
+    TIMINGS_FIELD_NUMBER: _ClassVar[int]
+    model: ModelId
+    agent: AgentPlan
+    messages: _containers.RepeatedCompositeFieldContainer[ContextMessage]
+    timings: Timings
+    def __init__(self, model: _Optional[_Union[ModelId, _Mapping]] = ..., agent: _Optional[_Union[AgentPlan, _Mapping]] = ..., messages: _Optional[_Iterable[_Union[ContextMessage, _Mapping]]] = ..., timings: _Optional[_Union[Timings, _Mapping]] = ...) -> None: ...
+
 class AgentInput(_message.Message):
     __slots__ = ("observation", "history", "legal")
     OBSERVATION_FIELD_NUMBER: _ClassVar[int]
@@ -281,7 +319,7 @@ class ModelVersionInfo(_message.Message):
     def __init__(self, name: _Optional[str] = ..., version: _Optional[int] = ..., weights_sha256: _Optional[str] = ..., manifest_sha256: _Optional[str] = ..., weights_size: _Optional[int] = ..., created_at: _Optional[float] = ..., aliases: _Optional[_Iterable[str]] = ..., tags: _Optional[_Mapping[str, str]] = ..., metrics: _Optional[_Mapping[str, float]] = ..., shape: _Optional[_Union[ModelShape, _Mapping]] = ...) -> None: ...
 
 class ModelShape(_message.Message):
-    __slots__ = ("n_agents", "obs_dim", "act_dim", "n_actions", "discrete", "context_len", "horizon")
+    __slots__ = ("n_agents", "obs_dim", "act_dim", "n_actions", "discrete", "context_len", "horizon", "message_len", "message_dim")
     N_AGENTS_FIELD_NUMBER: _ClassVar[int]
     OBS_DIM_FIELD_NUMBER: _ClassVar[int]
     ACT_DIM_FIELD_NUMBER: _ClassVar[int]
@@ -289,6 +327,8 @@ class ModelShape(_message.Message):
     DISCRETE_FIELD_NUMBER: _ClassVar[int]
     CONTEXT_LEN_FIELD_NUMBER: _ClassVar[int]
     HORIZON_FIELD_NUMBER: _ClassVar[int]
+    MESSAGE_LEN_FIELD_NUMBER: _ClassVar[int]
+    MESSAGE_DIM_FIELD_NUMBER: _ClassVar[int]
     n_agents: int
     obs_dim: int
     act_dim: int
@@ -296,4 +336,6 @@ class ModelShape(_message.Message):
     discrete: bool
     context_len: int
     horizon: int
-    def __init__(self, n_agents: _Optional[int] = ..., obs_dim: _Optional[int] = ..., act_dim: _Optional[int] = ..., n_actions: _Optional[int] = ..., discrete: _Optional[bool] = ..., context_len: _Optional[int] = ..., horizon: _Optional[int] = ...) -> None: ...
+    message_len: int
+    message_dim: int
+    def __init__(self, n_agents: _Optional[int] = ..., obs_dim: _Optional[int] = ..., act_dim: _Optional[int] = ..., n_actions: _Optional[int] = ..., discrete: _Optional[bool] = ..., context_len: _Optional[int] = ..., horizon: _Optional[int] = ..., message_len: _Optional[int] = ..., message_dim: _Optional[int] = ...) -> None: ...

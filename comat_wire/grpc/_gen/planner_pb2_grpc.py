@@ -48,6 +48,16 @@ class PlannerStub:
                 request_serializer=comat_dot_v1_dot_planner__pb2.StreamRequest.SerializeToString,
                 response_deserializer=comat_dot_v1_dot_planner__pb2.StreamReply.FromString,
                 _registered_method=True)
+        self.PlanAgent = channel.unary_unary(
+                '/comat.v1.Planner/PlanAgent',
+                request_serializer=comat_dot_v1_dot_planner__pb2.AgentPlanRequest.SerializeToString,
+                response_deserializer=comat_dot_v1_dot_planner__pb2.AgentPlanResponse.FromString,
+                _registered_method=True)
+        self.PlanAgentStream = channel.stream_stream(
+                '/comat.v1.Planner/PlanAgentStream',
+                request_serializer=comat_dot_v1_dot_planner__pb2.AgentPlanRequest.SerializeToString,
+                response_deserializer=comat_dot_v1_dot_planner__pb2.AgentPlanResponse.FromString,
+                _registered_method=True)
         self.ListModels = channel.unary_unary(
                 '/comat.v1.Planner/ListModels',
                 request_serializer=comat_dot_v1_dot_planner__pb2.ListModelsRequest.SerializeToString,
@@ -82,6 +92,23 @@ class PlannerServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def PlanAgent(self, request, context):
+        """Decentralized: plan one agent from its own window and the context messages its neighbours sent it for
+        this step; the answer carries its action and the messages it sends them for the next step. Stateless: any
+        replica can answer any step, and the action is bit for bit the one `Plan` gives that agent (fp32).
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
+    def PlanAgentStream(self, request_iterator, context):
+        """The same as a stream of one agent's steps: every request is complete in itself, the server keeps
+        nothing between them, and the stream is independent of the other agents' streams.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
     def ListModels(self, request, context):
         """Every model name in the registry with its newest version and aliases.
         """
@@ -108,6 +135,16 @@ def add_PlannerServicer_to_server(servicer, server):
                     servicer.PlanStream,
                     request_deserializer=comat_dot_v1_dot_planner__pb2.StreamRequest.FromString,
                     response_serializer=comat_dot_v1_dot_planner__pb2.StreamReply.SerializeToString,
+            ),
+            'PlanAgent': grpc.unary_unary_rpc_method_handler(
+                    servicer.PlanAgent,
+                    request_deserializer=comat_dot_v1_dot_planner__pb2.AgentPlanRequest.FromString,
+                    response_serializer=comat_dot_v1_dot_planner__pb2.AgentPlanResponse.SerializeToString,
+            ),
+            'PlanAgentStream': grpc.stream_stream_rpc_method_handler(
+                    servicer.PlanAgentStream,
+                    request_deserializer=comat_dot_v1_dot_planner__pb2.AgentPlanRequest.FromString,
+                    response_serializer=comat_dot_v1_dot_planner__pb2.AgentPlanResponse.SerializeToString,
             ),
             'ListModels': grpc.unary_unary_rpc_method_handler(
                     servicer.ListModels,
@@ -175,6 +212,60 @@ class Planner:
             '/comat.v1.Planner/PlanStream',
             comat_dot_v1_dot_planner__pb2.StreamRequest.SerializeToString,
             comat_dot_v1_dot_planner__pb2.StreamReply.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def PlanAgent(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/comat.v1.Planner/PlanAgent',
+            comat_dot_v1_dot_planner__pb2.AgentPlanRequest.SerializeToString,
+            comat_dot_v1_dot_planner__pb2.AgentPlanResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def PlanAgentStream(request_iterator,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.stream_stream(
+            request_iterator,
+            target,
+            '/comat.v1.Planner/PlanAgentStream',
+            comat_dot_v1_dot_planner__pb2.AgentPlanRequest.SerializeToString,
+            comat_dot_v1_dot_planner__pb2.AgentPlanResponse.FromString,
             options,
             channel_credentials,
             insecure,
