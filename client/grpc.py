@@ -118,6 +118,30 @@ class AgentStream:
             self.cancel()
 
 
+class AgentPlanStream:
+    """One agent's ``PlanAgentStream``: :meth:`step` sends a complete request and waits for its answer."""
+
+    def __init__(self, stub: pb_grpc.PlannerStub, timeout_s: float | None = None) -> None:
+        self._requests: queue.Queue[pb.AgentPlanRequest | None] = queue.Queue()
+        self._call = stub.PlanAgentStream(iter(self._requests.get, None), timeout=timeout_s)
+        self._replies: Iterator[pb.AgentPlanResponse] = iter(self._call)
+
+    def step(self, model: str, agent: int, state: AgentState, messages: Sequence[Message] = (),
+             planner: Mapping[str, Any] | None = None) -> dict[str, Any]:
+        """This step's answer, shaped like :meth:`PlannerGrpcClient.plan_agent`'s."""
+        self._requests.put(convert.agent_plan_request(model, agent, state, messages, planner))
+        try:
+            return convert.agent_response_dict(next(self._replies))
+        except grpc.RpcError as err:
+            raise error_from_rpc(err) from None
+
+    def close(self) -> None:
+        """End the stream (the server answers every step sent before)."""
+        self._requests.put(None)
+        for _ in self._replies:  # drain to the end of the call
+            pass
+
+
 class PlannerGrpcClient:
     """A client of one server, e.g. ``PlannerGrpcClient("127.0.0.1:50051")``; a context manager."""
 
@@ -209,6 +233,10 @@ class PlannerGrpcClient:
         if seed is not None:
             open_msg.seed = seed
         return AgentStream(self.stub, open_msg, timeout_s)
+
+    def agent_plan_stream(self, timeout_s: float | None = None) -> AgentPlanStream:
+        """A ``PlanAgentStream``: one agent's decentralized steps on one stream (the server keeps no state)."""
+        return AgentPlanStream(self.stub, timeout_s)
 
     def close(self) -> None:
         self.channel.close()

@@ -194,3 +194,41 @@ def test_agents_in_their_own_processes_across_two_replicas_play_the_joint_episod
             got = evaluate(apart, "2-halfcheetah", [0, 1], max_steps=6, progress=False)
     assert got["transport"] == "decentral" and got["model"] == want["model"]
     assert [e["return"] for e in got["episodes"]] == [e["return"] for e in want["episodes"]]
+
+
+def test_over_grpc_unary_and_stream_discrete_agents_get_the_joint_actions(tmp_path: Path) -> None:
+    from servers import comat_serve, publish_tiny
+
+    from client.grpc import PlannerGrpcClient
+    from comat_core.registry import open_registry
+
+    publish_tiny(open_registry(tmp_path / "home"), tmp_path, n_agents=4, discrete=True)
+    planner = {"beam_width": 4, "horizon": 1, "precision": "fp32"}
+    rng = np.random.default_rng(2)
+    histories = [AgentHistory(2) for _ in range(4)]
+    inbox: list[list[Message]] = [[] for _ in range(4)]
+    with comat_serve(tmp_path / "home", "--default-model", "tiny") as ports, \
+            PlannerGrpcClient(ports["target"]) as client:
+        shape = next(v["shape"] for v in client.model("tiny")["versions"])
+        assert shape["message_shape"] == [2, 16]
+        streams = [client.agent_plan_stream(timeout_s=60) for _ in range(4)]
+        for t in range(3):
+            obs = rng.normal(size=(4, 3))
+            legal = np.ones((4, 5), bool)
+            legal[:, t] = False  # a masked action is never chosen
+            states = [h.state(obs[i], (), legal[i]) for i, h in enumerate(histories)]
+            seeded = {**planner, "seed": step_seed(9, t)}
+            joint = client.plan("tiny", states, planner=seeded)
+            outbox: list[list[Message]] = [[] for _ in range(4)]
+            for i in range(4):
+                unary = client.plan_agent("tiny", i, states[i], inbox[i], planner=seeded)
+                streamed = streams[i].step("tiny", i, states[i], inbox[i], planner=seeded)
+                assert unary["agent"]["action"] == streamed["agent"]["action"] == joint["agents"][i]["action"]
+                assert unary["agent"]["action"] != t
+                for m in unary["messages"]:
+                    outbox[m.receiver].append(m)
+            for i, h in enumerate(histories):
+                h.push(obs[i], np.asarray(joint["agents"][i]["action"]), 1.0)
+            inbox = outbox
+        for stream in streams:
+            stream.close()
