@@ -168,7 +168,8 @@ def test_list_and_get_models(client: PlannerGrpcClient, registry: Registry) -> N
     assert detail["versions"][0] == registry.resolve("tiny4:1").to_dict()
     cfg = registry.load("tiny4:1").config
     assert shape == {"n_agents": 4, "obs_dim": cfg.obs_dim, "act_dim": cfg.act_dim, "n_actions": 0,
-                     "discrete": False, "context_len": cfg.context_len, "horizon": cfg.horizon}
+                     "discrete": False, "context_len": cfg.context_len, "horizon": cfg.horizon,
+                     "message_shape": [cfg.context_len, cfg.n_embd]}
     with pytest.raises(ModelNotFound):
         client.model("nope")
 

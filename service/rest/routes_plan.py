@@ -118,8 +118,8 @@ async def plan_agent(
     arrival: float = request.state.arrival
     deadline = None if body.deadline_ms is None else arrival + body.deadline_ms / 1000.0
     state = to_agent_state(body.state)
-    messages = [Message(m.sender, body.agent, np.asarray(m.context, np.float32), np.asarray(m.valid, bool))
-                for m in body.messages]
+    messages = [Message(m.sender, body.agent, _matrix(m.context, f"messages[{k}].context"), np.asarray(m.valid, bool))
+                for k, m in enumerate(body.messages)]
     n_agents = await _n_agents(service, body.model or options.default_model)
     if body.agent >= n_agents:
         raise InvalidRequest(f"agent: an index in [0, {n_agents}), got {body.agent}", "agent")
@@ -134,6 +134,13 @@ async def plan_agent(
                       "valid": np.asarray(m.valid).tolist()} for m in result.messages or []],
         "timings": _timings_json(result),
     }
+
+
+def _matrix(rows: list[list[float]], field: str) -> np.ndarray:
+    """Rows of floats as a matrix; ragged rows are a 422 naming the field."""
+    if len({len(r) for r in rows}) > 1:
+        raise InvalidRequest(f"{field}: every row has the same length (the model's message_shape)", field)
+    return np.asarray(rows, np.float32) if rows and rows[0] else np.zeros((len(rows), 0), np.float32)
 
 
 async def _n_agents(service: PlanningService, model: str) -> int:
