@@ -9,7 +9,9 @@ the last committed state and never wait for writers.
 from __future__ import annotations
 
 import json
+import os
 import sqlite3
+import threading
 import time
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
@@ -37,12 +39,14 @@ _VERSION_COLS = "name, version, weights_sha256, manifest_sha256, weights_size, c
 
 
 class SQLiteIndex(IndexStore):
-    """:class:`IndexStore` on one SQLite file; a fresh connection per operation, so threads and processes
-    can share it freely."""
+    """:class:`IndexStore` on one SQLite file, shared freely by threads and processes: reads reuse one
+    connection per thread (and process), each read its own transaction, so it sees every commit made before
+    it; writes take a fresh connection."""
 
     def __init__(self, path: Path, busy_timeout_s: float = 30.0) -> None:
         self.path = Path(path)
         self.busy_timeout_s = busy_timeout_s
+        self._local = threading.local()
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._init_schema()
 
@@ -92,16 +96,24 @@ class SQLiteIndex(IndexStore):
         finally:
             conn.close()
 
+    def _reader(self) -> sqlite3.Connection:
+        """This thread's read connection (a new one after a fork: a connection never crosses processes)."""
+        held = getattr(self._local, "conn", None)
+        if held is not None and held[0] == os.getpid():
+            return held[1]
+        conn = self._connect()
+        self._local.conn = (os.getpid(), conn)
+        return conn
+
     @contextmanager
     def _read(self) -> Iterator[sqlite3.Connection]:
-        conn = self._connect()
+        conn = self._reader()
+        # One read transaction, so a multi-statement read sees one snapshot (and a new one every read).
+        conn.execute("BEGIN")
         try:
-            # One read transaction, so a multi-statement read sees one snapshot.
-            conn.execute("BEGIN")
             yield conn
-            conn.execute("COMMIT")
         finally:
-            conn.close()
+            conn.execute("COMMIT")
 
     # -- rows --
 
