@@ -39,7 +39,8 @@ Serve COMAT plans over REST (uvicorn) and gRPC (grpc.aio) from one planning serv
 
 A fresh, empty registry gets the bundled 2-halfcheetah model as halfcheetah-medium@default. Once both servers
 listen, a JSON log line {"event": "ready", "http_port": .., "grpc_port": ..} is written (and to --port-file).
-SIGTERM or SIGINT stops both gracefully (in-flight requests finish) and exits 0.
+SIGTERM or SIGINT stops both gracefully (in-flight requests finish; plans still running a second before the
+10 s grace period ends are stopped and answered 503 / UNAVAILABLE) and exits 0.
 """
 EPILOG = """\
 every flag can also come from the environment: COMAT_<FLAG> with dashes as underscores
@@ -240,6 +241,9 @@ async def serve(settings: Settings) -> int:
     started = time.monotonic()
     log.info("stopping", extra={"reason": "signal" if stop.is_set() else "http server ended"})
     http.should_exit = True  # stop taking connections, let in-flight requests finish
+    # Work still running a second before the grace period ends is stopped (between two tokens) and failed
+    # with ServiceClosed, so its callers get a proper 503 / UNAVAILABLE rather than a cut connection.
+    closer = asyncio.create_task(_close_after(service, SHUTDOWN_GRACE_S - 1.0))
     stopping: list[Any] = [http_task]
     if grpc_server is not None:
         stopping.append(grpc_server.stop(SHUTDOWN_GRACE_S))
@@ -248,9 +252,15 @@ async def serve(settings: Settings) -> int:
             log.warning("a server stopped with an error", extra={"error": repr(outcome)})
             status = status or 1
     stopper.cancel()
+    closer.cancel()
     await asyncio.to_thread(service.close)
     log.info("stopped", extra={"seconds": round(time.monotonic() - started, 3)})
     return status
+
+
+async def _close_after(service: Any, seconds: float) -> None:
+    await asyncio.sleep(seconds)
+    await asyncio.to_thread(service.close)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -6,6 +6,7 @@ healthy after each. Writes need the admin token; without one they are disabled.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -215,3 +216,32 @@ def test_grpc_bytes_that_do_not_parse_are_invalid_argument(serve: dict[str, Any]
         assert bad_stream.value.code() == grpc.StatusCode.INVALID_ARGUMENT
     with PlannerGrpcClient(serve["target"]) as client:  # and the server still plans
         assert client.plan("tiny", make_agents(), planner={"beam_width": 4, "horizon": 1})["agents"]
+
+
+@pytest.mark.slow
+def test_sigterm_ends_the_plans_in_flight_with_a_proper_error(tmp_path: Path) -> None:
+    """Plans far longer than the grace period: whatever is unfinished a second before it ends is stopped and
+    answered 503 unavailable (JSON, never a cut connection or a 500), and the server exits 0."""
+    import signal
+    from concurrent.futures import ThreadPoolExecutor
+
+    registry = open_registry(tmp_path / "home")
+    publish_tiny(registry, tmp_path, n_embd=64, n_head=4, horizon=3)
+    heavy = {"beam_width": 1024, "n_expand": 64, "horizon": 3}  # about 12 s per plan on one 2-core machine core
+    flags = ("--default-model", "tiny", "--no-batching", "--max-beam-width", "1024", "--max-n-expand", "64",
+             "--max-search-rows", "1000000")
+    with comat_serve(tmp_path / "home", *flags) as ports, ThreadPoolExecutor(4) as pool:
+        def post() -> httpx.Response:
+            return httpx.post(f"{ports['url']}/v1/plan", json=body(planner=heavy), timeout=60)
+
+        answers = [pool.submit(post) for _ in range(4)]
+        until = time.monotonic() + 30
+        while "comat_queue_depth 3.0" not in httpx.get(f"{ports['url']}/metrics").text:
+            assert time.monotonic() < until  # one plan in flight, three queued: now stop the server
+            time.sleep(0.2)
+        ports["proc"].send_signal(signal.SIGTERM)
+        codes = [a.result() for a in answers]
+        assert ports["proc"].wait(timeout=30) == 0
+    assert all(r.status_code in (200, 503) for r in codes), [r.text for r in codes]
+    stopped = [r.json()["error"] for r in codes if r.status_code == 503]
+    assert stopped and all(e["code"] == "unavailable" for e in stopped)
