@@ -32,7 +32,7 @@ from comat_core.model import COMAT, ContextKV, KVCache
 from comat_core.request import encode_rows
 from comat_core.sampling import expectation, sample
 from comat_core.steppers import CachedStepper, KernelStepper, NaiveStepper, Workspace, supports
-from comat_wire.agents import Message
+from comat_wire.agents import Message, message_shape
 
 Mode = Literal["beam", "greedy", "naive"]
 Decoding = Literal["expectation", "bin"]
@@ -358,10 +358,7 @@ class Planner:
     @property
     def message_shape(self) -> tuple[int, int] | None:
         """(Tc, D) of one context message, or None for a model without context (MAT)."""
-        cfg = self.model.config
-        if self.model.encoder is None or cfg.n_adj == 0:
-            return None
-        return (1 if cfg.context == "mlp" else cfg.context_len, cfg.n_embd)
+        return message_shape(self.model.config.to_dict())
 
     @torch.inference_mode()
     def messages(self, senders: Sequence[tuple[int, AgentState]], precision: str = "fp32") -> list[list[Message]]:

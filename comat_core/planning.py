@@ -34,7 +34,7 @@ from comat_core.errors import DeadlineExceeded, InvalidRequest, QueueFull, Servi
 from comat_core.planner import AgentPlan, Planner, PlannerConfig, SearchStopped, next_history
 from comat_core.registry import ModelVersion, Registry
 from comat_core.request import validate_agents
-from comat_wire.agents import SEED_LIMIT, Message
+from comat_wire.agents import SEED_LIMIT, Message, message_shape
 
 log = logging.getLogger(__name__)
 
@@ -190,19 +190,20 @@ def check_messages(received: Sequence[Message], picked: list[int] | None, loaded
     if picked is None or len(picked) != 1:
         raise InvalidRequest("agent: a decentralized request plans exactly one agent", "agent")
     receiver = picked[0]
-    tc = 1 if cfg.context == "mlp" else cfg.context_len
+    shape = message_shape(cfg.to_dict())
     out = []
     for k, m in enumerate(received):
         field = f"messages[{k}]"
-        if cfg.context == "none" or cfg.n_adj == 0:
+        if shape is None:
             raise InvalidRequest(f"{field}: this model (context 'none') exchanges no messages", field)
+        tc = shape[0]
         if int(m.receiver) != receiver or int(m.sender) not in cfg.neighbours[receiver]:
             raise InvalidRequest(f"{field}: agent {receiver} receives from its neighbours "
                                  f"{list(cfg.neighbours[receiver])}, not from agent {m.sender}", f"{field}.sender")
         context = np.asarray(m.context, np.float32)
         valid = np.asarray(m.valid, bool)
-        if context.shape != (tc, cfg.n_embd) or valid.shape != (tc,):
-            raise InvalidRequest(f"{field}: a message is {tc} x {cfg.n_embd} context values with {tc} valid flags, "
+        if context.shape != shape or valid.shape != (tc,):
+            raise InvalidRequest(f"{field}: a message is {tc} x {shape[1]} context values with {tc} valid flags, "
                                  f"got {list(context.shape)} and {list(valid.shape)}", field)
         if not np.isfinite(context).all():
             raise InvalidRequest(f"{field}.context: values must be finite", f"{field}.context")
