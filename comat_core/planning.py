@@ -560,6 +560,30 @@ class PlanningService:
         """
         future = await asyncio.to_thread(self.submit, model, agents, planner, deadline=deadline, only=only,
                                          received=received)
+        return await self._result(future, deadline)
+
+    def submit_agent(self, model: str, agent: int, state: AgentState, received: Sequence[Message],
+                     planner: Mapping[str, Any] | None = None, *, deadline: float | None = None,
+                     ) -> concurrent.futures.Future[PlanResult]:
+        """Decentralized: queue agent ``agent``'s plan from its own ``state`` and the messages its neighbours sent
+        it (InvalidRequest ``agent`` for an index the model does not have). ``model`` is resolved once."""
+        version, loaded = self.loaded(model)
+        n_agents = loaded.config.n_agents
+        if isinstance(agent, bool) or not 0 <= agent < n_agents:
+            raise InvalidRequest(f"agent: an index in [0, {n_agents}), got {agent}", "agent")
+        return self.submit(version.ref, [state] * n_agents, planner, deadline=deadline, only=[agent],
+                           received=received)
+
+    async def plan_agent_async(self, model: str, agent: int, state: AgentState, received: Sequence[Message],
+                               planner: Mapping[str, Any] | None = None, *, deadline: float | None = None,
+                               ) -> PlanResult:
+        """:meth:`submit_agent` and await the result, as :meth:`plan_async` does."""
+        future = await asyncio.to_thread(self.submit_agent, model, agent, state, received, planner,
+                                         deadline=deadline)
+        return await self._result(future, deadline)
+
+    @staticmethod
+    async def _result(future: concurrent.futures.Future[PlanResult], deadline: float | None) -> PlanResult:
         waiter = asyncio.wrap_future(future)
         if deadline is None:
             return await waiter

@@ -94,42 +94,34 @@ class PlannerServicer(pb_grpc.PlannerServicer):
             if handle is not None:
                 handle.detach(clean)
 
-    async def _plan_agent(self, request: pb.AgentPlanRequest, deadline: float | None) -> pb.AgentPlanResponse:
-        version, loaded = await asyncio.to_thread(self.service.loaded, request.model)
-        n_agents = loaded.config.n_agents
-        if not 0 <= request.agent < n_agents:
-            raise InvalidRequest(f"agent: an index in [0, {n_agents}), got {request.agent}", "agent")
-        state, messages = convert.agent_request(request, loaded)
-        result = await self.service.plan_async(
-            version.ref, [state] * n_agents, convert.overrides(request.planner), deadline=deadline,
-            only=[request.agent], received=messages,
-        )
+    async def _plan_agent(self, route: str, request: pb.AgentPlanRequest, context: grpc.aio.ServicerContext
+                          ) -> pb.AgentPlanResponse:
+        """One decentralized request, observed under ``route``; a comat error ends the call with its status."""
+        started = time.monotonic()
+        try:
+            # Resolve once (off the loop) and plan that exact version, as Plan does.
+            version, loaded = await asyncio.to_thread(self.service.loaded, request.model)
+            state, messages = convert.agent_request(request, loaded)
+            result = await self.service.plan_agent_async(
+                version.ref, request.agent, state, messages, convert.overrides(request.planner),
+                deadline=deadline_of(context),
+            )
+        except ComatError as exc:
+            self._observe(route, started, exc)
+            await abort(context, exc)
+        self._observe(route, started)
         return convert.agent_plan_response(result)
 
     async def PlanAgent(self, request: pb.AgentPlanRequest, context: grpc.aio.ServicerContext
                         ) -> pb.AgentPlanResponse:
         """Decentralized: one agent from its own window and its neighbours' messages; no server-side state."""
-        started = time.monotonic()
-        try:
-            response = await self._plan_agent(request, deadline_of(context))
-        except ComatError as exc:
-            self._observe("PlanAgent", started, exc)
-            await abort(context, exc)
-        self._observe("PlanAgent", started)
-        return response
+        return await self._plan_agent("PlanAgent", request, context)
 
     async def PlanAgentStream(self, request_iterator: AsyncIterator[pb.AgentPlanRequest],
                               context: grpc.aio.ServicerContext) -> AsyncIterator[pb.AgentPlanResponse]:
         """One agent's steps on one stream, each request complete in itself: the server keeps nothing."""
         async for request in request_iterator:
-            started = time.monotonic()
-            try:
-                response = await self._plan_agent(request, deadline_of(context))
-            except ComatError as exc:
-                self._observe("PlanAgentStream", started, exc)
-                await abort(context, exc)
-            self._observe("PlanAgentStream", started)
-            yield response
+            yield await self._plan_agent("PlanAgentStream", request, context)
 
     async def ListModels(self, request: pb.ListModelsRequest, context: grpc.aio.ServicerContext
                          ) -> pb.ListModelsResponse:

@@ -71,16 +71,10 @@ def _timings_json(result: PlanResult) -> dict[str, Any]:
 
 def to_response(result: PlanResult) -> dict[str, Any]:
     """A PlanResult as the response JSON (milliseconds)."""
-    t = result.timings
     return {
         "model": {"name": result.model, "version": result.version},
         "agents": [_agent_json(a) for a in result.agents],
-        "timings": {
-            "queue_ms": t["queue_s"] * 1e3,
-            "plan_ms": t["plan_s"] * 1e3,
-            "total_ms": t["total_s"] * 1e3,
-            "batch_size": int(t["batch_size"]),
-        },
+        "timings": _timings_json(result),
     }
 
 
@@ -120,13 +114,8 @@ async def plan_agent(
     state = to_agent_state(body.state)
     messages = [Message(m.sender, body.agent, _matrix(m.context, f"messages[{k}].context"), np.asarray(m.valid, bool))
                 for k, m in enumerate(body.messages)]
-    n_agents = await _n_agents(service, body.model or options.default_model)
-    if body.agent >= n_agents:
-        raise InvalidRequest(f"agent: an index in [0, {n_agents}), got {body.agent}", "agent")
-    result = await service.plan_async(
-        body.model or options.default_model, [state] * n_agents, body.planner.overrides(), deadline=deadline,
-        only=[body.agent], received=messages,
-    )
+    result = await service.plan_agent_async(body.model or options.default_model, body.agent, state, messages,
+                                            body.planner.overrides(), deadline=deadline)
     return {
         "model": {"name": result.model, "version": result.version},
         "agent": _agent_json(result.agents[0]),
@@ -141,10 +130,3 @@ def _matrix(rows: list[list[float]], field: str) -> np.ndarray:
     if len({len(r) for r in rows}) > 1:
         raise InvalidRequest(f"{field}: every row has the same length (the model's message_shape)", field)
     return np.asarray(rows, np.float32) if rows and rows[0] else np.zeros((len(rows), 0), np.float32)
-
-
-async def _n_agents(service: PlanningService, model: str) -> int:
-    import asyncio
-
-    _, loaded = await asyncio.to_thread(service.loaded, model)
-    return int(loaded.config.n_agents)
