@@ -16,13 +16,12 @@ its own process, talking to the episode loop and to its neighbours through multi
 from __future__ import annotations
 
 import time
-from collections import deque
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any, Protocol
 
 import numpy as np
 
-from comat_wire.agents import AgentState, Message, step_seed
+from comat_wire.agents import AgentHistory, AgentState, Message, step_seed
 
 PlanCall = Callable[[int, AgentState, Sequence[Message], Mapping[str, Any]], dict[str, Any]]
 """``plan(agent, state, received, planner) -> answer`` with ``answer["agent"]["action"]`` and
@@ -49,37 +48,29 @@ class Agent:
         self.planner = dict(planner or {})
         self.neighbours: tuple[int, ...] = ()
         """Who this agent hears from: the receivers of its last answer's messages (none before its first)."""
-        self.steps: deque[tuple[np.ndarray, Any, float]] = deque(maxlen=context_len)
+        self.history = AgentHistory(context_len)
+        self.act_shape: tuple[int, ...] = ()
+        """One action's shape, learned from the first answer (the history is empty until then)."""
         self.pending: tuple[np.ndarray, Any] | None = None
         self.session_seed = 0
         self.latency_ms: list[float] = []
 
     def begin_episode(self, session_seed: int) -> None:
-        self.steps.clear()
+        self.history.clear()
         self.pending = None
         self.session_seed = session_seed
 
     def state(self, observation: np.ndarray, legal: np.ndarray | None = None) -> AgentState:
-        """This agent's window: the current observation and its own last ``context_len`` steps."""
-        obs = np.asarray(observation, np.float32)
-        h = len(self.steps)
-        hobs = np.array([s[0] for s in self.steps], np.float32).reshape(h, obs.shape[0])
-        acts: np.ndarray
-        if h and isinstance(self.steps[0][1], int):  # discrete actions
-            acts = np.array([s[1] for s in self.steps], np.int64)
-        elif h:
-            acts = np.array([s[1] for s in self.steps], np.float32).reshape(h, -1)
-        else:  # an episode's start: the server gives empty histories the model's shapes
-            acts = np.zeros((0, 0), np.float32)
-        rews = np.array([s[2] for s in self.steps], np.float32)
-        return AgentState(obs, hobs, acts, rews, legal)
+        """This agent's window: the current observation and its own last ``context_len`` steps (at an episode's
+        start none: the server gives empty histories the model's shapes)."""
+        return self.history.state(observation, self.act_shape, legal)
 
     def act(self, t: int, observation: np.ndarray, reward: float | None = None,
             legal: np.ndarray | None = None) -> Any:
         """This agent's action at step ``t``; ``reward`` is the team reward after step t - 1 (None at t = 0)."""
         if self.pending is not None:
             obs, action = self.pending
-            self.steps.append((obs, action, float(reward or 0.0)))
+            self.history.push(obs, action, float(reward or 0.0))
         received = self.channel.receive(self.index, t, self.neighbours) if t else []
         state = self.state(observation, legal)
         start = time.perf_counter()
@@ -87,6 +78,7 @@ class Agent:
         self.latency_ms.append((time.perf_counter() - start) * 1e3)
         action = answer["agent"]["action"]
         action = int(action) if isinstance(action, int) else np.asarray(action, np.float32)
+        self.act_shape = np.shape(action)
         self.neighbours = tuple(sorted(m.receiver for m in answer["messages"]))
         for message in answer["messages"]:
             self.channel.send(t + 1, message)

@@ -15,7 +15,6 @@ This module loads neither torch nor a planner: a client that only drives environ
 from __future__ import annotations
 
 import time
-from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
@@ -23,28 +22,10 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from comat_core.envs.base import MultiAgentEnv
-from comat_wire.agents import AgentState, step_seed
+from comat_wire.agents import AgentHistory, AgentState, step_seed
 
 if TYPE_CHECKING:
     from comat_core.planner import PlannerConfig
-
-class AgentHistory:
-    """One agent's own last ``context_len`` (observation, action, reward) steps, oldest first."""
-
-    def __init__(self, context_len: int) -> None:
-        self.steps: deque[tuple[np.ndarray, np.ndarray, float]] = deque(maxlen=context_len)
-
-    def push(self, observation: np.ndarray, action: np.ndarray, reward: float) -> None:
-        self.steps.append((np.asarray(observation), np.asarray(action), float(reward)))
-
-    def state(self, observation: np.ndarray, act_shape: tuple[int, ...], legal: np.ndarray | None) -> AgentState:
-        h = len(self.steps)
-        observation = np.asarray(observation, np.float32)
-        obs = np.array([s[0] for s in self.steps]).reshape(h, observation.shape[0])
-        acts = np.array([s[1] for s in self.steps]).reshape((h, *act_shape))
-        rews = np.array([s[2] for s in self.steps], dtype=np.float32)
-        return AgentState(observation, obs.astype(np.float32), acts, rews, legal)
-
 
 @dataclass
 class Decision:

@@ -1,7 +1,8 @@
-"""One agent's view at plan time, as every transport carries it."""
+"""One agent's view at plan time as every transport carries it, its own history, and the messages agents exchange."""
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -42,6 +43,29 @@ class AgentState:
         obs = np.asarray(observation, dtype=np.float32)
         acts = np.zeros((0,), np.int64) if discrete else np.zeros((0, act_dim), np.float32)
         return cls(obs, np.zeros((0, obs.shape[-1]), np.float32), acts, np.zeros((0,), np.float32), legal)
+
+
+class AgentHistory:
+    """One agent's own last ``context_len`` (observation, action, reward) steps, oldest first."""
+
+    def __init__(self, context_len: int) -> None:
+        self.steps: deque[tuple[np.ndarray, np.ndarray, float]] = deque(maxlen=context_len)
+
+    def clear(self) -> None:
+        self.steps.clear()
+
+    def push(self, observation: np.ndarray, action: np.ndarray, reward: float) -> None:
+        self.steps.append((np.asarray(observation), np.asarray(action), float(reward)))
+
+    def state(self, observation: np.ndarray, act_shape: tuple[int, ...], legal: np.ndarray | None) -> AgentState:
+        """The window ending at ``observation``; ``act_shape`` is one action's: ``(act_dim,)``, or ``()`` for a
+        discrete index."""
+        h = len(self.steps)
+        observation = np.asarray(observation, np.float32)
+        obs = np.array([s[0] for s in self.steps]).reshape(h, observation.shape[0])
+        acts = np.array([s[1] for s in self.steps]).reshape((h, *act_shape))
+        rews = np.array([s[2] for s in self.steps], dtype=np.float32)
+        return AgentState(observation, obs.astype(np.float32), acts, rews, legal)
 
 
 @dataclass

@@ -9,10 +9,9 @@ import numpy as np
 import pytest
 from helpers import planner_model
 
-from comat_core.episode import AgentHistory, AgentState, step_seed
 from comat_core.errors import InvalidRequest
 from comat_core.planner import Planner, PlannerConfig
-from comat_wire.agents import Message
+from comat_wire.agents import AgentHistory, AgentState, Message, step_seed
 
 STEPS = 6  # past T_p = 3: the windows fill, then slide
 

@@ -14,10 +14,10 @@ import pytest
 from client.evaluate import evaluate, latency_summary, main
 from client.transports import LocalTransport, open_transport, resolve_remote
 from comat_core.config import ModelConfig, TrainConfig
-from comat_core.episode import AgentHistory, step_seed
 from comat_core.errors import ComatError, InvalidRequest, ModelNotFound
 from comat_core.planner import Planner, PlannerConfig
 from comat_core.registry import open_registry
+from comat_wire.agents import AgentHistory, step_seed
 
 pytestmark = pytest.mark.mujoco
 
