@@ -19,9 +19,10 @@ from google.protobuf.message import DecodeError
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
+from comat_core.errors import InvalidRequest
 from comat_core.planning import PlanningService
 from comat_wire.grpc._gen import planner_pb2 as pb
-from comat_wire.grpc.status import ERROR_KEY, FIELD_KEY
+from service.grpc.errors import abort
 from service.grpc.servicer import PlannerServicer
 from service.grpc.sessions import SessionManager
 
@@ -50,11 +51,15 @@ def _lenient(message: type[Any]) -> Callable[[bytes], Any]:
     return parse
 
 
+async def _refuse_undecodable(request: Any, context: grpc.aio.ServicerContext) -> None:
+    """End the call with INVALID_ARGUMENT naming ``request`` when its bytes did not parse."""
+    if isinstance(request, _Undecodable):
+        await abort(context, InvalidRequest(request.text, "request"))
+
+
 def _unary(method: Callable[..., Awaitable[Any]]) -> Callable[..., Awaitable[Any]]:
     async def handle(request: Any, context: grpc.aio.ServicerContext) -> Any:
-        if isinstance(request, _Undecodable):
-            await context.abort(grpc.StatusCode.INVALID_ARGUMENT, request.text,
-                                trailing_metadata=((ERROR_KEY, "InvalidRequest"), (FIELD_KEY, "request")))
+        await _refuse_undecodable(request, context)
         return await method(request, context)
 
     return handle
@@ -64,9 +69,7 @@ def _streaming(method: Callable[..., AsyncIterator[Any]]) -> Callable[..., Async
     async def handle(requests: AsyncIterator[Any], context: grpc.aio.ServicerContext) -> AsyncIterator[Any]:
         async def checked() -> AsyncIterator[Any]:
             async for request in requests:
-                if isinstance(request, _Undecodable):
-                    await context.abort(grpc.StatusCode.INVALID_ARGUMENT, request.text,
-                                        trailing_metadata=((ERROR_KEY, "InvalidRequest"), (FIELD_KEY, "request")))
+                await _refuse_undecodable(request, context)
                 yield request
 
         async for reply in method(checked(), context):
