@@ -352,6 +352,9 @@ class Planner:
             if tuple(context.shape) != (tc, d) or tuple(valid.shape) != (tc,):
                 raise InvalidRequest(f"messages: a message is ({tc}, {d}) context values and {tc} valid flags, got "
                                      f"{list(context.shape)} and {list(valid.shape)}", "messages")
+            if not torch.isfinite(context).all():
+                raise InvalidRequest(f"messages: agent {j}'s message to agent {i} must be finite (got NaN or "
+                                     "infinity)", "messages")
             msg[j, :, slot], ok[j] = context.to(dtype), valid
         return msg, ok
 

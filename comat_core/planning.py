@@ -247,7 +247,7 @@ def _shape_empty_histories(agents: Sequence[AgentState], loaded: LoadedModel) ->
                 st.observation,
                 np.zeros((0, cfg.obs_dim), np.float32),
                 acts,
-                np.asarray(st.history_rewards, np.float32).reshape(-1),
+                np.zeros((0,), np.float32) if _is_empty(st.history_rewards) else st.history_rewards,
                 st.legal,
             )
         out.append(st)

@@ -23,16 +23,23 @@ class Rows:
     n_agents: int
 
 
+_F32_MAX = float(np.finfo(np.float32).max)
+
+
 def _array(value: object, field: str, shape: tuple[int, ...], dtype: type = np.float32) -> np.ndarray:
+    wide = np.float64 if dtype is np.float32 else dtype  # read JSON's doubles whole, then check the range
     try:
-        arr: np.ndarray = np.asarray(value, dtype=dtype)
-    except (TypeError, ValueError) as exc:
+        arr: np.ndarray = np.asarray(value, dtype=wide)
+    except (TypeError, ValueError, OverflowError) as exc:
         raise InvalidRequest(f"{field}: not a numeric array ({exc})", field) from exc
     if arr.shape != shape:
         raise InvalidRequest(f"{field}: expected shape {list(shape)}, got {list(arr.shape)}", field)
-    if arr.dtype.kind == "f" and not np.isfinite(arr).all():
-        raise InvalidRequest(f"{field}: values must be finite (got NaN or infinity)", field)
-    return arr
+    if arr.dtype.kind == "f":
+        if not np.isfinite(arr).all():
+            raise InvalidRequest(f"{field}: values must be finite (got NaN or infinity)", field)
+        if dtype is np.float32 and arr.size and np.abs(arr).max() > _F32_MAX:
+            raise InvalidRequest(f"{field}: values must lie within float32 range (|x| <= {_F32_MAX:.4g})", field)
+    return arr.astype(dtype, copy=False)
 
 
 def _steps(history: object) -> int:

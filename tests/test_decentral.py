@@ -70,6 +70,8 @@ def test_messages_must_come_from_a_neighbour_in_the_models_shape() -> None:
         planner.plan_agent(0, state, [Message(0, 0, good, np.ones(3, bool))], config)
     with pytest.raises(InvalidRequest, match="context values"):
         planner.plan_agent(0, state, [Message(1, 0, np.zeros((2, 16), np.float32), np.ones(2, bool))], config)
+    with pytest.raises(InvalidRequest, match="finite"):
+        planner.plan_agent(0, state, [Message(1, 0, np.full((3, 16), np.nan, np.float32), np.ones(3, bool))], config)
     with pytest.raises(InvalidRequest) as bad:
         planner.plan_agent(5, state, [], config)
     assert bad.value.field == "agent"

@@ -68,6 +68,17 @@ def test_integers_past_int64_are_422s(http: httpx.Client) -> None:
     assert refused(http.post("/v1/plan", json=body(planner={"seed": BIG})))["field"] == "planner.seed"
 
 
+def test_numbers_past_float32_are_422s_naming_the_range(http: httpx.Client) -> None:
+    """JSON's doubles are read whole: 1e39 is out of float32's range, not silently infinity."""
+    agents = agents_json(make_agents())
+    agents[1]["observation"][0] = 1e39
+    err = refused(http.post("/v1/plan", json=body(agents=agents)))
+    assert err["field"] == "agents[1].observation" and "float32 range" in err["message"]
+    agents = agents_json(make_agents())
+    agents[0]["history"]["rewards"] = [-1e39]
+    assert refused(http.post("/v1/plan", json=body(agents=agents)))["field"] == "agents[0].history.rewards"
+
+
 def test_versions_past_the_contract_are_refused_not_500(http: httpx.Client, serve: dict[str, Any]) -> None:
     assert refused(http.get(f"/v1/models/tiny/versions/{BIG}"))["field"] == "version"
     assert refused(http.post("/v1/plan", json=body(model=f"tiny:{BIG}")))["field"] == "model"

@@ -61,10 +61,10 @@ class SQLiteIndex(IndexStore):
         conn = self._connect()
         try:
             deadline = time.monotonic() + self.busy_timeout_s
-            while conn.execute("PRAGMA journal_mode = WAL").fetchone()[0].lower() != "wal":
+            while not self._switched_to_wal(conn):
                 if time.monotonic() > deadline:
                     raise RegistryError(f"could not switch {self.path} to WAL mode")
-                time.sleep(0.05)
+                time.sleep(0.02)
             with self._write_on(conn):
                 # executescript would commit early; run the statements inside this transaction instead.
                 for statement in filter(str.strip, _SCHEMA.split(";")):
@@ -75,6 +75,18 @@ class SQLiteIndex(IndexStore):
                 )
         finally:
             conn.close()
+
+    @staticmethod
+    def _switched_to_wal(conn: sqlite3.Connection) -> bool:
+        """Ask for WAL mode once. The switch needs the database to itself, and SQLite answers "locked" at
+        once, without its busy handler, while another process is opening or switching the same new file:
+        that is a reason to ask again, not an error."""
+        try:
+            return conn.execute("PRAGMA journal_mode = WAL").fetchone()[0].lower() == "wal"
+        except sqlite3.OperationalError as exc:
+            if "locked" in str(exc) or "busy" in str(exc):
+                return False
+            raise
 
     @staticmethod
     @contextmanager

@@ -34,19 +34,20 @@ def to_agent_state(agent: AgentIn) -> AgentState:
     actions = h.actions
     discrete = bool(actions) and isinstance(actions[0], int)
     return AgentState(
-        observation=np.asarray(agent.observation, np.float32),
-        history_observations=_ragged_ok(h.observations, np.float32),
-        history_actions=np.asarray(actions, np.int64) if discrete else _ragged_ok(actions, np.float32),
-        history_rewards=np.asarray(h.rewards, np.float32),
+        observation=np.asarray(agent.observation, np.float64),
+        history_observations=_ragged_ok(h.observations, np.float64),
+        history_actions=_ragged_ok(actions, np.int64) if discrete else _ragged_ok(actions, np.float64),
+        history_rewards=np.asarray(h.rewards, np.float64),
         legal=None if agent.legal is None else np.asarray(agent.legal, bool),
     )
 
 
 def _ragged_ok(rows: list[Any], dtype: type) -> Any:
-    """An array, or the nested lists unchanged when ragged (the service then names the field and shape)."""
+    """An array, or the nested lists unchanged when ragged or out of range (the service then names the field,
+    the shape or the range). JSON's numbers are read as float64 so the range check sees what was sent."""
     try:
         return np.asarray(rows, dtype)
-    except ValueError:
+    except (ValueError, OverflowError):
         return rows
 
 
@@ -129,4 +130,9 @@ def _matrix(rows: list[list[float]], field: str) -> np.ndarray:
     """Rows of floats as a matrix; ragged rows are a 422 naming the field."""
     if len({len(r) for r in rows}) > 1:
         raise InvalidRequest(f"{field}: every row has the same length (the model's message_shape)", field)
-    return np.asarray(rows, np.float32) if rows and rows[0] else np.zeros((len(rows), 0), np.float32)
+    if not (rows and rows[0]):
+        return np.zeros((len(rows), 0), np.float32)
+    wide = np.asarray(rows, np.float64)
+    if np.isfinite(wide).all() and np.abs(wide).max() > np.finfo(np.float32).max:
+        raise InvalidRequest(f"{field}: values must lie within float32 range", field)
+    return wide.astype(np.float32)
