@@ -6,10 +6,11 @@ export OMP_WAIT_POLICY ?= PASSIVE
 
 .PHONY: setup demo test lint typecheck unit bench clean
 
-$(VENV)/.installed: pyproject.toml
+$(VENV)/.installed: pyproject.toml requirements/smax-no-deps.txt
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install -q torch==2.13.0
-	$(BIN)/pip install -q -e ".[dev]"
+	$(BIN)/pip install -q -e ".[dev,smax]"
+	$(BIN)/pip install -q --no-deps -r requirements/smax-no-deps.txt
 	touch $@
 
 setup: $(VENV)/.installed

@@ -99,7 +99,6 @@ def test_cli_build_then_info(tmp_path: Path, capsys: pytest.CaptureFixture[str])
 
 @pytest.mark.smax
 def test_smax_build_is_deterministic_with_masks() -> None:
-    pytest.importorskip("jaxmarl")
     a = build_dataset("5m_vs_6m", "medium", 2, seed=1)
     b = build_dataset("5m_vs_6m", "medium", 2, seed=1)
     assert a.sha256() == b.sha256()

@@ -115,7 +115,7 @@ def test_normalized_scores_use_d4rl_references() -> None:
 def test_smax_without_the_extra_says_how_to_install(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setitem(sys.modules, "jaxmarl", None)
     monkeypatch.setitem(sys.modules, "jaxmarl.environments", None)
-    with pytest.raises(ComatError, match=r"pip install 'comat\[smax\]'"):
+    with pytest.raises(ComatError, match=r"pip install 'comat\[smax\]' && pip install --no-deps"):
         make_env("5m_vs_6m")
     assert task_info("5m_vs_6m").qualities == ("good", "medium", "poor")
 
@@ -125,7 +125,6 @@ def test_smax_without_the_extra_says_how_to_install(monkeypatch: pytest.MonkeyPa
     ("name", "n_agents", "obs_dim", "n_actions"), [("5m_vs_6m", 5, 140, 11), ("3s5z_vs_3s6z", 8, 218, 14)]
 )
 def test_smax_steps_with_legal_masks(name: str, n_agents: int, obs_dim: int, n_actions: int) -> None:
-    pytest.importorskip("jaxmarl")
     from comat_core.envs.smax import SMAXEnv
 
     with make_env(name) as env:
@@ -156,7 +155,6 @@ def test_smax_steps_with_legal_masks(name: str, n_agents: int, obs_dim: int, n_a
 
 @pytest.mark.smax
 def test_smax_rejects_illegal_actions() -> None:
-    pytest.importorskip("jaxmarl")
     with make_env("5m_vs_6m", seed=0) as env:
         legal = env.legal_actions()
         assert legal is not None
@@ -165,6 +163,30 @@ def test_smax_rejects_illegal_actions() -> None:
             env.step(bad)
         with pytest.raises(ComatError, match="integer actions"):
             env.step(np.zeros((5, 1)))
+
+
+def test_smax_is_installed_by_the_set_up() -> None:
+    """SMAX is part of the tested environment: if its import breaks, this fails instead of the SMAX tests skipping."""
+    import importlib.metadata
+
+    from comat_core.envs.smax import import_jaxmarl
+
+    _, smax = import_jaxmarl()
+    assert importlib.metadata.version("jaxmarl").startswith("0.2.")
+    assert smax.map_name_to_scenario("5m_vs_6m").num_allies == 5
+
+
+@pytest.mark.smax
+def test_smax_prints_no_third_party_notice() -> None:
+    import subprocess
+    import sys
+
+    code = ("import numpy as np\nfrom comat_core.envs import make_env\n"
+            "with make_env('5m_vs_6m') as env:\n"
+            "    env.reset(seed=0)\n"
+            "    env.step(np.full(5, 4))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, check=True)
+    assert out.stderr.strip() == "" and out.stdout.strip() == "", out.stderr + out.stdout
 
 
 def test_building_and_stepping_an_env_prints_no_third_party_notice() -> None:

@@ -1,4 +1,4 @@
-"""JaxMARL's SMAX, the SMAC-style stand-in, behind :class:`MultiAgentEnv` (optional extra ``comat[smax]``).
+"""JaxMARL's SMAX, the SMAC-style stand-in, behind :class:`MultiAgentEnv` (installed by ``make setup``).
 
 StarCraft II cannot be installed here, so the SMAC maps run on SMAX, JaxMARL's re-implementation of SMAC's
 unit micromanagement in JAX. It is *not* SMAC: the observations differ in size (5m_vs_6m: 140 per agent
@@ -11,7 +11,11 @@ every step. The team reward is SMAX's shared one (enemy health removed, plus 1 f
 
 from __future__ import annotations
 
+import contextlib
+import io
 import os
+import sys
+from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
@@ -20,7 +24,8 @@ from comat_core.config import EnvSpec
 from comat_core.envs.base import MultiAgentEnv, Step
 from comat_core.errors import ComatError
 
-INSTALL_HINT = "the SMAX tasks need the optional extra: pip install 'comat[smax]' (JaxMARL with CPU JAX)"
+INSTALL_HINT = ("the SMAX tasks need JaxMARL: pip install 'comat[smax]' && pip install --no-deps -r "
+                "requirements/smax-no-deps.txt (make setup does both)")
 
 
 def import_jaxmarl() -> tuple[Any, Any]:
@@ -28,10 +33,28 @@ def import_jaxmarl() -> tuple[Any, Any]:
     os.environ.setdefault("JAX_PLATFORMS", "cpu")
     try:
         import jax
-        from jaxmarl.environments import smax
+
+        with _quiet_stdout():
+            from jaxmarl.environments import smax
     except ImportError as exc:
         raise ComatError(f"{INSTALL_HINT} ({exc})") from exc
     return jax, smax
+
+
+@contextlib.contextmanager
+def _quiet_stdout() -> Iterator[None]:
+    """Swallow what jaxmarl prints on import (a line about its git submodules). Its MaBrax module points
+    ``sys.stdout`` and ``sys.stderr`` back at ``sys.__stdout__`` / ``__stderr__`` on the way, so both are put
+    back as they were (a test runner's or a server's capture included)."""
+    saved = sys.stdout, sys.stderr, sys.__stdout__
+    sink = io.StringIO()
+    sys.stdout = sink
+    setattr(sys, "__stdout__", sink)  # noqa: B010  (a "final" name to type checkers, an attribute at run time)
+    try:
+        yield
+    finally:
+        sys.stdout, sys.stderr = saved[:2]
+        setattr(sys, "__stdout__", saved[2])  # noqa: B010
 
 
 _COMPILED: dict[str, tuple[Any, Any, Any]] = {}

@@ -1,0 +1,380 @@
+"""Train a SMAX team with MAPPO (shared actor, centralized critic) in JAX and export it as a TeamPolicy.
+
+The actor is one MLP every agent shares (its own observation -> logits over its legal actions); the critic
+reads SMAX's world state and values the team's shared reward. Rollouts run ``n_envs`` environments vmapped
+inside one jitted update (collect ``n_steps`` steps, GAE, ``epochs`` x ``minibatches`` PPO passes), as in
+PureJaxRL and JaxMARL's baselines, whose SMAX settings (learning rate 4e-3 annealed, clip 0.05, entropy 0.01,
+gradient norm 0.25) are the defaults here.
+
+Every ``checkpoint_every`` updates the run writes a resumable checkpoint (parameters, optimizer state and
+counters as safetensors + JSON, no pickle), an actor snapshot, and a line of ``curve.jsonl`` (win rate of
+the episodes finished since the last line, against environment steps and wall time). Stop it at any time and
+start it again with the same ``--run-dir``: it goes on from the last checkpoint.
+
+    python -m comat_core.envs.train_smax --map 5m_vs_6m --run-dir runs/smax/5m_vs_6m --minutes 60
+    python -m comat_core.envs.train_smax --map 5m_vs_6m --run-dir runs/smax/5m_vs_6m --export
+
+``--export`` evaluates the last snapshot and the saved ones through :class:`~comat_core.envs.smax.SMAXEnv`
+with the numpy forward and ships the final team and a medium and a poor one (by win rate) next to the MuJoCo
+behaviour policies.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import os
+import time
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from comat_core.envs.team_policy import TeamPolicy, team_path
+
+CHECKPOINT = "checkpoint"
+
+
+@dataclass
+class Args:
+    """Settings of a SMAX team training run."""
+
+    map: str = "5m_vs_6m"
+    run_dir: str = "runs/smax/5m_vs_6m"
+    total_steps: int = 10_000_000
+    """Environment steps (of one env, all agents together) over the whole run."""
+    minutes: float = 60.0
+    """Wall-clock budget of this invocation; the run resumes where it stopped."""
+    n_envs: int = 64
+    n_steps: int = 128
+    epochs: int = 4
+    minibatches: int = 4
+    lr: float = 4e-3
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip: float = 0.05
+    ent_coef: float = 0.01
+    vf_coef: float = 0.5
+    max_grad_norm: float = 0.25
+    hidden: int = 128
+    seed: int = 0
+    checkpoint_every: int = 10
+    """Updates between checkpoints, snapshots and learning-curve lines."""
+
+
+def _jax() -> Any:
+    os.environ.setdefault("JAX_PLATFORMS", "cpu")
+    from comat_core.envs.smax import import_jaxmarl
+
+    jax, _ = import_jaxmarl()
+    return jax
+
+
+def _init_mlp(jax: Any, key: Any, sizes: list[int], last_scale: float) -> list[dict[str, Any]]:
+    jnp = jax.numpy
+    layers = []
+    keys = jax.random.split(key, len(sizes) - 1)
+    for i, (n_in, n_out) in enumerate(itertools.pairwise(sizes)):
+        scale = last_scale if i == len(sizes) - 2 else float(np.sqrt(2.0))
+        w = jax.nn.initializers.orthogonal(scale)(keys[i], (n_in, n_out), jnp.float32)
+        layers.append({"w": w, "b": jnp.zeros((n_out,), jnp.float32)})
+    return layers
+
+
+def _mlp(jax: Any, layers: list[dict[str, Any]], x: Any) -> Any:
+    for i, layer in enumerate(layers):
+        x = x @ layer["w"] + layer["b"]
+        if i < len(layers) - 1:
+            x = jax.nn.relu(x)
+    return x
+
+
+class Trainer:
+    """One MAPPO run: build with :class:`Args`, then :meth:`run`."""
+
+    def __init__(self, args: Args) -> None:
+        import optax
+
+        jax = self.jax = _jax()
+        from jaxmarl.environments import smax
+
+        self.args = args
+        self.env = smax.HeuristicEnemySMAX(scenario=smax.map_name_to_scenario(args.map))
+        self.agents = list(self.env.agents)
+        self.n_agents = len(self.agents)
+        self.obs_dim = int(self.env.observation_spaces[self.agents[0]].shape[0])
+        self.n_actions = int(self.env.action_spaces[self.agents[0]].n)
+        obs, _ = self.env.reset(jax.random.PRNGKey(0))
+        self.state_dim = int(obs["world_state"].shape[0])
+        self.n_updates = max(1, args.total_steps // (args.n_envs * args.n_steps))
+        schedule = optax.linear_schedule(args.lr, 0.0, self.n_updates * args.epochs * args.minibatches)
+        self.tx = optax.chain(optax.clip_by_global_norm(args.max_grad_norm), optax.adam(schedule, eps=1e-5))
+        self._update = jax.jit(self._update_fn)
+        self._reset = jax.jit(jax.vmap(self._env_reset))
+
+    # ------------------------------------------------------------------ environment
+    def _arrays(self, obs: dict[str, Any], state: Any) -> tuple[Any, Any, Any]:
+        jnp = self.jax.numpy
+        avail = self.env.get_avail_actions(state)
+        return (jnp.stack([obs[a] for a in self.agents]), obs["world_state"],
+                jnp.stack([avail[a] for a in self.agents]).astype(bool))
+
+    def _env_reset(self, key: Any) -> tuple[Any, Any, Any, Any]:
+        obs, state = self.env.reset(key)
+        return (state, *self._arrays(obs, state))
+
+    def _env_step(self, key: Any, state: Any, actions: Any) -> tuple[Any, ...]:
+        jax, jnp = self.jax, self.jax.numpy
+        k_step, k_reset = jax.random.split(key)
+        acts = {a: actions[i] for i, a in enumerate(self.agents)}
+        obs, nxt, rewards, dones, _ = self.env.step_env(k_step, state, acts)
+        done = dones["__all__"]
+        won = done & ~nxt.state.unit_alive[self.n_agents:].any()
+        obs0, state0 = self.env.reset(k_reset)
+        nxt = jax.tree.map(lambda a, b: jnp.where(done, a, b), state0, nxt)
+        obs = jax.tree.map(lambda a, b: jnp.where(done, a, b), obs0, obs)
+        return (nxt, *self._arrays(obs, nxt), rewards[self.agents[0]], done, won)
+
+    # ------------------------------------------------------------------ parameters
+    def init(self) -> dict[str, Any]:
+        jax = self.jax
+        k_actor, k_critic, k_env, k_run = jax.random.split(jax.random.PRNGKey(self.args.seed), 4)
+        h = self.args.hidden
+        params = {"actor": _init_mlp(jax, k_actor, [self.obs_dim, h, h, self.n_actions], 0.01),
+                  "critic": _init_mlp(jax, k_critic, [self.state_dim, h, h, 1], 1.0)}
+        return {"params": params, "opt": self.tx.init(params), "key": k_run, "update": 0, "steps": 0,
+                "wall_s": 0.0, "env": self._reset(jax.random.split(k_env, self.args.n_envs)),
+                "ep_return": jax.numpy.zeros(self.args.n_envs)}
+
+    # ------------------------------------------------------------------ one update
+    def _update_fn(self, params: Any, opt: Any, key: Any, env: Any, ep_return: Any) -> tuple[Any, ...]:
+        import optax
+
+        jax, jnp, a = self.jax, self.jax.numpy, self.args
+        step_envs = jax.vmap(self._env_step)
+
+        def policy(p: Any, obs: Any, legal: Any) -> Any:
+            logits = _mlp(jax, p["actor"], obs)
+            return jnp.where(legal, logits, -1e9)
+
+        def collect(carry: Any, _: Any) -> tuple[Any, Any]:
+            key, env, ep_return = carry
+            state, obs, ws, legal = env
+            key, k_act, k_env = jax.random.split(key, 3)
+            logits = policy(params, obs, legal)
+            actions = jax.random.categorical(k_act, logits)
+            logp = jnp.take_along_axis(jax.nn.log_softmax(logits), actions[..., None], -1)[..., 0]
+            value = _mlp(jax, params["critic"], ws)[..., 0]
+            nxt, n_obs, n_ws, n_legal, reward, done, won = step_envs(jax.random.split(k_env, a.n_envs), state, actions)
+            ep_return = ep_return + reward
+            out = {"obs": obs, "ws": ws, "legal": legal, "action": actions, "logp": logp, "value": value,
+                   "reward": reward, "done": done, "won": won, "finished_return": jnp.where(done, ep_return, 0.0)}
+            return (key, (nxt, n_obs, n_ws, n_legal), jnp.where(done, 0.0, ep_return)), out
+
+        (key, env, ep_return), traj = jax.lax.scan(collect, (key, env, ep_return), None, length=a.n_steps)
+        last_value = _mlp(jax, params["critic"], env[2])[..., 0]
+
+        def gae(carry: Any, t: Any) -> tuple[Any, Any]:
+            adv, next_value = carry
+            delta = t["reward"] + a.gamma * next_value * (1.0 - t["done"]) - t["value"]
+            adv = delta + a.gamma * a.gae_lambda * (1.0 - t["done"]) * adv
+            return (adv, t["value"]), adv
+
+        _, advantages = jax.lax.scan(gae, (jnp.zeros_like(last_value), last_value),
+                                     {k: traj[k] for k in ("reward", "done", "value")}, reverse=True)
+        returns = advantages + traj["value"]
+
+        def loss_fn(p: Any, batch: Any) -> tuple[Any, Any]:
+            logits = policy(p, batch["obs"], batch["legal"])  # (B, A, n)
+            logp_all = jax.nn.log_softmax(logits)
+            logp = jnp.take_along_axis(logp_all, batch["action"][..., None], -1)[..., 0]
+            ratio = jnp.exp(logp - batch["logp"])
+            adv = batch["adv"][:, None]
+            adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+            actor = -jnp.minimum(ratio * adv, jnp.clip(ratio, 1 - a.clip, 1 + a.clip) * adv).mean()
+            probs = jnp.exp(logp_all)
+            entropy = -(jnp.where(batch["legal"], probs * logp_all, 0.0)).sum(-1).mean()
+            value = _mlp(jax, p["critic"], batch["ws"])[..., 0]
+            clipped = batch["value"] + jnp.clip(value - batch["value"], -a.clip, a.clip)
+            critic = 0.5 * jnp.maximum((value - batch["ret"]) ** 2, (clipped - batch["ret"]) ** 2).mean()
+            return actor + a.vf_coef * critic - a.ent_coef * entropy, (actor, critic, entropy)
+
+        data = {"obs": traj["obs"], "ws": traj["ws"], "legal": traj["legal"], "action": traj["action"],
+                "logp": traj["logp"], "value": traj["value"], "adv": advantages, "ret": returns}
+        n = a.n_steps * a.n_envs
+        data = jax.tree.map(lambda x: x.reshape((n, *x.shape[2:])), data)
+
+        def epoch(carry: Any, _: Any) -> tuple[Any, Any]:
+            p, o, key = carry
+            key, k_perm = jax.random.split(key)
+            perm = jax.random.permutation(k_perm, n)
+            shuffled = jax.tree.map(lambda x: x[perm].reshape((a.minibatches, -1, *x.shape[1:])), data)
+
+            def minibatch(c: Any, batch: Any) -> tuple[Any, Any]:
+                p, o = c
+                (_, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(p, batch)
+                updates, o = self.tx.update(grads, o, p)
+                return (optax.apply_updates(p, updates), o), aux
+
+            (p, o), aux = jax.lax.scan(minibatch, (p, o), shuffled)
+            return (p, o, key), aux
+
+        (params, opt, key), aux = jax.lax.scan(epoch, (params, opt, key), None, length=a.epochs)
+        episodes = traj["done"].sum()
+        metrics = {"episodes": episodes, "wins": traj["won"].sum(), "return_sum": traj["finished_return"].sum(),
+                   "actor_loss": aux[0].mean(), "critic_loss": aux[1].mean(), "entropy": aux[2].mean()}
+        return params, opt, key, env, ep_return, metrics
+
+    # ------------------------------------------------------------------ checkpoints
+    def _leaves(self, tree: Any) -> list[np.ndarray]:
+        return [np.asarray(x) for x in self.jax.tree.leaves(tree)]
+
+    def save(self, run: dict[str, Any], run_dir: Path) -> None:
+        from safetensors.numpy import save_file
+
+        tensors = {f"params.{i:03d}": x for i, x in enumerate(self._leaves(run["params"]))}
+        tensors.update({f"opt.{i:03d}": x for i, x in enumerate(self._leaves(run["opt"]))})
+        tensors["key"] = np.asarray(run["key"])  # a raw uint32 PRNG key
+        tmp = run_dir / f"{CHECKPOINT}.tmp.safetensors"
+        save_file(tensors, str(tmp))
+        meta = {"args": asdict(self.args), "update": run["update"], "steps": run["steps"], "wall_s": run["wall_s"]}
+        (run_dir / f"{CHECKPOINT}.tmp.json").write_text(json.dumps(meta, indent=2) + "\n")
+        os.replace(tmp, run_dir / f"{CHECKPOINT}.safetensors")
+        os.replace(run_dir / f"{CHECKPOINT}.tmp.json", run_dir / f"{CHECKPOINT}.json")
+
+    def restore(self, run: dict[str, Any], run_dir: Path) -> dict[str, Any]:
+        from safetensors.numpy import load_file
+
+        meta_path = run_dir / f"{CHECKPOINT}.json"
+        if not meta_path.exists():
+            return run
+        meta = json.loads(meta_path.read_text())
+        tensors = load_file(str(run_dir / f"{CHECKPOINT}.safetensors"))
+        jnp = self.jax.numpy
+
+        def fill(tree: Any, prefix: str) -> Any:
+            leaves, treedef = self.jax.tree.flatten(tree)
+            loaded = [jnp.asarray(tensors[f"{prefix}.{i:03d}"]) for i in range(len(leaves))]
+            return self.jax.tree.unflatten(treedef, loaded)
+
+        run = dict(run, params=fill(run["params"], "params"), opt=fill(run["opt"], "opt"),
+                   key=jnp.asarray(tensors["key"]), update=meta["update"], steps=meta["steps"], wall_s=meta["wall_s"])
+        return run
+
+    def actor_policy(self, params: Any, info: dict[str, Any]) -> TeamPolicy:
+        layers = [(np.asarray(layer["w"]).T, np.asarray(layer["b"])) for layer in params["actor"]]
+        return TeamPolicy(layers, info)
+
+    # ------------------------------------------------------------------ the loop
+    def run(self) -> Path:
+        from tqdm import tqdm
+
+        a = self.args
+        run_dir = Path(a.run_dir)
+        (run_dir / "snapshots").mkdir(parents=True, exist_ok=True)
+        run = self.restore(self.init(), run_dir)
+        start, last = time.monotonic(), run["wall_s"]
+        window = {"episodes": 0, "wins": 0, "return_sum": 0.0}
+        steps_per_update = a.n_envs * a.n_steps
+        bar = tqdm(total=self.n_updates, initial=run["update"], desc=f"MAPPO {a.map}", unit="update")
+        while run["update"] < self.n_updates and time.monotonic() - start < a.minutes * 60:
+            params, opt, key, env, ep_return, m = self._update(run["params"], run["opt"], run["key"], run["env"],
+                                                              run["ep_return"])
+            run.update(params=params, opt=opt, key=key, env=env, ep_return=ep_return)
+            run["update"] += 1
+            run["steps"] += steps_per_update
+            for k in window:
+                window[k] += float(m[k])
+            bar.update(1)
+            if run["update"] % a.checkpoint_every == 0 or run["update"] == self.n_updates:
+                run["wall_s"] = last + time.monotonic() - start
+                eps = max(window["episodes"], 1)
+                line = {"update": run["update"], "env_steps": run["steps"], "wall_s": round(run["wall_s"], 1),
+                        "episodes": int(window["episodes"]), "win_rate": window["wins"] / eps,
+                        "mean_return": window["return_sum"] / eps, "entropy": float(m["entropy"])}
+                bar.set_postfix(win=f"{line['win_rate']:.2f}", ret=f"{line['mean_return']:.2f}")
+                with open(run_dir / "curve.jsonl", "a") as f:
+                    f.write(json.dumps(line) + "\n")
+                self.actor_policy(run["params"], line).save(run_dir / "snapshots" / f"step-{run['steps']:09d}")
+                self.save(run, run_dir)
+                window = {k: 0 for k in window}
+        bar.close()
+        return run_dir
+
+
+# ---------------------------------------------------------------------- export
+def evaluate_team(map_name: str, policy: TeamPolicy, episodes: int, seed: int = 0,
+                  greedy: bool = False) -> dict[str, float]:
+    """Win rate and mean return of ``policy`` over ``episodes`` SMAX battles, through SMAXEnv and the numpy
+    forward (what datasets are built with)."""
+    from comat_core.envs import make_env
+
+    rng = np.random.default_rng(seed)
+    wins, returns = 0, []
+    with make_env(map_name) as env:
+        for e in range(episodes):
+            obs, total = env.reset(seed=seed + e), 0.0
+            while True:
+                legal = env.legal_actions()
+                assert legal is not None  # SMAX always has masks
+                step = env.step(policy.act(obs, legal, rng, greedy))
+                total += step.reward
+                obs = step.observations
+                if step.terminated or step.truncated:
+                    wins += bool(step.info["won"])
+                    break
+            returns.append(total)
+    return {"episodes": episodes, "win_rate": wins / episodes, "mean_return": float(np.mean(returns)),
+            "std_return": float(np.std(returns))}
+
+
+def export(args: Args, episodes: int, export_dir: Path | None = None) -> dict[str, Any]:
+    """Evaluate the snapshots and ship three teams: ``team`` (the last snapshot), ``medium`` (the first whose
+    training win rate reached half the final one) and ``poor`` (the first snapshot)."""
+    run_dir = Path(args.run_dir)
+    snaps = sorted((run_dir / "snapshots").glob("step-*.json"))
+    if not snaps:
+        raise SystemExit(f"no snapshots in {run_dir / 'snapshots'}: train first")
+    curve = [json.loads(line) for line in (run_dir / "curve.jsonl").read_text().splitlines()]
+    final = TeamPolicy.load(snaps[-1].with_suffix(""))
+    final_rate = final.info["win_rate"]
+    medium = next((s for s in snaps if TeamPolicy.load(s.with_suffix("")).info["win_rate"] >= final_rate / 2),
+                  snaps[len(snaps) // 2])
+    chosen = {"team": snaps[-1], "medium": medium, "poor": snaps[0]}
+    report: dict[str, Any] = {}
+    for level, snap in chosen.items():
+        policy = TeamPolicy.load(snap.with_suffix(""))
+        stats = evaluate_team(args.map, policy, episodes, seed=50_000)
+        policy.info = {"map": args.map, "level": level, "trained_with": "MAPPO (comat_core.envs.train_smax)",
+                       "env_steps": policy.info["env_steps"], "wall_s": policy.info["wall_s"],
+                       "training_win_rate": policy.info["win_rate"], "evaluation": stats,
+                       "settings": asdict(args)}
+        out = (export_dir / f"{args.map}-{level}") if export_dir else team_path(args.map, level)
+        policy.save(out)
+        report[level] = {"snapshot": snap.name, **stats}
+        print(f"{level:>6}: {snap.stem}  win rate {stats['win_rate']:.2f}  return {stats['mean_return']:.2f}")
+    report["curve"] = curve
+    return report
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    defaults = Args()
+    for f in fields(Args):
+        parser.add_argument(f"--{f.name.replace('_', '-')}", type=type(getattr(defaults, f.name)),
+                            default=getattr(defaults, f.name))
+    parser.add_argument("--export", action="store_true", help="evaluate the snapshots and ship the teams")
+    parser.add_argument("--eval-episodes", type=int, default=100)
+    parser.add_argument("--export-dir", type=Path, default=None, help="default: the package's assets/policies")
+    ns = parser.parse_args(argv)
+    args = Args(**{f.name: getattr(ns, f.name) for f in fields(Args)})
+    if ns.export:
+        export(args, ns.eval_episodes, ns.export_dir)
+    else:
+        Trainer(args).run()
+
+
+if __name__ == "__main__":
+    main()
