@@ -35,6 +35,20 @@ EVAL_ARGS = ["--model", "tiny-hc", "--seeds", "5", "6", "--max-steps", "5", "--b
              "--no-progress"]
 
 
+def train_tiny_smax(out: Path) -> Path:
+    """A tiny COMAT on two real 5m_vs_6m battles (discrete actions with legal masks)."""
+    from comat_core.config import ModelConfig, TrainConfig
+    from comat_core.data.build import build_dataset
+    from comat_core.train import train
+
+    dataset = build_dataset("5m_vs_6m", "good", episodes=4, seed=0)
+    model_cfg = ModelConfig.for_env(dataset.env_spec(), n_embd=16, n_layer=1, n_head=2, n_bins=11,
+                                    context_len=2, horizon=1, dropout=0.0)
+    train_cfg = TrainConfig(batch_size=16, max_steps=60, eval_every=60, checkpoint_every=60, eval_batches=1,
+                            learning_rate=3e-3, precision="fp32")
+    return train(dataset, model_cfg, train_cfg, out, progress=False, resume=False).artifact_dir
+
+
 def _script(name: str, module: str) -> list[str]:
     script = Path(sys.executable).with_name(name)
     return [str(script)] if script.exists() else [sys.executable, "-m", module]
@@ -45,7 +59,9 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]
     """``comat-serve`` on free ports over a registry holding the tiny trained model as tiny-hc@default."""
     root = tmp_path_factory.mktemp("e2e")
     home, port_file = root / "home", root / "ports.json"
-    open_registry(home).publish(train_tiny_halfcheetah(root / "run"), "tiny-hc", aliases=("default",))
+    registry = open_registry(home)
+    registry.publish(train_tiny_halfcheetah(root / "run"), "tiny-hc", aliases=("default",))
+    registry.publish(train_tiny_smax(root / "run-smax"), "tiny-smax")
     env = {**os.environ, "OMP_WAIT_POLICY": "PASSIVE", "COMAT_HOME": str(home)}
     cmd = [*_script("comat-serve", "service.main"), "--http-port", "0", "--grpc-port", "0", "--port-file",
            str(port_file), "--home", str(home), "--threads", "1", "--default-model", "tiny-hc", "--no-batching"]
@@ -94,6 +110,30 @@ def test_rest_and_grpc_streams_play_complete_episodes_with_equal_returns(
     monkeypatch.setenv("COMAT_HOME", str(server["home"]))  # in-process, on the server's registry
     local = evaluate_over("local", server, tmp_path / "local.json")
     assert returns(local) == returns(results["rest"])
+
+
+@pytest.mark.smax
+def test_a_smax_battle_over_rest_and_grpc_streams_keeps_to_the_legal_actions(
+    server: dict[str, Any], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """SMAXEnv refuses an illegal action, so a battle that plays to its end got only legal ones, over every
+    transport, and the same seeds give the same returns as in-process."""
+    args = ["--model", "tiny-smax", "--env", "5m_vs_6m", "--seeds", "5", "6", "--max-steps", "40",
+            "--beam-width", "4", "--horizon", "1", "--no-progress"]
+    results = {}
+    for transport in ("rest", "grpc", "local"):
+        if transport == "local":
+            monkeypatch.setenv("COMAT_HOME", str(server["home"]))
+        out = tmp_path / f"{transport}.json"
+        assert eval_main(["--transport", transport, "--port-file", str(server["port_file"]), *args,
+                          "--out", str(out)]) == 0
+        results[transport] = json.loads(out.read_text())
+    for result in results.values():
+        assert result["env"] == "5m_vs_6m" and result["n_episodes"] == 2
+        for e in result["episodes"]:
+            assert 1 <= e["length"] <= 40 and (e["win"] is None) == e["capped"], e
+    assert returns(results["rest"]) == returns(results["grpc"]) == returns(results["local"])
+    assert max(returns(results["rest"])) > 0  # the battles were fought: enemy health was taken
 
 
 def test_the_comat_eval_command_over_grpc_streams(server: dict[str, Any], tmp_path: Path) -> None:

@@ -7,8 +7,11 @@ Quality levels (D4RL's for MuJoCo, OG-MARL's for the SMAC-style tasks):
 * ``medium-replay``: episodes sampled, in equal shares, from the policy snapshots saved along the medium
   policy's training run (``<env>-medium-replay/``), oldest first: what the learner saw on its way to medium.
 * ``medium-expert``: the medium episodes followed by as many expert episodes.
-* ``good`` / ``medium`` / ``poor`` (SMAX): SMAX's heuristic policy taking a uniformly random legal action with
-  probability 0, 0.25 and 0.5 (see :data:`SMAX_RANDOM_PROB`).
+* ``good`` / ``medium`` / ``poor`` (SMAX), as OG-MARL defines them, by a trained team's win rate: episodes
+  sampled from the shipped MAPPO team ``<map>-team`` (good), an earlier checkpoint of its run
+  (``<map>-medium``) and an early one (``<map>-poor``); see :mod:`comat_core.envs.train_smax`. A map with no
+  trained team shipped falls back to SMAX's heuristic policy taking a uniformly random legal action with
+  probability 0, 0.25 and 0.5 (:data:`SMAX_RANDOM_PROB`), and its metadata says so.
 
 Episode ``i`` of a build with seed ``s`` resets the simulator with ``s * 1_000_003 + i`` and draws its actions
 from ``numpy.random.default_rng([s, i])``, so the same arguments give the same arrays and sha256.
@@ -16,6 +19,7 @@ from ``numpy.random.default_rng([s, i])``, so the same arguments give the same a
 
 from __future__ import annotations
 
+import json
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -31,9 +35,12 @@ from comat_core.envs.policies import MLPPolicy, load_shipped_policy, policies_di
 from comat_core.envs.registry import make_env, task_info
 from comat_core.envs.scores import has_references, normalized_score
 from comat_core.envs.smax import SMAXEnv
+from comat_core.envs.team_policy import FORMAT as TEAM_FORMAT
+from comat_core.envs.team_policy import TeamPolicy, team_path
 from comat_core.errors import ComatError
 
 SMAX_RANDOM_PROB = {"good": 0.0, "medium": 0.25, "poor": 0.5}
+SMAX_TEAM_LEVEL = {"good": "team", "medium": "medium", "poor": "poor"}
 ActFn = Callable[[MultiAgentEnv, np.random.Generator], np.ndarray]
 
 
@@ -118,6 +125,26 @@ def smax_actor(random_prob: float) -> ActFn:
     return act
 
 
+def team_actor(team: TeamPolicy) -> ActFn:
+    """Sample each agent's action from a trained SMAX team over its legal actions."""
+
+    def act(env: MultiAgentEnv, rng: np.random.Generator) -> np.ndarray:
+        if not isinstance(env, SMAXEnv):
+            raise ComatError(f"a SMAX team cannot drive {env.spec.name}")
+        return team.act(env.observations(), env.legal_actions(), rng)
+
+    return act
+
+
+def smax_behaviour(env_name: str, quality: str) -> tuple[str, ActFn]:
+    """The (name, actor) of a SMAX level: the shipped team's level when there is one, else the heuristic."""
+    stem = team_path(env_name, SMAX_TEAM_LEVEL[quality])
+    if stem.with_suffix(".json").exists():
+        return stem.name, team_actor(TeamPolicy.load(stem))
+    prob = SMAX_RANDOM_PROB[quality]
+    return f"smax-heuristic(random_prob={prob})", smax_actor(prob)
+
+
 def _snapshot_actors(env_name: str) -> list[tuple[str, ActFn]]:
     folder = policies_dir() / f"{env_name}-medium-replay"
     stems = sorted(p.with_suffix("") for p in folder.glob("*.safetensors"))
@@ -133,12 +160,7 @@ def plan_episodes(env_name: str, quality: str, episodes: int) -> list[tuple[str,
     if quality not in known:
         raise ComatError(f"unknown quality {quality!r} for {env_name}; known: {list(known)}")
     if family == "smax":
-        return [
-            (
-                f"smax-heuristic(random_prob={SMAX_RANDOM_PROB[quality]})",
-                smax_actor(SMAX_RANDOM_PROB[quality]),
-            )
-        ] * episodes
+        return [smax_behaviour(env_name, quality)] * episodes
     if quality == "random":
         return [("uniform-random", random_actor)] * episodes
     if quality in ("medium", "expert"):
@@ -184,7 +206,12 @@ def policy_details(behaviours: dict[str, int]) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for name in behaviours:
         stem = policies_dir() / name
-        if stem.with_suffix(".json").exists():
+        if not stem.with_suffix(".json").exists():
+            continue
+        if json.loads(stem.with_suffix(".json").read_text()).get("format") == TEAM_FORMAT:
+            team = TeamPolicy.load(stem).info
+            out[name] = {k: team[k] for k in ("trained_with", "env_steps", "wall_s", "evaluation") if k in team}
+        else:
             info = MLPPolicy.load(stem).info
             out[name] = {k: info[k] for k in ("algo", "env_id", "timesteps", "wall_minutes", "eval") if k in info}
     return out

@@ -157,6 +157,12 @@ class SMAXEnv(MultiAgentEnv):
             raise ComatError(f"{self.spec.name}: no episode in progress")
         return np.array(self._out["legal"], dtype=bool)
 
+    def observations(self) -> np.ndarray:
+        """(n_agents, obs_dim) float32: what the last reset or step returned."""
+        if self._state is None:
+            raise ComatError(f"{self.spec.name}: no episode in progress")
+        return self._out["obs"].astype(np.float32)
+
     def state(self) -> np.ndarray | None:
         """SMAX's world state (state_dim,) float32."""
         if self._state is None:
