@@ -42,6 +42,16 @@ def test_a_team_round_trips_through_safetensors_and_json(tmp_path: Path) -> None
         TeamPolicy.load(tmp_path / "5m_vs_6m-team")
 
 
+def test_a_team_saved_from_transposed_weights_loads_the_same(tmp_path: Path) -> None:
+    """The trainer hands over (in, out) matrices transposed: views, not copies. They must not be scrambled."""
+    rng = np.random.default_rng(1)
+    w_in_out = rng.normal(size=(6, 8)).astype(np.float32)
+    team = TeamPolicy([(w_in_out.T, np.zeros(8)), (rng.normal(size=(4, 8)), np.zeros(4))])
+    team.save(tmp_path / "t")
+    again = TeamPolicy.load(tmp_path / "t")
+    np.testing.assert_array_equal(again.layers[0][0], w_in_out.T)
+
+
 def test_a_team_refuses_inputs_that_do_not_fit() -> None:
     team = _team()
     with pytest.raises(ComatError, match="observations"):

@@ -84,7 +84,10 @@ class TeamPolicy:
         base.parent.mkdir(parents=True, exist_ok=True)
         tensors: dict[str, np.ndarray] = {}
         for i, (w, b) in enumerate(self.layers):
-            tensors[f"layers.{i}.weight"], tensors[f"layers.{i}.bias"] = w, b
+            # safetensors.numpy writes an array's buffer as if it were C-ordered: a transposed view would be
+            # stored scrambled, so every tensor is made contiguous first.
+            tensors[f"layers.{i}.weight"] = np.ascontiguousarray(w, np.float32)
+            tensors[f"layers.{i}.bias"] = np.ascontiguousarray(b, np.float32)
         weights, meta = base.with_suffix(".safetensors"), base.with_suffix(".json")
         save_file(tensors, str(weights))
         meta.write_text(json.dumps({"format": FORMAT, "n_layers": len(self.layers), "activation": "relu",

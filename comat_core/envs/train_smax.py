@@ -229,14 +229,14 @@ class Trainer:
 
     # ------------------------------------------------------------------ checkpoints
     def _leaves(self, tree: Any) -> list[np.ndarray]:
-        return [np.asarray(x) for x in self.jax.tree.leaves(tree)]
+        return [np.ascontiguousarray(x) for x in self.jax.tree.leaves(tree)]
 
     def save(self, run: dict[str, Any], run_dir: Path) -> None:
         from safetensors.numpy import save_file
 
         tensors = {f"params.{i:03d}": x for i, x in enumerate(self._leaves(run["params"]))}
         tensors.update({f"opt.{i:03d}": x for i, x in enumerate(self._leaves(run["opt"]))})
-        tensors["key"] = np.asarray(run["key"])  # a raw uint32 PRNG key
+        tensors["key"] = np.ascontiguousarray(run["key"])  # a raw uint32 PRNG key
         tmp = run_dir / f"{CHECKPOINT}.tmp.safetensors"
         save_file(tensors, str(tmp))
         meta = {"args": asdict(self.args), "update": run["update"], "steps": run["steps"], "wall_s": run["wall_s"]}
@@ -330,6 +330,34 @@ def evaluate_team(map_name: str, policy: TeamPolicy, episodes: int, seed: int = 
             "std_return": float(np.std(returns))}
 
 
+def plot_curve(curve: list[dict[str, Any]], path: Path, title: str) -> Path:
+    """Training win rate (and mean return) against environment steps and against wall time, as a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    steps = np.array([c["env_steps"] for c in curve]) / 1e6
+    wall = np.array([c["wall_s"] for c in curve]) / 60
+    win = np.array([c["win_rate"] for c in curve])
+    ret = np.array([c["mean_return"] for c in curve])
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6), sharey=True)
+    for ax, x, label in ((axes[0], steps, "environment steps (millions)"), (axes[1], wall, "wall time (minutes)")):
+        ax.plot(x, win, label="win rate")
+        ax.plot(x, ret, label="mean return", alpha=0.7)
+        ax.set_xlabel(label)
+        ax.set_ylim(0, max(1.05, float(ret.max()) * 1.05))
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("training episodes")
+    axes[0].legend(loc="upper left")
+    fig.suptitle(title)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def export(args: Args, episodes: int, export_dir: Path | None = None) -> dict[str, Any]:
     """Evaluate the snapshots and ship three teams: ``team`` (the last snapshot), ``medium`` (the first whose
     training win rate reached half the final one) and ``poor`` (the first snapshot)."""
@@ -356,6 +384,8 @@ def export(args: Args, episodes: int, export_dir: Path | None = None) -> dict[st
         report[level] = {"snapshot": snap.name, **stats}
         print(f"{level:>6}: {snap.stem}  win rate {stats['win_rate']:.2f}  return {stats['mean_return']:.2f}")
     report["curve"] = curve
+    plot_curve(curve, run_dir / "curve.png", f"MAPPO on SMAX {args.map}")
+    (run_dir / "export.json").write_text(json.dumps(report, indent=2) + "\n")
     return report
 
 
