@@ -108,6 +108,23 @@ PRESETS: dict[str, Scale] = {
             "about half an hour of training per cell on 2 cores",
         ),
     ),
+    "smax-cpu": Scale(
+        "smax-cpu", ("5m_vs_6m",), ("good", "medium"), ("COMAT", "MAT", "COMAT-BC", "BC-MLP"), (0, 1),
+        dataset_episodes=1000,
+        model=dict(n_embd=64, n_layer=2, n_head=4, context_len=1, horizon=1, dropout=0.0),
+        train=dict(batch_size=32, learning_rate=1e-3, max_steps=1500, val_fraction=0.05, precision="fp32",
+                   eval_every=250, checkpoint_every=250),
+        eval_episodes=32, eval_max_steps=None, planner=dict(beam_width=8, horizon=1, n_expand=2),
+        notes=(
+            "Table III's shape on SMAX 5m_vs_6m (the SMAC stand-in), levels from the shipped MAPPO team "
+            "(docs/datasets.md)",
+            "n_embd 64, 2 layers, T_p 1, T_h 1 (paper: 128 x 4, T_p 5, T_h 3): one SMAX step is 143 tokens per "
+            "agent, so a window of five agents is about 8x a 2-halfcheetah one at the same T_p",
+            "1,500 steps of 32 windows: about 4 s a step on 2 cores, an hour and a half per sequence-model cell",
+            "evaluation: 2 training seeds x 32 battles with legal-action masks; planner beam 8, horizon 1",
+        ),
+        bc_mlp=dict(max_steps=5000),
+    ),
     "full": Scale(
         "full", ("2-halfcheetah", "4-ant"), ("expert", "medium", "medium-replay", "medium-expert"),
         ("COMAT", "COMAT-MLP", "COMAT-BC", "MAT"), (0, 1, 2), dataset_episodes=1000, model=dict(PAPER_MODEL),
@@ -348,6 +365,8 @@ def behaviour_reference(dataset: Any, max_steps: int | None) -> dict[str, float]
     if max_steps is not None:
         out.update(behaviour_capped_mean=float(first.mean()), behaviour_capped_std=float(first.std()))
     env = dataset.metadata.get("env", "")
+    if "win_rate" in dataset.metadata:
+        out["behaviour_win_rate"] = float(dataset.metadata["win_rate"])
     if has_references(env):
         scores = [normalized_score(env, r * n / (c - s)) for r, (s, c, n) in zip(first, cut, strict=True)]
         out.update(behaviour_normalized_mean=float(np.mean(scores)), behaviour_normalized_std=float(np.std(scores)))
@@ -421,7 +440,9 @@ def render_markdown(doc: dict[str, Any]) -> str:
 def _variant_cell(stat: dict[str, Any]) -> str:
     if not stat["seeds"]:
         return "(pending)"
-    out = f"**{_fmt(stat['normalized'])}**<br>{_fmt(stat['return'])}"
+    ret = stat["return"]
+    digits = 2 if ret is not None and abs(ret["mean"]) < 10 else 1
+    out = f"**{_fmt(stat['normalized'])}**<br>{_fmt(ret, digits)}"
     if stat["win_rate"] is not None:
         out += f"<br>win {_fmt(stat['win_rate'], 2)}"
     return out + ("" if stat["seeds"] > 1 else " (1 seed)")
@@ -434,9 +455,11 @@ def _behaviour_cell(ds: dict[str, Any] | None) -> str:
     norm = ""
     if "behaviour_normalized_mean" in ds:
         norm = f"**{ds['behaviour_normalized_mean']:.1f} ± {ds['behaviour_normalized_std']:.1f}**<br>"
+    win = f"<br>win {ds['behaviour_win_rate']:.2f}" if "behaviour_win_rate" in ds else ""
     if "behaviour_capped_mean" in ds:
-        return norm + f"{ds['behaviour_capped_mean']:.1f} ± {ds['behaviour_capped_std']:.1f}"
-    return norm + f"{ds['behaviour_return_mean']:.1f} ± {ds['behaviour_return_std']:.1f}"
+        return norm + f"{ds['behaviour_capped_mean']:.1f} ± {ds['behaviour_capped_std']:.1f}" + win
+    digits = 2 if abs(ds["behaviour_return_mean"]) < 10 else 1  # SMAX returns are fractions of enemy health
+    return norm + f"{_fmt({'mean': ds['behaviour_return_mean'], 'std': ds['behaviour_return_std']}, digits)}" + win
 
 
 def scale_with(preset: str, **overrides: Any) -> Scale:

@@ -41,7 +41,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     """Register ``comat experiment``."""
     p = sub.add_parser("experiment", help="reproduce the paper's tables on a grid, resumable",
                        description=DESCRIPTION, epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--scale", choices=("tiny", "cpu", "full"), default="cpu", help="preset (default: cpu)")
+    p.add_argument("--scale", choices=("tiny", "cpu", "smax-cpu", "full"), default="cpu", help="preset (default: cpu)")
     p.add_argument("--out", type=Path, help="experiment directory (default: runs/experiment-<scale>)")
     grid = p.add_argument_group("grid (default: the scale's)")
     grid.add_argument("--envs", nargs="+", help="2-halfcheetah, 4-ant, 5m_vs_6m, 3s5z_vs_3s6z")

@@ -378,7 +378,7 @@ def export(args: Args, episodes: int, export_dir: Path | None = None) -> dict[st
         policy.info = {"map": args.map, "level": level, "trained_with": "MAPPO (comat_core.envs.train_smax)",
                        "env_steps": policy.info["env_steps"], "wall_s": policy.info["wall_s"],
                        "training_win_rate": policy.info["win_rate"], "evaluation": stats,
-                       "settings": asdict(args)}
+                       "settings": {k: v for k, v in asdict(args).items() if k != "run_dir"}}
         out = (export_dir / f"{args.map}-{level}") if export_dir else team_path(args.map, level)
         policy.save(out)
         report[level] = {"snapshot": snap.name, **stats}
