@@ -36,12 +36,18 @@ EVAL_ARGS = ["--model", "tiny-hc", "--seeds", "5", "6", "--max-steps", "5", "--b
 
 
 def train_tiny_smax(out: Path) -> Path:
-    """A tiny COMAT on two real 5m_vs_6m battles (discrete actions with legal masks)."""
+    """A tiny COMAT on four real 5m_vs_6m battles of SMAX's scripted heuristic, which attacks from the first
+    steps on: a model that copies it for a few dozen steps already takes enemy health."""
+    import numpy as np
+
     from comat_core.config import ModelConfig, TrainConfig
-    from comat_core.data.build import build_dataset
+    from comat_core.data.build import assemble, run_episode, smax_actor
+    from comat_core.envs import make_env
     from comat_core.train import train
 
-    dataset = build_dataset("5m_vs_6m", "good", episodes=4, seed=0)
+    with make_env("5m_vs_6m") as env:
+        battles = [run_episode(env, smax_actor(0.0), i, np.random.default_rng(i)) for i in range(4)]
+        dataset = assemble(env.spec, "good", battles, 0, {"smax-heuristic": 4}, 0.0)
     model_cfg = ModelConfig.for_env(dataset.env_spec(), n_embd=16, n_layer=1, n_head=2, n_bins=11,
                                     context_len=2, horizon=1, dropout=0.0)
     train_cfg = TrainConfig(batch_size=16, max_steps=60, eval_every=60, checkpoint_every=60, eval_batches=1,
