@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import queue
 from collections.abc import Iterator, Mapping, Sequence
-from typing import Any
+from typing import Any, NamedTuple
 
 import grpc
 import numpy as np
@@ -142,10 +142,41 @@ class AgentPlanStream:
             pass
 
 
-class PlannerGrpcClient:
-    """A client of one server, e.g. ``PlannerGrpcClient("127.0.0.1:50051")``; a context manager."""
+class _BearerToken(grpc.UnaryUnaryClientInterceptor, grpc.UnaryStreamClientInterceptor,
+                   grpc.StreamUnaryClientInterceptor, grpc.StreamStreamClientInterceptor):
+    """Adds ``authorization: Bearer <token>`` to every call of the channel (streams included)."""
 
-    def __init__(self, target: str, *, max_message_bytes: int = 4 * 1024 * 1024) -> None:
+    def __init__(self, token: str) -> None:
+        self._pair = ("authorization", f"Bearer {token}")
+
+    def _details(self, details: Any) -> Any:
+        return _Details(details.method, details.timeout, [*(details.metadata or ()), self._pair],
+                        details.credentials, details.wait_for_ready, details.compression)
+
+    def intercept_unary_unary(self, continuation: Any, details: Any, request: Any) -> Any:
+        return continuation(self._details(details), request)
+
+    def intercept_unary_stream(self, continuation: Any, details: Any, request: Any) -> Any:
+        return continuation(self._details(details), request)
+
+    def intercept_stream_unary(self, continuation: Any, details: Any, requests: Any) -> Any:
+        return continuation(self._details(details), requests)
+
+    def intercept_stream_stream(self, continuation: Any, details: Any, requests: Any) -> Any:
+        return continuation(self._details(details), requests)
+
+
+class _Details(NamedTuple("_Details", [("method", str), ("timeout", Any), ("metadata", Any), ("credentials", Any),
+                                        ("wait_for_ready", Any), ("compression", Any)]),
+               grpc.ClientCallDetails):
+    """The call's details with our metadata added (grpc's own type is not public)."""
+
+
+class PlannerGrpcClient:
+    """A client of one server, e.g. ``PlannerGrpcClient("127.0.0.1:50051")``; a context manager.
+    ``token``: the server's ``--api-token``, sent with every call."""
+
+    def __init__(self, target: str, *, max_message_bytes: int = 4 * 1024 * 1024, token: str | None = None) -> None:
         self.target = target
         self.channel = grpc.insecure_channel(
             target,
@@ -154,6 +185,8 @@ class PlannerGrpcClient:
                 ("grpc.max_receive_message_length", max_message_bytes),
             ],
         )
+        if token:
+            self.channel = grpc.intercept_channel(self.channel, _BearerToken(token))
         self.stub = pb_grpc.PlannerStub(self.channel)
 
     def plan(

@@ -5,12 +5,14 @@ from comat_wire.errors import (
     ComatError,
     DatasetError,
     DeadlineExceeded,
+    Forbidden,
     InvalidRequest,
     ModelNotFound,
     QueueFull,
     RegistryError,
     ServiceClosed,
     SessionAborted,
+    Unauthorized,
 )
 
 __all__ = [
@@ -18,10 +20,12 @@ __all__ = [
     "ComatError",
     "DatasetError",
     "DeadlineExceeded",
+    "Forbidden",
     "InvalidRequest",
     "ModelNotFound",
     "QueueFull",
     "RegistryError",
     "ServiceClosed",
     "SessionAborted",
+    "Unauthorized",
 ]

@@ -10,6 +10,8 @@ QueueFull                     429     queue_full         RESOURCE_EXHAUSTED
 DeadlineExceeded              504     deadline_exceeded  DEADLINE_EXCEEDED
 SessionAborted                409     session_aborted    ABORTED
 RegistryError                 409     conflict           FAILED_PRECONDITION
+Unauthorized                  401     unauthorized       UNAUTHENTICATED
+Forbidden                     403     forbidden          PERMISSION_DENIED
 ArtifactError                 500     artifact_error     INTERNAL
 any other error               500     internal           INTERNAL
 ============================  ======  =================  ===================
@@ -68,6 +70,14 @@ class SessionAborted(ComatError):
     """The session this stream belongs to was closed under it (a peer left or failed, or it sat idle)."""
 
 
+class Unauthorized(ComatError):
+    """The server has a token and the request did not send it (or sent another)."""
+
+
+class Forbidden(ComatError):
+    """The server does not allow this operation at all (writes on a server without an admin token)."""
+
+
 class Row(NamedTuple):
     error: type[ComatError]
     http: int
@@ -86,6 +96,8 @@ TABLE: tuple[Row, ...] = (
     Row(SessionAborted, 409, "session_aborted", "ABORTED"),
     Row(RegistryError, 409, "conflict", "FAILED_PRECONDITION"),
     Row(ArtifactError, 500, "artifact_error", "INTERNAL"),
+    Row(Unauthorized, 401, "unauthorized", "UNAUTHENTICATED"),
+    Row(Forbidden, 403, "forbidden", "PERMISSION_DENIED"),
 )
 """Most specific first: ServiceClosed is a QueueFull."""
 OTHER = Row(ComatError, 500, "internal", "INTERNAL")

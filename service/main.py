@@ -179,6 +179,7 @@ async def _start_grpc(service: PlanningService, settings: Settings) -> tuple[Any
         settings.grpc_port,
         session_idle_s=settings.session_idle_s,
         max_message_bytes=settings.max_body_bytes,
+        api_token=settings.api_token,
     )
     return started, started.port  # its stop() reports NOT_SERVING and closes the sessions before stopping
 

@@ -57,7 +57,9 @@ class Settings(BaseSettings):
     admin_token: str | None = Field(
         None, description="bearer token of the write routes (PUT /v1/models/NAME/aliases/ALIAS); unset: writes "
         "over the network are disabled (403)")
-    api_token: str | None = Field(None, description="bearer token of the plan and model routes (unset: open)")
+    api_token: str | None = Field(
+        None, description="bearer token of the REST plan and model routes and of every gRPC Planner call (unset: open)"
+    )
     default_model: str = Field("halfcheetah-medium", description="model /readyz waits for and plans default to")
     port_file: Path | None = Field(None, description="once ready, write {event, http_port, grpc_port} JSON here")
     log_level: LogLevel = Field("info", description="log level of the JSON-line logs")

@@ -15,8 +15,12 @@ import httpx
 import pytest
 from servers import agents_json, comat_serve, make_agents, publish_tiny
 
+import grpc
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+
 from client.grpc import PlannerGrpcClient
-from comat_core.errors import InvalidRequest
+from client.http import PlannerHttpClient
+from comat_core.errors import Forbidden, InvalidRequest, Unauthorized
 from comat_core.registry import open_registry
 
 ADMIN = "hardening-admin-token"
@@ -130,6 +134,29 @@ def test_without_an_admin_token_writes_are_disabled(tmp_path: Path) -> None:
         assert httpx.post(f"{ports['url']}/v1/plan", json=body(), headers=reader).status_code == 200
         assert refused(httpx.get(f"{ports['url']}/v1/models"), 401)["code"] == "unauthorized"
         assert httpx.get(f"{ports['url']}/healthz").status_code == 200
+        with PlannerHttpClient(ports["url"]) as anonymous, pytest.raises(Unauthorized):
+            anonymous.plan("tiny", make_agents(), planner={"beam_width": 4, "horizon": 1})
+        with PlannerHttpClient(ports["url"], token="reader") as client, pytest.raises(Forbidden):
+            client.set_alias("tiny", "default", 1)
+
+        # the same token guards every gRPC Planner call, unary and streaming; health stays open
+        planner = {"beam_width": 4, "horizon": 1}
+        with PlannerGrpcClient(ports["target"]) as anonymous:
+            with pytest.raises(Unauthorized, match="API token"):
+                anonymous.plan("tiny", make_agents(), planner=planner)
+            with pytest.raises(Unauthorized):
+                anonymous.models()
+            channel = grpc.insecure_channel(ports["target"])
+            health = health_pb2_grpc.HealthStub(channel).Check(health_pb2.HealthCheckRequest(), timeout=10)
+            assert health.status == health_pb2.HealthCheckResponse.SERVING
+            channel.close()
+        with PlannerGrpcClient(ports["target"], token="nope") as wrong, pytest.raises(Unauthorized, match="not it"):
+            wrong.plan("tiny", make_agents(), planner=planner)
+        with PlannerGrpcClient(ports["target"], token="reader") as client:
+            assert client.plan("tiny", make_agents(), planner=planner)["model"]["version"] == 1
+            stream = client.agent_plan_stream(timeout_s=30)
+            assert stream.step("tiny", 0, make_agents(h=0)[0], [], planner=planner)["model"]["version"] == 1
+            stream.close()
 
 
 def test_a_huge_model_name_gets_a_short_clear_error(http: httpx.Client, serve: dict[str, Any]) -> None:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import hmac
 import logging
 from collections.abc import AsyncIterator, Awaitable, Callable
 from dataclasses import dataclass
@@ -19,7 +20,7 @@ from google.protobuf.message import DecodeError
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
-from comat_core.errors import InvalidRequest
+from comat_core.errors import InvalidRequest, Unauthorized
 from comat_core.planning import PlanningService
 from comat_wire.grpc._gen import planner_pb2 as pb
 from service.grpc.errors import abort
@@ -135,6 +136,41 @@ async def _sweep_until_stopped(server: grpc.aio.Server, sessions: SessionManager
         sessions.close_all("the server stopped")
 
 
+class TokenInterceptor(grpc.aio.ServerInterceptor):
+    """The ``--api-token`` over gRPC: every ``comat.v1.Planner`` call must carry the metadata
+    ``authorization: Bearer <token>``, or it ends with UNAUTHENTICATED before the method runs. Health and
+    reflection stay open, as ``/healthz`` does over REST."""
+
+    def __init__(self, token: str) -> None:
+        self._token = token.encode()
+
+    async def intercept_service(
+        self, continuation: Callable[[grpc.HandlerCallDetails], Awaitable[grpc.RpcMethodHandler]],
+        details: grpc.HandlerCallDetails,
+    ) -> grpc.RpcMethodHandler:
+        handler = await continuation(details)
+        if handler is None or not details.method.startswith(f"/{SERVICE_NAME}/"):
+            return handler
+        metadata = dict(details.invocation_metadata or ())
+        scheme, _, given = str(metadata.get("authorization", "")).partition(" ")
+        if scheme.lower() == "bearer" and hmac.compare_digest(given.strip().encode(), self._token):
+            return handler
+        message = "this server needs its API token: send the metadata 'authorization: Bearer <token>'"
+        if given.strip():
+            message += " (this token is not it)"
+
+        async def refuse(request: Any, context: grpc.aio.ServicerContext) -> None:
+            await abort(context, Unauthorized(message))
+
+        kind = {(False, False): grpc.unary_unary_rpc_method_handler,
+                (False, True): grpc.unary_stream_rpc_method_handler,
+                (True, False): grpc.stream_unary_rpc_method_handler,
+                (True, True): grpc.stream_stream_rpc_method_handler}
+        make = kind[(handler.request_streaming, handler.response_streaming)]
+        return make(refuse, request_deserializer=handler.request_deserializer,
+                    response_serializer=handler.response_serializer)
+
+
 async def serve_grpc(
     service: PlanningService,
     host: str,
@@ -143,9 +179,12 @@ async def serve_grpc(
     session_idle_s: float = 60.0,
     max_message_bytes: int = 4 * 1024 * 1024,
     max_sessions: int = 1024,
+    api_token: str | None = None,
 ) -> GrpcServer:
-    """Build the server (Planner + health + reflection), bind ``host:port`` (0 = any free port) and start it."""
+    """Build the server (Planner + health + reflection), bind ``host:port`` (0 = any free port) and start it.
+    With ``api_token`` every Planner call needs it (:class:`TokenInterceptor`)."""
     server = grpc.aio.server(
+        interceptors=[TokenInterceptor(api_token)] if api_token else None,
         options=[
             ("grpc.max_receive_message_length", max_message_bytes),
             ("grpc.max_send_message_length", max_message_bytes),
