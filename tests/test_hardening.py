@@ -11,12 +11,11 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import grpc
 import httpx
 import pytest
-from servers import agents_json, comat_serve, make_agents, publish_tiny
-
-import grpc
 from grpc_health.v1 import health_pb2, health_pb2_grpc
+from servers import agents_json, comat_serve, make_agents, publish_tiny
 
 from client.grpc import PlannerGrpcClient
 from client.http import PlannerHttpClient

@@ -241,8 +241,12 @@ def _in_flight(svc: PlanningService) -> None:
 
 def test_a_plan_past_its_deadline_is_stopped_between_tokens(registry: Registry) -> None:
     """Nobody waits for it any more, so it stops costing anything: the next request is planned at once."""
-    with PlanningService(registry, WIDE) as svc:
-        late = svc.submit("tiny", make_agents(), HEAVY, deadline=time.monotonic() + 0.02)
+    # Four times HEAVY (seconds of search) against a quarter-second deadline: long enough for the idle worker
+    # to take the request up on a loaded machine, far shorter than the search.
+    heavier = {**HEAVY, "beam_width": 4096}
+    config = ServiceConfig(max_beam_width=4096, max_search_rows=1 << 20, max_wait_ms=0.0)
+    with PlanningService(registry, config) as svc:
+        late = svc.submit("tiny", make_agents(), heavier, deadline=time.monotonic() + 0.25)
         with pytest.raises(DeadlineExceeded, match="the plan was stopped"):
             late.result(30)
         assert svc.plan("tiny", make_agents(), FAST).agents  # the worker is free again

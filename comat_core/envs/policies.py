@@ -170,7 +170,15 @@ def shipped_policies() -> list[str]:
     folder = policies_dir()
     if not folder.is_dir():
         return []
-    return sorted(p.stem for p in folder.glob("*.safetensors") if p.with_suffix(".json").exists())
+    return sorted(p.stem for p in folder.glob("*.safetensors") if _is_policy(p.with_suffix(".json")))
+
+
+def _is_policy(meta: Path) -> bool:
+    """Whether ``meta`` is a behaviour policy's JSON (the folder also holds the SMAX teams, another format)."""
+    try:
+        return bool(json.loads(meta.read_text()).get("format") == FORMAT)
+    except (OSError, ValueError):
+        return False
 
 
 def load_shipped_policy(name: str) -> MLPPolicy:
