@@ -20,6 +20,7 @@ COPY comat_wire ./comat_wire
 COPY comat_core ./comat_core
 COPY service ./service
 COPY client ./client
+COPY comat_lab ./comat_lab
 RUN pip install --no-cache-dir .
 
 USER comat

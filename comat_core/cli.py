@@ -2,6 +2,8 @@
 
 Each module in ``SUBCOMMAND_MODULES`` exposes ``add_parser(subparsers)``, which registers its subcommand and
 sets ``func`` (taking the parsed ``argparse.Namespace`` and returning an exit code) as the parser default.
+Packages above the core add theirs through the ``comat.commands`` entry point group (``comat experiment``
+comes from :mod:`comat_lab` that way), so the core never imports the layers built on it.
 """
 
 from __future__ import annotations
@@ -18,8 +20,15 @@ SUBCOMMAND_MODULES = (
     "comat_core.registry_cli",
     "comat_core.data.cli",
     "comat_core.demo",
-    "comat_core.experiment_cli",
 )
+ENTRY_POINT_GROUP = "comat.commands"
+
+
+def subcommand_modules() -> list[str]:
+    """The core's subcommand modules, then those installed packages register under ``comat.commands``."""
+    from importlib.metadata import entry_points
+
+    return [*SUBCOMMAND_MODULES, *sorted(ep.value for ep in entry_points(group=ENTRY_POINT_GROUP))]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -29,7 +38,7 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="Run 'comat COMMAND --help' for the options of one command.",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for name in SUBCOMMAND_MODULES:
+    for name in subcommand_modules():
         importlib.import_module(name).add_parser(sub)
     return parser
 

@@ -11,8 +11,8 @@ import pytest
 
 from comat_core.cli import main as comat_main
 from comat_core.errors import ComatError
-from comat_core.experiment import PRESETS, VARIANTS, Experiment, Options, Scale, grid, scale_with
 from comat_core.registry import open_registry
+from comat_lab.experiment import PRESETS, VARIANTS, Experiment, Options, Scale, grid, scale_with
 
 pytestmark = pytest.mark.mujoco
 

@@ -70,7 +70,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def build_scale(args: argparse.Namespace) -> Any:
     """The preset with the command line's overrides applied."""
-    from comat_core.experiment import PRESETS, scale_with
+    from comat_lab.experiment import PRESETS, scale_with
 
     base = PRESETS[args.scale]
     train = {**base.train, "max_steps": args.train_steps, "epochs": 1.0} if args.train_steps else None
@@ -97,7 +97,7 @@ def run_experiment(args: argparse.Namespace) -> int:
     import torch
     from rich.console import Console
 
-    from comat_core.experiment import Experiment, Options, grid
+    from comat_lab.experiment import Experiment, Options, grid
 
     console = Console(stderr=True)
     scale = build_scale(args)
