@@ -389,15 +389,36 @@ def export(args: Args, episodes: int, export_dir: Path | None = None) -> dict[st
     return report
 
 
+_HELP = {
+    "map": "SMAX map: 5m_vs_6m or 3s5z_vs_3s6z",
+    "run_dir": "checkpoints, snapshots and curve.jsonl; the run resumes from here",
+    "total_steps": "environment steps over the whole run (the learning rate anneals to 0 at the end)",
+    "minutes": "wall-clock budget of this invocation",
+    "n_envs": "environments stepped together (vmapped)",
+    "n_steps": "steps per environment between updates",
+    "epochs": "PPO passes over each batch",
+    "minibatches": "minibatches per pass",
+    "lr": "Adam learning rate at the start",
+    "clip": "PPO ratio clip (and the value clip)",
+    "ent_coef": "entropy bonus",
+    "max_grad_norm": "gradient norm clip",
+    "hidden": "width of the actor's and the critic's two hidden layers",
+    "checkpoint_every": "updates between checkpoints, snapshots and learning-curve lines",
+}
+
+
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(prog="python -m comat_core.envs.train_smax", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     defaults = Args()
     for f in fields(Args):
-        parser.add_argument(f"--{f.name.replace('_', '-')}", type=type(getattr(defaults, f.name)),
-                            default=getattr(defaults, f.name))
+        default = getattr(defaults, f.name)
+        parser.add_argument(f"--{f.name.replace('_', '-')}", type=type(default), default=default,
+                            help=f"{_HELP.get(f.name, '')} (default: {default})".strip())
     parser.add_argument("--export", action="store_true", help="evaluate the snapshots and ship the teams")
-    parser.add_argument("--eval-episodes", type=int, default=100)
-    parser.add_argument("--export-dir", type=Path, default=None, help="default: the package's assets/policies")
+    parser.add_argument("--eval-episodes", type=int, default=100, help="battles per shipped team (default: 100)")
+    parser.add_argument("--export-dir", type=Path, default=None,
+                        help="where --export writes the teams (default: the package's assets/policies)")
     ns = parser.parse_args(argv)
     args = Args(**{f.name: getattr(ns, f.name) for f in fields(Args)})
     if ns.export:
