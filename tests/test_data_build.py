@@ -105,3 +105,21 @@ def test_smax_build_is_deterministic_with_masks() -> None:
     assert a.discrete and a.legals is not None and a.legals.shape[1:] == (5, 11)
     assert a.legals[np.arange(a.n_steps)[:, None], np.arange(5)[None, :], a.actions].all()
     assert 0.0 <= a.metadata["win_rate"] <= 1.0
+
+
+@pytest.mark.smax
+@pytest.mark.slow
+def test_smax_batched_build_is_the_same_whatever_the_batch_and_keeps_to_legal_actions() -> None:
+    from comat_core.data.smax_batch import build_smax_batched
+
+    a = build_smax_batched("5m_vs_6m", "good", 3, seed=2, batch=2)  # the last round is padded
+    b = build_smax_batched("5m_vs_6m", "good", 3, seed=2, batch=3)
+    assert a.sha256() == b.sha256() and a.metadata["episodes"] == 3
+    assert a.legals is not None and a.legals[np.arange(a.n_steps)[:, None], np.arange(5)[None, :], a.actions].all()
+    ends = a.terminals | a.truncations
+    assert ends.sum() == 3 and ends[-1]
+    assert a.metadata["behaviour_policy"] == {"5m_vs_6m-team": 3}
+    heuristic = build_smax_batched("3s5z_vs_3s6z", "poor", 2, seed=0, batch=2)  # no team shipped: the heuristic
+    assert list(heuristic.metadata["behaviour_policy"]) == ["smax-heuristic(random_prob=0.5)"]
+    assert heuristic.legals is not None
+    assert heuristic.legals[np.arange(heuristic.n_steps)[:, None], np.arange(8)[None, :], heuristic.actions].all()

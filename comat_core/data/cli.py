@@ -25,6 +25,9 @@ def add_parser(subparsers: Any) -> None:
     build.add_argument("--episodes", type=int, required=True, help="episodes to play")
     build.add_argument("--out", required=True, help="HDF5 file to write")
     build.add_argument("--seed", type=int, default=0, help="same seed, same arrays (and sha256)")
+    build.add_argument("--batch", type=int, default=0,
+                       help="SMAX only: play this many battles at once in one jitted, vmapped loop (other random "
+                       "streams than the one-by-one build, as deterministic; default 0: one by one)")
     build.set_defaults(func=run_build)
 
     info = sub.add_parser("info", help="print a dataset card: shapes, episodes, returns, quality, sha256")
@@ -67,7 +70,13 @@ def run_build(args: argparse.Namespace) -> int:
             bar.update(1)
             bar.set_postfix(steps=steps)
 
-        ds = build_dataset(args.env, args.quality, args.episodes, seed=args.seed, progress=progress)
+        if args.batch:
+            from comat_core.data.smax_batch import build_smax_batched
+
+            ds = build_smax_batched(args.env, args.quality, args.episodes, seed=args.seed, batch=args.batch,
+                                    progress=progress)
+        else:
+            ds = build_dataset(args.env, args.quality, args.episodes, seed=args.seed, progress=progress)
     digest = ds.save(args.out)
     print(f"wrote {args.out} ({ds.n_steps} transitions, sha256 {digest[:16]}, {time.monotonic() - start:.1f} s)")
     print(format_card(ds))
