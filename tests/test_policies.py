@@ -109,7 +109,7 @@ def test_shipped_policies_drive_their_task(name: str) -> None:
 
 def test_export_from_stable_baselines3_matches_its_policy() -> None:
     pytest.importorskip("stable_baselines3")
-    from comat_core.envs.train_behaviour import Args, build, export_policy
+    from comat_lab.behaviour.train_mujoco import Args, build, export_policy
 
     model, venv, _ = build(Args(n_envs=1, hidden=16, n_steps=64, batch_size=64))
     venv.obs_rms.mean = np.linspace(-1, 1, 17)

@@ -66,7 +66,7 @@ def test_a_team_refuses_inputs_that_do_not_fit() -> None:
 @pytest.mark.slow
 def test_mappo_trains_resumes_and_exports_a_team_that_plays_legally(tmp_path: Path) -> None:
     from comat_core.envs import make_env
-    from comat_core.envs.train_smax import Args, Trainer, export
+    from comat_lab.behaviour.train_smax import Args, Trainer, export
 
     run_dir = tmp_path / "run"
     small = {"map": "5m_vs_6m", "run_dir": str(run_dir), "n_envs": 4, "n_steps": 16, "checkpoint_every": 2}

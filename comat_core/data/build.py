@@ -9,7 +9,7 @@ Quality levels (D4RL's for MuJoCo, OG-MARL's for the SMAC-style tasks):
 * ``medium-expert``: the medium episodes followed by as many expert episodes.
 * ``good`` / ``medium`` / ``poor`` (SMAX), as OG-MARL defines them, by a trained team's win rate: episodes
   sampled from the shipped MAPPO team ``<map>-team`` (good), an earlier checkpoint of its run
-  (``<map>-medium``) and an early one (``<map>-poor``); see :mod:`comat_core.envs.train_smax`. A map with no
+  (``<map>-medium``) and an early one (``<map>-poor``); see :mod:`comat_lab.behaviour.train_smax`. A map with no
   trained team shipped falls back to SMAX's heuristic policy taking a uniformly random legal action with
   probability 0, 0.25 and 0.5 (:data:`SMAX_RANDOM_PROB`), and its metadata says so.
 

@@ -1,7 +1,7 @@
 """Behaviour policies: a small numpy MLP forward over shipped safetensors weights and JSON statistics.
 
 A policy file pair ``<name>.safetensors`` + ``<name>.json`` holds an MLP trained on the *single-agent* MuJoCo
-task (stable-baselines3 PPO, see :mod:`comat_core.envs.train_behaviour`). The JSON records the architecture,
+task (stable-baselines3 PPO, see :mod:`comat_lab.behaviour.train_mujoco`). The JSON records the architecture,
 the observation normalization (VecNormalize's running mean and variance, exported as plain numbers) and how
 the policy was trained and how well it did. Nothing is unpickled: weights come from safetensors, statistics
 from JSON, and the forward pass is our own.

@@ -1,7 +1,7 @@
 """A trained SMAX team: one categorical MLP shared by every agent, shipped as safetensors weights + JSON.
 
 The file pair ``<map>-team.safetensors`` + ``<map>-team.json`` holds the actor of a MAPPO run
-(:mod:`comat_core.envs.train_smax`): every agent feeds its own observation through the same network and picks
+(:mod:`comat_lab.behaviour.train_smax`): every agent feeds its own observation through the same network and picks
 among its legal actions. The JSON records the architecture, the map, how the team was trained and how often
 it won. Nothing is unpickled and the forward is our own numpy, so a dataset built from the team needs no JAX
 beyond SMAX itself.
@@ -125,5 +125,5 @@ def load_team(map_name: str, level: str = "team") -> TeamPolicy:
     path = team_path(map_name, level)
     if not path.with_suffix(".json").exists():
         raise ComatError(f"no trained SMAX team shipped for {map_name} ({level}); train one with "
-                         f"python -m comat_core.envs.train_smax --map {map_name}")
+                         f"python -m comat_lab.behaviour.train_smax --map {map_name}")
     return TeamPolicy.load(path)

@@ -11,8 +11,8 @@ counters as safetensors + JSON, no pickle), an actor snapshot, and a line of ``c
 the episodes finished since the last line, against environment steps and wall time). Stop it at any time and
 start it again with the same ``--run-dir``: it goes on from the last checkpoint.
 
-    python -m comat_core.envs.train_smax --map 5m_vs_6m --run-dir runs/smax/5m_vs_6m --minutes 60
-    python -m comat_core.envs.train_smax --map 5m_vs_6m --run-dir runs/smax/5m_vs_6m --export
+    python -m comat_lab.behaviour.train_smax --map 5m_vs_6m --run-dir runs/smax/5m_vs_6m --minutes 60
+    python -m comat_lab.behaviour.train_smax --map 5m_vs_6m --run-dir runs/smax/5m_vs_6m --export
 
 ``--export`` evaluates the last snapshot and the saved ones through :class:`~comat_core.envs.smax.SMAXEnv`
 with the numpy forward and ships the final team and a medium and a poor one (by win rate) next to the MuJoCo
@@ -375,7 +375,7 @@ def export(args: Args, episodes: int, export_dir: Path | None = None) -> dict[st
     for level, snap in chosen.items():
         policy = TeamPolicy.load(snap.with_suffix(""))
         stats = evaluate_team(args.map, policy, episodes, seed=50_000)
-        policy.info = {"map": args.map, "level": level, "trained_with": "MAPPO (comat_core.envs.train_smax)",
+        policy.info = {"map": args.map, "level": level, "trained_with": "MAPPO (comat_lab.behaviour.train_smax)",
                        "env_steps": policy.info["env_steps"], "wall_s": policy.info["wall_s"],
                        "training_win_rate": policy.info["win_rate"], "evaluation": stats,
                        "settings": {k: v for k, v in asdict(args).items() if k != "run_dir"}}
@@ -408,7 +408,7 @@ _HELP = {
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m comat_core.envs.train_smax", description=__doc__,
+    parser = argparse.ArgumentParser(prog="python -m comat_lab.behaviour.train_smax", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     defaults = Args()
     for f in fields(Args):

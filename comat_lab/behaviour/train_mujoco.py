@@ -9,7 +9,7 @@ between its agents), and along the way:
 * exports ``<name>-medium`` at that point and ``<name>-expert`` (the best later evaluation) at the end,
 * writes a resumable checkpoint (safetensors + JSON, no pickle) after every evaluation.
 
-Run ``python -m comat_core.envs.train_behaviour --help``; the extra ``comat[rl]`` must be installed.
+Run ``python -m comat_lab.behaviour.train_mujoco --help``; the extra ``comat[rl]`` must be installed.
 """
 
 from __future__ import annotations
@@ -66,7 +66,7 @@ class Args:
 
 def parse_args(argv: list[str] | None = None) -> Args:
     """Parse the command line into :class:`Args` (one flag per field)."""
-    parser = argparse.ArgumentParser(prog="python -m comat_core.envs.train_behaviour", description=__doc__)
+    parser = argparse.ArgumentParser(prog="python -m comat_lab.behaviour.train_mujoco", description=__doc__)
     for f in fields(Args):
         default = f.default
         parser.add_argument(f"--{f.name.replace('_', '-')}", type=type(default), default=default)
