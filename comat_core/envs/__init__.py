@@ -1,7 +1,7 @@
 """Environments behind one multi-agent interface, their behaviour policies and normalized scores.
 
 ``make_env(name)`` builds ``2-halfcheetah`` and ``4-ant`` (multi-agent MuJoCo) or ``5m_vs_6m`` and
-``3s5z_vs_3s6z`` (JaxMARL's SMAX, the SMAC-style stand-in; needs the ``comat[smax]`` extra).
+``3s5z_vs_3s6z`` (JaxMARL's SMAX, the SMAC-style stand-in; installed by the set-up).
 """
 
 from comat_core.envs.base import MultiAgentEnv, Step
