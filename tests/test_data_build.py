@@ -109,7 +109,10 @@ def test_smax_build_is_deterministic_with_masks() -> None:
 
 @pytest.mark.smax
 @pytest.mark.slow
-def test_smax_batched_build_is_the_same_whatever_the_batch_and_keeps_to_legal_actions() -> None:
+def test_smax_batched_build_is_the_same_whatever_the_batch_and_keeps_to_legal_actions(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from comat_core.data import smax_batch
     from comat_core.data.smax_batch import build_smax_batched
 
     a = build_smax_batched("5m_vs_6m", "good", 3, seed=2, batch=2)  # the last round is padded
@@ -119,7 +122,9 @@ def test_smax_batched_build_is_the_same_whatever_the_batch_and_keeps_to_legal_ac
     ends = a.terminals | a.truncations
     assert ends.sum() == 3 and ends[-1]
     assert a.metadata["behaviour_policy"] == {"5m_vs_6m-team": 3}
-    heuristic = build_smax_batched("3s5z_vs_3s6z", "poor", 2, seed=0, batch=2)  # no team shipped: the heuristic
+    # a map with no team shipped is played by SMAX's heuristic (the teams are looked up in an empty folder)
+    monkeypatch.setattr(smax_batch, "team_path", lambda map_name, level: tmp_path / f"{map_name}-{level}")
+    heuristic = build_smax_batched("3s5z_vs_3s6z", "poor", 2, seed=0, batch=2)
     assert list(heuristic.metadata["behaviour_policy"]) == ["smax-heuristic(random_prob=0.5)"]
     assert heuristic.legals is not None
     assert heuristic.legals[np.arange(heuristic.n_steps)[:, None], np.arange(8)[None, :], heuristic.actions].all()
