@@ -93,16 +93,18 @@ def test_mappo_trains_resumes_and_exports_a_team_that_plays_legally(tmp_path: Pa
             obs = step.observations
 
 
-def test_the_shipped_teams_fit_their_map_and_are_ordered_by_strength() -> None:
+@pytest.mark.parametrize(("map_name", "obs_dim", "n_actions"), [("5m_vs_6m", 140, 11), ("3s5z_vs_3s6z", 218, 14)])
+def test_the_shipped_teams_fit_their_map_and_are_ordered_by_strength(map_name: str, obs_dim: int,
+                                                                     n_actions: int) -> None:
     from comat_core.envs.team_policy import load_team
 
-    levels = {level: load_team("5m_vs_6m", level) for level in ("team", "medium", "poor")}
+    levels = {level: load_team(map_name, level) for level in ("team", "medium", "poor")}
     for level, team in levels.items():
-        assert (team.obs_dim, team.n_actions) == (140, 11)
+        assert (team.obs_dim, team.n_actions) == (obs_dim, n_actions)
         assert team.info["level"] == level and team.info["evaluation"]["episodes"] >= 100
         assert "run_dir" not in team.info["settings"]  # nothing of the machine it was trained on
     evaluation = {level: team.info["evaluation"] for level, team in levels.items()}
     assert evaluation["team"]["mean_return"] > evaluation["medium"]["mean_return"] > evaluation["poor"]["mean_return"]
     assert evaluation["team"]["win_rate"] > evaluation["poor"]["win_rate"]
     with pytest.raises(ComatError, match="train one"):
-        load_team("3s5z_vs_3s6z", "legendary")
+        load_team(map_name, "legendary")
