@@ -75,7 +75,7 @@ def build_smax_batched(map_name: str, quality: str, episodes: int, seed: int = 0
     with make_env(map_name) as adapter:
         assert isinstance(adapter, SMAXEnv)
         spec, limit = adapter.spec, adapter.episode_limit
-        env = adapter._env
+        env = adapter.jax_env
         name, act = _actor(jax, env, quality, map_name)
         n_agents = spec.n_agents
         from jaxmarl.environments.smax.heuristic_enemy import get_heuristic_policy_initial_state

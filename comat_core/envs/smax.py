@@ -157,6 +157,11 @@ class SMAXEnv(MultiAgentEnv):
             raise ComatError(f"{self.spec.name}: no episode in progress")
         return np.array(self._out["legal"], dtype=bool)
 
+    @property
+    def jax_env(self) -> Any:
+        """The JaxMARL environment underneath (``HeuristicEnemySMAX``), for code that jits its own loops."""
+        return self._env
+
     def observations(self) -> np.ndarray:
         """(n_agents, obs_dim) float32: what the last reset or step returned."""
         if self._state is None:
