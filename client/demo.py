@@ -1,7 +1,8 @@
 """The demo of ``make demo``: serve the bundled model and drive a full 2-halfcheetah episode through it.
 
-1. Opens the local registry (``COMAT_HOME``, default ``~/.comat``) and publishes the bundled model as
-   ``halfcheetah-medium@default`` if no model of that name is there yet.
+1. Opens the local registry (``COMAT_HOME``, default ``~/.comat``) and finds the version of
+   ``halfcheetah-medium`` that holds the bundled model, publishing it if none does (as ``@default`` when the
+   name is new). The demo plans with that exact version, whatever ``@default`` points at.
 2. Starts ``comat-serve`` on free ports of 127.0.0.1 over that registry.
 3. Runs ``comat-eval`` over gRPC, one ``PlanStream`` per agent (each agent a client of its own), for one
    episode of 2-halfcheetah in real MuJoCo (all 1,000 steps by default), twice: planned greedily (COMAT-BC)
@@ -43,13 +44,17 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
-    from comat_core.bundled import BUNDLED_NAME, publish_bundled
+    from comat_core.bundled import bundled_version
     from comat_core.registry import open_registry
     from comat_core.registry.registry import default_home
 
     home = args.home or default_home()
-    if publish_bundled(open_registry(home), only_if_empty=False) is not None:
-        print(f"published the bundled model as {BUNDLED_NAME}@default in {home}")
+    version = bundled_version(open_registry(home))
+    if version is None:
+        print("this installation has no bundled model", file=sys.stderr)
+        return 2
+    # the bundled model's own version: an older or retrained halfcheetah-medium@default is not what this shows
+    print(f"the bundled model is {version.ref} in {home}")
     work = Path(tempfile.mkdtemp(prefix="comat-demo-"))
     port_file, out = work / "ports.json", work / "eval.json"
     server = subprocess.Popen(
@@ -68,7 +73,7 @@ def main(argv: list[str] | None = None) -> int:
                   flush=True)
             evaluation = subprocess.run(
                 [sys.executable, "-m", "client.evaluate", "--transport", "grpc", "--port-file", str(port_file),
-                 "--model", f"{BUNDLED_NAME}@default", "--env", "2-halfcheetah", "--seeds", str(args.seed),
+                 "--model", version.ref, "--env", "2-halfcheetah", "--seeds", str(args.seed),
                  "--max-steps", str(args.steps), *flags, "--seed", str(args.seed), "--timeout", "120",
                  "--no-progress", "--out", str(out)],
                 check=False,

@@ -40,3 +40,14 @@ def publish_bundled(registry: Registry, *, only_if_empty: bool = True) -> ModelV
         if path is None:
             return None
         return registry.publish(path, BUNDLED_NAME, aliases=("default",), tags={"source": "bundled"})
+
+
+def bundled_version(registry: Registry) -> ModelVersion | None:
+    """The registry's version holding exactly the bundled model, published now if none does (content-addressed:
+    the same weights are never stored twice). ``@default`` is set only when the model name is new, so a
+    registry whose ``halfcheetah-medium@default`` is another model keeps it. None without a bundled model."""
+    new = not any(m.name == BUNDLED_NAME for m in registry.list_models())
+    with bundled_model_dir() as path:
+        if path is None:
+            return None
+        return registry.publish(path, BUNDLED_NAME, aliases=("default",) if new else (), tags={"source": "bundled"})

@@ -20,7 +20,7 @@ def test_the_demo_serves_the_bundled_model_and_plays_an_episode() -> None:
         capture_output=True, text=True, timeout=300, check=False,
     )
     assert run.returncode == 0, run.stderr[-3000:]
-    assert "published the bundled model as halfcheetah-medium@default" in run.stdout
+    assert "the bundled model is halfcheetah-medium:1" in run.stdout
     summary = json.loads(run.stdout.strip().splitlines()[-1])
     assert summary["model"] == "halfcheetah-medium:1"
     assert summary["transport"] == "grpc"
@@ -28,3 +28,21 @@ def test_the_demo_serves_the_bundled_model_and_plays_an_episode() -> None:
     assert isinstance(summary["behaviour_return"], float)
     assert isinstance(summary["greedy_return"], float) and isinstance(summary["beam4/h2_return"], float)
     assert (home / "registry" / "index.sqlite").is_file()
+
+
+def test_the_demo_finds_the_bundled_version_without_moving_default(tmp_path: Path) -> None:
+    """A registry whose halfcheetah-medium@default is another model keeps it; the demo plans with the bundled one."""
+    from servers import tiny_artifact
+
+    from comat_core.bundled import BUNDLED_NAME, bundled_version
+    from comat_core.registry import open_registry
+
+    registry = open_registry(tmp_path / "home")
+    other = registry.publish(tiny_artifact(tmp_path / "other"), BUNDLED_NAME, aliases=("default",))
+    found = bundled_version(registry)
+    assert found is not None and found.version == other.version + 1
+    assert registry.resolve(f"{BUNDLED_NAME}@default").version == other.version
+    again = bundled_version(registry)  # content-addressed: the same weights are the same version
+    assert again is not None and again.version == found.version
+    fresh = bundled_version(open_registry(tmp_path / "new"))
+    assert fresh is not None and "default" in fresh.aliases
