@@ -205,16 +205,18 @@ def policy_details(behaviours: dict[str, int]) -> dict[str, Any]:
     """How each shipped policy among ``behaviours`` was trained and how it evaluated (from its JSON)."""
     out: dict[str, Any] = {}
     for name in behaviours:
-        stem = policies_dir() / name
-        if not stem.with_suffix(".json").exists():
+        meta_path = (policies_dir() / name).with_suffix(".json")
+        if not meta_path.exists():
             continue
-        if json.loads(stem.with_suffix(".json").read_text()).get("format") == TEAM_FORMAT:
-            team = TeamPolicy.load(stem).info
-            out[name] = {k: team[k] for k in ("trained_with", "env_steps", "wall_s", "evaluation") if k in team}
-        else:
-            info = MLPPolicy.load(stem).info
-            out[name] = {k: info[k] for k in ("algo", "env_id", "timesteps", "wall_minutes", "eval") if k in info}
+        meta = json.loads(meta_path.read_text())  # both formats keep how they were made under "info"
+        info = meta.get("info", {})
+        keys = _TEAM_DETAILS if meta.get("format") == TEAM_FORMAT else _POLICY_DETAILS
+        out[name] = {k: info[k] for k in keys if k in info}
     return out
+
+
+_POLICY_DETAILS = ("algo", "env_id", "timesteps", "wall_minutes", "eval")
+_TEAM_DETAILS = ("trained_with", "env_steps", "wall_s", "evaluation")
 
 
 def _last_step_flag(n: int, flag: bool) -> np.ndarray:

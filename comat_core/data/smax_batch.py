@@ -19,7 +19,7 @@ import numpy as np
 from comat_core.data.build import SMAX_RANDOM_PROB, SMAX_TEAM_LEVEL, Episode, assemble
 from comat_core.data.dataset import MultiAgentDataset
 from comat_core.envs.registry import make_env, task_info
-from comat_core.envs.smax import SMAXEnv, import_jaxmarl
+from comat_core.envs.smax import SMAXEnv, import_jaxmarl, team_arrays
 from comat_core.envs.team_policy import TeamPolicy, team_path
 from comat_core.errors import ComatError
 
@@ -82,15 +82,10 @@ def build_smax_batched(map_name: str, quality: str, episodes: int, seed: int = 0
 
         policy0 = jax.tree.map(lambda *xs: jnp.stack(xs), *([get_heuristic_policy_initial_state()] * n_agents))
 
-        def arrays(obs: Any, state: Any) -> tuple[Any, Any, Any]:
-            avail = env.get_avail_actions(state)
-            return (jnp.stack([obs[a] for a in adapter.agents]), obs["world_state"],
-                    jnp.stack([avail[a] for a in adapter.agents]).astype(bool))
-
         def battle(key: Any) -> dict[str, Any]:
             k_reset, key = jax.random.split(key)
             obs, state = env.reset(k_reset)
-            o, ws, legal = arrays(obs, state)
+            o, ws, legal = team_arrays(env, obs, state)
 
             def step(carry: Any, _: Any) -> tuple[Any, dict[str, Any]]:
                 key, state, o, ws, legal, policy_state, over = carry
@@ -104,7 +99,7 @@ def build_smax_batched(map_name: str, quality: str, episodes: int, seed: int = 0
                           "reward": rewards[adapter.agents[0]], "done": dones["__all__"], "won": won,
                           "lost": lost, "valid": ~over}
                 keep = lambda new, old: jax.tree.map(lambda x, y: jnp.where(over, y, x), new, old)  # noqa: E731
-                n_o, n_ws, n_legal = arrays(n_obs, n_state)
+                n_o, n_ws, n_legal = team_arrays(env, n_obs, n_state)
                 carry = (key, keep(n_state, state), keep(n_o, o), keep(n_ws, ws), keep(n_legal, legal),
                          policy_state, over | dones["__all__"])
                 return carry, record

@@ -57,6 +57,16 @@ def _quiet_stdout() -> Iterator[None]:
         setattr(sys, "__stdout__", saved[2])  # noqa: B010
 
 
+def team_arrays(env: Any, obs: dict[str, Any], state: Any) -> tuple[Any, Any, Any]:
+    """JaxMARL's per-agent dicts as our team's arrays, inside jitted code: observations (n_agents, obs_dim) and
+    legal-action masks (n_agents, n_actions) in ``env.agents`` order, and the world state."""
+    import jax.numpy as jnp
+
+    avail = env.get_avail_actions(state)
+    return (jnp.stack([obs[a] for a in env.agents]), obs["world_state"],
+            jnp.stack([avail[a] for a in env.agents]).astype(bool))
+
+
 _COMPILED: dict[str, tuple[Any, Any, Any]] = {}
 
 
@@ -97,14 +107,8 @@ class SMAXEnv(MultiAgentEnv):
 
     # ------------------------------------------------------------------ jitted bodies
     def _arrays(self, obs: dict[str, Any], state: Any) -> dict[str, Any]:
-        jnp = self._jax.numpy
-        avail = self._env.get_avail_actions(state)
-        return {
-            "obs": jnp.stack([obs[a] for a in self.agents]),  # (n_agents, obs_dim)
-            "world_state": obs["world_state"],
-            "legal": jnp.stack([avail[a] for a in self.agents]).astype(bool),  # (n_agents, n_actions)
-            "alive": state.state.unit_alive,
-        }
+        team_obs, world_state, legal = team_arrays(self._env, obs, state)
+        return {"obs": team_obs, "world_state": world_state, "legal": legal, "alive": state.state.unit_alive}
 
     def _reset_arrays(self, key: Any) -> tuple[Any, Any, dict[str, Any]]:
         key, sub = self._jax.random.split(key)

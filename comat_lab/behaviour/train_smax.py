@@ -32,6 +32,7 @@ from typing import Any
 
 import numpy as np
 
+from comat_core.envs.smax import team_arrays
 from comat_core.envs.team_policy import TeamPolicy, team_path
 
 CHECKPOINT = "checkpoint"
@@ -115,15 +116,9 @@ class Trainer:
         self._reset = jax.jit(jax.vmap(self._env_reset))
 
     # ------------------------------------------------------------------ environment
-    def _arrays(self, obs: dict[str, Any], state: Any) -> tuple[Any, Any, Any]:
-        jnp = self.jax.numpy
-        avail = self.env.get_avail_actions(state)
-        return (jnp.stack([obs[a] for a in self.agents]), obs["world_state"],
-                jnp.stack([avail[a] for a in self.agents]).astype(bool))
-
     def _env_reset(self, key: Any) -> tuple[Any, Any, Any, Any]:
         obs, state = self.env.reset(key)
-        return (state, *self._arrays(obs, state))
+        return (state, *team_arrays(self.env, obs, state))
 
     def _env_step(self, key: Any, state: Any, actions: Any) -> tuple[Any, ...]:
         jax, jnp = self.jax, self.jax.numpy
@@ -135,7 +130,7 @@ class Trainer:
         obs0, state0 = self.env.reset(k_reset)
         nxt = jax.tree.map(lambda a, b: jnp.where(done, a, b), state0, nxt)
         obs = jax.tree.map(lambda a, b: jnp.where(done, a, b), obs0, obs)
-        return (nxt, *self._arrays(obs, nxt), rewards[self.agents[0]], done, won)
+        return (nxt, *team_arrays(self.env, obs, nxt), rewards[self.agents[0]], done, won)
 
     # ------------------------------------------------------------------ parameters
     def init(self) -> dict[str, Any]:
@@ -366,10 +361,8 @@ def export(args: Args, episodes: int, export_dir: Path | None = None) -> dict[st
     if not snaps:
         raise SystemExit(f"no snapshots in {run_dir / 'snapshots'}: train first")
     curve = [json.loads(line) for line in (run_dir / "curve.jsonl").read_text().splitlines()]
-    final = TeamPolicy.load(snaps[-1].with_suffix(""))
-    final_rate = final.info["win_rate"]
-    medium = next((s for s in snaps if TeamPolicy.load(s.with_suffix("")).info["win_rate"] >= final_rate / 2),
-                  snaps[len(snaps) // 2])
+    rates = [float(json.loads(s.read_text())["info"]["win_rate"]) for s in snaps]  # the JSONs, not the weights
+    medium = next((s for s, rate in zip(snaps, rates, strict=True) if rate >= rates[-1] / 2), snaps[len(snaps) // 2])
     chosen = {"team": snaps[-1], "medium": medium, "poor": snaps[0]}
     report: dict[str, Any] = {}
     for level, snap in chosen.items():
