@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import hmac
 import logging
 from collections.abc import AsyncIterator, Awaitable, Callable
 from dataclasses import dataclass
@@ -23,6 +22,7 @@ from grpc_reflection.v1alpha import reflection
 from comat_core.errors import InvalidRequest, Unauthorized
 from comat_core.planning import PlanningService
 from comat_wire.grpc._gen import planner_pb2 as pb
+from service.auth import bearer, is_token
 from service.grpc.errors import abort
 from service.grpc.servicer import PlannerServicer
 from service.grpc.sessions import SessionManager
@@ -142,7 +142,7 @@ class TokenInterceptor(grpc.aio.ServerInterceptor):
     reflection stay open, as ``/healthz`` does over REST."""
 
     def __init__(self, token: str) -> None:
-        self._token = token.encode()
+        self._token = token
 
     async def intercept_service(
         self, continuation: Callable[[grpc.HandlerCallDetails], Awaitable[grpc.RpcMethodHandler]],
@@ -151,12 +151,11 @@ class TokenInterceptor(grpc.aio.ServerInterceptor):
         handler = await continuation(details)
         if handler is None or not details.method.startswith(f"/{SERVICE_NAME}/"):
             return handler
-        metadata = dict(details.invocation_metadata or ())
-        scheme, _, given = str(metadata.get("authorization", "")).partition(" ")
-        if scheme.lower() == "bearer" and hmac.compare_digest(given.strip().encode(), self._token):
+        given = bearer(str(dict(details.invocation_metadata or ()).get("authorization", "")))
+        if is_token(given, self._token):
             return handler
         message = "this server needs its API token: send the metadata 'authorization: Bearer <token>'"
-        if given.strip():
+        if given is not None:
             message += " (this token is not it)"
 
         async def refuse(request: Any, context: grpc.aio.ServicerContext) -> None:

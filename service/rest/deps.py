@@ -6,12 +6,12 @@ worker thread, so sync ones made every request cost a thread hop and grew the th
 
 from __future__ import annotations
 
-import hmac
 from dataclasses import dataclass
 
 from fastapi import HTTPException, Request
 
 from comat_core.planning import PlanningService
+from service.auth import bearer, is_token
 from service.metrics import Metrics
 
 
@@ -29,14 +29,9 @@ class AppOptions:
     """Bearer token of the plan and model routes; None: they are open. Health and metrics stay open."""
 
 
-def _bearer(request: Request) -> str | None:
-    scheme, _, token = request.headers.get("authorization", "").partition(" ")
-    return token.strip() if scheme.lower() == "bearer" and token.strip() else None
-
-
 def _check(request: Request, expected: str, what: str) -> None:  # cheap: runs on the event loop
-    given = _bearer(request)
-    if given is None or not hmac.compare_digest(given.encode(), expected.encode()):
+    given = bearer(request.headers.get("authorization", ""))
+    if not is_token(given, expected):
         raise HTTPException(401, f"{what}: send 'Authorization: Bearer <token>'"
                             + (" (this token is not it)" if given is not None else ""),
                             headers={"WWW-Authenticate": "Bearer"})
