@@ -37,9 +37,15 @@ def _array(value: object, field: str, shape: tuple[int, ...], dtype: type = np.f
     if arr.dtype.kind == "f":
         if not np.isfinite(arr).all():
             raise InvalidRequest(f"{field}: values must be finite (got NaN or infinity)", field)
-        if dtype is np.float32 and arr.size and np.abs(arr).max() > _F32_MAX:
-            raise InvalidRequest(f"{field}: values must lie within float32 range (|x| <= {_F32_MAX:.4g})", field)
+        if dtype is np.float32:
+            check_float32_range(arr, field)
     return arr.astype(dtype, copy=False)
+
+
+def check_float32_range(values: np.ndarray, field: str) -> None:
+    """Refuse finite numbers that float32 cannot hold (JSON's doubles would otherwise become infinities)."""
+    if values.size and np.abs(values).max() > _F32_MAX:
+        raise InvalidRequest(f"{field}: values must lie within float32 range (|x| <= {_F32_MAX:.4g})", field)
 
 
 def _steps(history: object) -> int:

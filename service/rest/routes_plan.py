@@ -10,6 +10,7 @@ from fastapi import APIRouter, Depends, Request
 from comat_core.episode import AgentState
 from comat_core.errors import InvalidRequest
 from comat_core.planning import PlanningService, PlanResult
+from comat_core.request import check_float32_range
 from comat_wire.agents import Message
 from service.rest.deps import AppOptions, get_options, get_service, require_api
 from service.rest.schemas import AgentIn, AgentPlanRequest, AgentPlanResponse, ErrorOut, PlanRequest, PlanResponse
@@ -133,6 +134,6 @@ def _matrix(rows: list[list[float]], field: str) -> np.ndarray:
     if not (rows and rows[0]):
         return np.zeros((len(rows), 0), np.float32)
     wide = np.asarray(rows, np.float64)
-    if np.isfinite(wide).all() and np.abs(wide).max() > np.finfo(np.float32).max:
-        raise InvalidRequest(f"{field}: values must lie within float32 range", field)
+    if np.isfinite(wide).all():  # a NaN or infinity is named by the message check
+        check_float32_range(wide, field)
     return wide.astype(np.float32)
