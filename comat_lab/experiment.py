@@ -409,6 +409,11 @@ def _fmt(stat: dict[str, float] | None, digits: int = 1) -> str:
     return "-" if stat is None else f"{stat['mean']:.{digits}f} ± {stat['std']:.{digits}f}"
 
 
+def _fmt_return(stat: dict[str, float] | None) -> str:
+    """A return: two decimals below 10 (SMAX returns are fractions of the enemy's health), one above."""
+    return _fmt(stat, 2 if stat is not None and abs(stat["mean"]) < 10 else 1)
+
+
 def render_markdown(doc: dict[str, Any]) -> str:
     """The results as Markdown: the Table I-III shape (rows env/dataset, columns variants), then details."""
     scale, variants = doc["scale"], doc["scale"]["variants"]
@@ -440,9 +445,7 @@ def render_markdown(doc: dict[str, Any]) -> str:
 def _variant_cell(stat: dict[str, Any]) -> str:
     if not stat["seeds"]:
         return "(pending)"
-    ret = stat["return"]
-    digits = 2 if ret is not None and abs(ret["mean"]) < 10 else 1
-    out = f"**{_fmt(stat['normalized'])}**<br>{_fmt(ret, digits)}"
+    out = f"**{_fmt(stat['normalized'])}**<br>{_fmt_return(stat['return'])}"
     if stat["win_rate"] is not None:
         out += f"<br>win {_fmt(stat['win_rate'], 2)}"
     return out + ("" if stat["seeds"] > 1 else " (1 seed)")
@@ -458,8 +461,7 @@ def _behaviour_cell(ds: dict[str, Any] | None) -> str:
     win = f"<br>win {ds['behaviour_win_rate']:.2f}" if "behaviour_win_rate" in ds else ""
     if "behaviour_capped_mean" in ds:
         return norm + f"{ds['behaviour_capped_mean']:.1f} ± {ds['behaviour_capped_std']:.1f}" + win
-    digits = 2 if abs(ds["behaviour_return_mean"]) < 10 else 1  # SMAX returns are fractions of enemy health
-    return norm + f"{_fmt({'mean': ds['behaviour_return_mean'], 'std': ds['behaviour_return_std']}, digits)}" + win
+    return norm + _fmt_return({"mean": ds["behaviour_return_mean"], "std": ds["behaviour_return_std"]}) + win
 
 
 def scale_with(preset: str, **overrides: Any) -> Scale:
