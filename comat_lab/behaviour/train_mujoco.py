@@ -17,13 +17,14 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from comat_core.envs.policies import MLPPolicy, policies_dir
+from comat_lab.behaviour.flags import add_fields, settings_of
 
 CHECKPOINT = "checkpoint"
 
@@ -67,10 +68,9 @@ class Args:
 def parse_args(argv: list[str] | None = None) -> Args:
     """Parse the command line into :class:`Args` (one flag per field)."""
     parser = argparse.ArgumentParser(prog="python -m comat_lab.behaviour.train_mujoco", description=__doc__)
-    for f in fields(Args):
-        default = f.default
-        parser.add_argument(f"--{f.name.replace('_', '-')}", type=type(default), default=default)
-    return Args(**vars(parser.parse_args(argv)))
+    add_fields(parser, Args)
+    args: Args = settings_of(Args, parser.parse_args(argv))
+    return args
 
 
 def export_policy(model: Any, venv: Any, info: dict[str, Any]) -> MLPPolicy:

@@ -26,7 +26,7 @@ import itertools
 import json
 import os
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -34,6 +34,7 @@ import numpy as np
 
 from comat_core.envs.smax import team_arrays
 from comat_core.envs.team_policy import TeamPolicy, team_path
+from comat_lab.behaviour.flags import add_fields, settings_of
 
 CHECKPOINT = "checkpoint"
 
@@ -403,17 +404,13 @@ _HELP = {
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m comat_lab.behaviour.train_smax", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    defaults = Args()
-    for f in fields(Args):
-        default = getattr(defaults, f.name)
-        parser.add_argument(f"--{f.name.replace('_', '-')}", type=type(default), default=default,
-                            help=f"{_HELP.get(f.name, '')} (default: {default})".strip())
+    add_fields(parser, Args, _HELP)
     parser.add_argument("--export", action="store_true", help="evaluate the snapshots and ship the teams")
     parser.add_argument("--eval-episodes", type=int, default=100, help="battles per shipped team (default: 100)")
     parser.add_argument("--export-dir", type=Path, default=None,
                         help="where --export writes the teams (default: the package's assets/policies)")
     ns = parser.parse_args(argv)
-    args = Args(**{f.name: getattr(ns, f.name) for f in fields(Args)})
+    args: Args = settings_of(Args, ns)
     if ns.export:
         export(args, ns.eval_episodes, ns.export_dir)
     else:
