@@ -24,7 +24,7 @@ import torch
 
 from comat_core import kernels
 from comat_core.artifact import LoadedModel
-from comat_core.config import _DictMixin
+from comat_core.config import ModelConfig, _DictMixin
 from comat_core.episode import AgentState
 from comat_core.errors import InvalidRequest
 from comat_core.hardware import resolve_precision
@@ -145,6 +145,40 @@ class AgentPlan:
 class JointPlan:
     agents: list[AgentPlan]
     timings: dict[str, float] = field(default_factory=dict)
+
+
+def plan_bytes(model: ModelConfig, config: PlannerConfig, n_agents: int, n_planned: int) -> int:
+    """An upper estimate of the working memory of planning one request, in bytes (4 per value, whatever the
+    precision): the prefix pass over its ``n_agents`` agents, then for each of its ``n_planned`` agents the
+    search's key/value caches (beams, their spares and the expansions), the rows' scratch, logits and draws.
+
+    It follows the allocations of :class:`KernelStepper`, :class:`CachedStepper` and :class:`NaiveStepper`, with
+    a quarter on top (``bench/plan_memory.py`` checks it against the measured peak); the planning service refuses
+    a request above its memory budget.
+    """
+    c, d, layers, heads, vocab = model.transition_dim, model.n_embd, model.n_layer, model.n_head, model.vocab_size
+    tile, word = 16, 4
+    t0 = model.context_len * c + model.obs_dim  # the prefix: T_p history steps and the current observation
+    greedy = config.mode == "greedy"
+    width, expand = (1, 1) if greedy else (config.beam_width, config.n_expand)
+    n_steps = 1 if greedy else config.horizon + 1
+    max_new = n_steps * c - model.obs_dim
+    cap_p, cap_b = -(-t0 // tile) * tile, -(-max_new // tile) * tile
+    # The prefix pass over every agent: its cache, then one layer's scores and activations at a time.
+    prefix = n_agents * (2 * layers * t0 * d + heads * t0 * t0 + 8 * t0 * d)
+    context = model.n_adj * model.context_len * d * 4
+    per_group = 2 * 2 * layers * cap_p * d + context + width * 2 * 2 * layers * cap_b * d
+    n_draws = n_steps * model.act_dim
+    per_row = (2 * layers * (model.act_dim + 2) * d  # the current step's keys and values
+               + 10 * d + max(4 * d, vocab)  # the kernel's scratch and fp32 accumulator
+               + 8 * vocab  # logits and the sampling's temporaries over them
+               + n_steps + 1 + n_draws + 4 * max_new)  # rewards, uniforms, generated tokens (int64, two copies)
+    if config.mode == "naive":  # every token recomputes its row's whole sequence, one layer at a time
+        t = t0 + max_new
+        per_row += 2 * t + 2 * heads * t * t + 18 * t * d
+    groups = n_planned if not greedy else -(-n_planned // _MIN_ROWS) * _MIN_ROWS
+    values = prefix + groups * (per_group + width * expand * per_row)
+    return word * values * 5 // 4  # a quarter on top for the allocator's rounding and the tensors not counted
 
 
 class Planner:

@@ -31,7 +31,7 @@ import numpy as np
 from comat_core.artifact import LoadedModel
 from comat_core.episode import AgentState
 from comat_core.errors import DeadlineExceeded, InvalidRequest, QueueFull, ServiceClosed
-from comat_core.planner import AgentPlan, Planner, PlannerConfig, SearchStopped, next_history
+from comat_core.planner import AgentPlan, Planner, PlannerConfig, SearchStopped, next_history, plan_bytes
 from comat_core.registry import ModelVersion, Registry
 from comat_core.request import validate_agents
 from comat_wire.agents import SEED_LIMIT, Message, message_shape
@@ -60,6 +60,9 @@ class ServiceConfig:
     max_search_rows: int = 16384
     """Largest ``beam_width * n_expand * planned agents`` of one request: the rows its search carries, which
     bound its memory and its time per token."""
+    max_plan_bytes: int = 2 << 30
+    """Largest estimated working memory of one planner call (:func:`~comat_core.planner.plan_bytes`): a request
+    estimated above it is refused, and a batch takes queued requests only while their sum stays within it."""
     allow_naive: bool = True
     """Whether ``planner.mode`` 'naive' (the full-recomputation reference) is accepted; ``comat-serve`` turns it
     off unless ``--allow-naive``."""
@@ -71,7 +74,7 @@ class ServiceConfig:
 
     def __post_init__(self) -> None:
         for name in ("max_batch", "max_queue", "max_agents", "max_beam_width", "max_n_expand", "max_search_rows",
-                     "search_threads"):
+                     "max_plan_bytes", "search_threads"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if not self.max_wait_ms >= 0:
@@ -174,13 +177,23 @@ def planner_config(
     return PlannerConfig(**kwargs)
 
 
-def check_search_size(cfg: PlannerConfig, n_planned: int, config: ServiceConfig) -> None:
-    """Refuse a request whose search would carry more than ``config.max_search_rows`` rows."""
+def check_search_size(cfg: PlannerConfig, loaded: LoadedModel, n_agents: int, n_planned: int,
+                      config: ServiceConfig) -> int:
+    """Refuse a request whose search would carry more than ``config.max_search_rows`` rows, or whose working
+    memory is estimated above ``config.max_plan_bytes``; returns that estimate, bytes."""
     rows = (1 if cfg.mode == "greedy" else cfg.beam_width * cfg.n_expand) * n_planned
     if rows > config.max_search_rows:
         raise InvalidRequest(
             f"planner.beam_width: beam_width x n_expand x planned agents = {rows} rows, at most "
             f"{config.max_search_rows} on this server", "planner.beam_width")
+    need = plan_bytes(loaded.config, cfg, n_agents, n_planned)
+    if need > config.max_plan_bytes:
+        field = "planner.mode" if cfg.mode == "naive" else "planner.beam_width"
+        raise InvalidRequest(
+            f"{field}: this plan needs about {need / 2**20:.0f} MiB of working memory (beam_width x n_expand x "
+            f"planned agents, horizon, the model's size), at most {config.max_plan_bytes / 2**20:.0f} MiB on this "
+            "server", field)
+    return need
 
 
 def check_messages(received: Sequence[Message], picked: list[int] | None, loaded: LoadedModel) -> list[Message]:
@@ -265,6 +278,8 @@ class _Request:
     future: concurrent.futures.Future[PlanResult] = field(default_factory=concurrent.futures.Future)
     received: list[Message] | None = None
     """Decentralized: the messages the one planned agent received; None for a joint request."""
+    bytes: int = 0
+    """The plan's estimated working memory (:func:`~comat_core.planner.plan_bytes`)."""
 
 
 class _VersionWorker:
@@ -347,14 +362,18 @@ class _VersionWorker:
         return self._admit(batch)
 
     def _gather(self, batch: list[_Request], key: PlannerConfig) -> None:
-        """Move queued requests with planner config ``key`` into ``batch`` for at most max_wait_ms."""
+        """Move queued requests with planner config ``key`` into ``batch`` for at most max_wait_ms, while the
+        batch's estimated working memory stays within max_plan_bytes."""
         until = time.monotonic() + self.config.max_wait_ms / 1000.0
+        held = sum(r.bytes for r in batch)
         while True:
             keep: deque[_Request] = deque()
             while self.queue:
                 req = self.queue.popleft()
-                if len(batch) < self.config.max_batch and req.config == key:
+                if (len(batch) < self.config.max_batch and req.config == key
+                        and held + req.bytes <= self.config.max_plan_bytes):
                     batch.append(req)
+                    held += req.bytes
                 else:
                     keep.append(req)
             self.queue = keep
@@ -509,7 +528,8 @@ class PlanningService:
         checked = validate_agents(loaded, _shape_empty_histories(agents, loaded))
         cfg = planner_config(planner, loaded, self.config)
         picked = _check_only(only, loaded.config.n_agents)
-        check_search_size(cfg, len(picked) if picked is not None else len(checked), self.config)
+        need = check_search_size(cfg, loaded, len(checked), len(picked) if picked is not None else len(checked),
+                                 self.config)
         seed = cfg.seed if cfg.seed is not None else random.getrandbits(62)
         request = _Request(
             agents=checked,
@@ -519,6 +539,7 @@ class PlanningService:
             deadline=deadline,
             submitted=submitted,
             received=None if received is None else check_messages(received, picked, loaded),
+            bytes=need,
         )
         while not worker.enqueue(request):  # it retired between lookup and enqueue
             worker = self._worker(version, retired=worker)

@@ -240,6 +240,10 @@ class Workspace:
             buf = self._buffers[name] = torch.empty(numel, dtype=dtype)
         return buf[:numel].view(shape)
 
+    def nbytes(self) -> int:
+        """Bytes this workspace holds."""
+        return sum(b.numel() * b.element_size() for b in self._buffers.values())
+
 
 class KernelStepper:
     """The cached search with each token's whole incremental step in one native call (CPU, see ``kernels``).

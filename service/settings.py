@@ -50,6 +50,11 @@ class Settings(BaseSettings):
         16384, ge=1,
         description="largest beam_width x n_expand x planned agents of one request (bounds its memory and time)",
     )
+    max_plan_mib: float = Field(
+        2048, gt=0,
+        description="largest estimated working memory of one planner call, MiB: a request above it is refused "
+        "(422 / INVALID_ARGUMENT naming planner.beam_width), a batch takes requests only while their sum fits",
+    )
     allow_naive: bool = Field(False, description="accept planner.mode 'naive' (the full-recomputation reference, "
                               "hundreds of times slower): off on a server unless asked for")
     session_idle_s: float = Field(60.0, gt=0, description="gRPC streaming sessions idle this long are dropped")
@@ -79,6 +84,7 @@ class Settings(BaseSettings):
             max_beam_width=self.max_beam_width,
             max_n_expand=self.max_n_expand,
             max_search_rows=self.max_search_rows,
+            max_plan_bytes=int(self.max_plan_mib * 2**20),
             allow_naive=self.allow_naive,
             search_threads=self.search_threads,
         )

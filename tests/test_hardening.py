@@ -110,6 +110,18 @@ def test_a_short_deadline_stops_the_plan_and_frees_the_server(http: httpx.Client
     assert http.post("/v1/plan", json=body()).status_code == 200
 
 
+def test_a_plan_above_the_memory_budget_is_a_422_before_any_work(tmp_path: Path) -> None:
+    publish_tiny(open_registry(tmp_path / "home"), tmp_path)
+    with comat_serve(tmp_path / "home", "--default-model", "tiny", "--max-plan-mib", "4") as ports:
+        wide = {"beam_width": 256, "n_expand": 16, "horizon": 1}  # about 20 MiB for the tiny model
+        err = refused(httpx.post(f"{ports['url']}/v1/plan", json=body(planner=wide), timeout=30))
+        assert err["field"] == "planner.beam_width" and "MiB of working memory" in err["message"]
+        with PlannerGrpcClient(ports["target"]) as client, pytest.raises(InvalidRequest) as bad:
+            client.plan("tiny", make_agents(), planner=wide)
+        assert bad.value.field == "planner.beam_width"
+        assert httpx.post(f"{ports['url']}/v1/plan", json=body(), timeout=30).status_code == 200
+
+
 def test_writes_need_the_admin_token(http: httpx.Client) -> None:
     move = {"version": 2}
     missing = http.put("/v1/models/tiny/aliases/canary", json=move)

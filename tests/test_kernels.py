@@ -14,7 +14,7 @@ from helpers import agent_states, plan_results, planner_model
 
 from comat_core import kernels
 from comat_core.artifact import LoadedModel
-from comat_core.planner import Planner, PlannerConfig
+from comat_core.planner import Planner, PlannerConfig, plan_bytes
 from comat_core.steppers import CachedStepper, KernelStepper, supports
 
 LIB = kernels.load()
@@ -290,3 +290,23 @@ def test_native_greedy_mode_equals_torch(discrete: bool) -> None:
     reference = plan_results(Planner(loaded, native=False).plan(requests, cfg))
     np.testing.assert_array_equal(native[0], reference[0])
     np.testing.assert_allclose(native[1], reference[1], rtol=1e-4, atol=1e-5)
+
+
+@needs_kernels
+@pytest.mark.parametrize("planner", [
+    {"beam_width": 8, "n_expand": 2, "horizon": 1},
+    {"beam_width": 64, "n_expand": 4, "horizon": 1},
+    {"mode": "greedy"},
+])
+def test_the_memory_estimate_bounds_the_search_buffers(planner: dict[str, object]) -> None:
+    """The search's caches and scratch live in the thread's workspace (native stepper) and are what grows with
+    the beam; the estimate holds them, and does not overstate them more than a few times."""
+    loaded = planner_model(n_embd=32, n_head=2)
+    search = Planner(loaded, native=True)
+    cfg = PlannerConfig(seed=0, **planner)  # type: ignore[arg-type]
+    search.plan([agent_states(loaded.config, h=2)], cfg)
+    held = search._workspace().nbytes()
+    estimate = plan_bytes(loaded.config, cfg, 2, 2)
+    assert 0 < held <= estimate
+    if cfg.mode != "greedy":
+        assert estimate < 4 * held

@@ -13,7 +13,7 @@ from servers import block_worker, make_agents, publish_tiny
 
 from comat_core.episode import step_seed
 from comat_core.errors import DeadlineExceeded, InvalidRequest, ModelNotFound, QueueFull
-from comat_core.planner import Planner, PlannerConfig
+from comat_core.planner import Planner, PlannerConfig, plan_bytes
 from comat_core.planning import BatchReport, PlanningService, PlanResult, ServiceClosed, ServiceConfig
 from comat_core.registry import Registry, open_registry
 
@@ -265,3 +265,31 @@ def test_a_plan_with_time_left_is_not_stopped(registry: Registry) -> None:
     with PlanningService(registry, WIDE) as svc:
         result = svc.submit("tiny", make_agents(), FAST, deadline=time.monotonic() + 60).result(30)
     assert len(result.agents) == 2
+
+
+def test_a_plan_above_the_memory_budget_is_refused_naming_the_estimate(registry: Registry) -> None:
+    loaded = registry.load("tiny:1")
+    need = plan_bytes(loaded.config, PlannerConfig(beam_width=64, n_expand=4, horizon=1), 2, 2)
+    with PlanningService(registry, ServiceConfig(max_plan_bytes=need - 1)) as svc:
+        with pytest.raises(InvalidRequest, match="MiB of working memory") as err:
+            svc.submit("tiny", make_agents(), {"beam_width": 64, "n_expand": 4, "horizon": 1})
+        assert err.value.field == "planner.beam_width"
+        assert svc.stats()["queue_depth"] == 0  # refused before it was queued
+        assert svc.plan("tiny", make_agents(), FAST).agents  # smaller plans go on
+
+
+def test_a_batch_holds_no_more_than_the_memory_budget(registry: Registry) -> None:
+    """Six queued requests that fit two at a time are planned in batches of at most two."""
+    loaded = registry.load("tiny:1")
+    wide = {"beam_width": 32, "n_expand": 2, "horizon": 1}
+    need = plan_bytes(loaded.config, PlannerConfig(**wide), 2, 2)
+    with PlanningService(registry, ServiceConfig(max_plan_bytes=2 * need + need // 2, max_wait_ms=0.0)) as svc:
+        release = block_worker(svc)
+        reports: list[BatchReport] = []
+        svc.observers.append(reports.append)
+        futures = [svc.submit("tiny", make_agents(seed=s), {**wide, "seed": s}) for s in range(6)]
+        release.set()
+        results = [f.result(30) for f in futures]
+    assert max(r.timings["batch_size"] for r in results) == 2
+    assert sum(r.size for r in reports if r.size > 1) + sum(1 for r in reports if r.size == 1) >= 6
+
