@@ -41,8 +41,8 @@ from comat_core.envs.mamujoco import MaMuJoCoEnv
 from comat_core.envs.policies import MLPPolicy, load_shipped_policy
 from comat_core.episode import AgentState, run_planned_episodes
 from comat_core.model.bc_mlp import BCConfig, BCPolicy, train_bc_mlp
-from comat_core.planner import Planner, PlannerConfig
-from comat_core.train import split_episodes
+from comat_core.planning.planner import Planner, PlannerConfig
+from comat_core.training.train import split_episodes
 
 BUCKETS = ((0, 5), (5, 25), (25, 75), (75, 10**9))
 EVAL_SEED_BASE = 10_000

@@ -29,7 +29,7 @@ from comat_core.envs import make_env
 from comat_core.envs.scores import has_references, normalized_score
 from comat_core.episode import run_planned_episodes
 from comat_core.model import COMAT
-from comat_core.planner import Planner, PlannerConfig
+from comat_core.planning.planner import Planner, PlannerConfig
 
 EVAL_SEED_BASE = 10_000
 

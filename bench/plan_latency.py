@@ -4,7 +4,7 @@ Random weights (latency does not depend on training), n_embd 128, 4 layers, 4 he
 beam 64, n_expand 2, for 2-halfcheetah's shape (2 agents, 12-dim obs, 3-dim actions) and 4-ant's (4, 42, 2),
 fp32 and bf16, on 1 and 2 threads, for both steppers:
 
-- ``native``: the default on CPU, one native call per token (``comat_core.kernels``); "2 threads" is two search
+- ``native``: the default on CPU, one native call per token (``comat_core.planning.kernels``); "2 threads" is two search
   threads (``Planner(workers=2)``) of one torch thread each, the agents split between them;
 - ``torch``: the pure-torch cached stepper; "2 threads" is two intra-op torch threads;
 - ``naive``: the full-recomputation reference (2 intra-op threads), with the speedup of each cached row over it.
@@ -35,13 +35,13 @@ import numpy as np
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from comat_core import kernels
 from comat_core.artifact import LoadedModel
 from comat_core.config import EnvSpec, ModelConfig
 from comat_core.episode import AgentState
 from comat_core.hardware import cpu_bf16, cpu_info, describe, resolve_precision
 from comat_core.model import COMAT
-from comat_core.planner import Planner, PlannerConfig
+from comat_core.planning import kernels
+from comat_core.planning.planner import Planner, PlannerConfig
 from comat_core.tokenizer import Tokenizer
 
 SHAPES = {"2-halfcheetah": (2, 12, 3), "4-ant": (4, 42, 2)}

@@ -1,6 +1,6 @@
 """Does the planner's memory estimate bound what a plan really takes?
 
-The planning service refuses a request whose :func:`comat_core.planner.plan_bytes` is above its budget
+The planning service refuses a request whose :func:`comat_core.planning.planner.plan_bytes` is above its budget
 (``comat-serve --max-plan-mib``), so the estimate must not fall short of the real peak. For each planner setting,
 a fresh process loads the paper-sized model of the shape (2-halfcheetah or 4-ant, as ``bench/plan_latency.py``),
 plans once greedily (so the libraries and the model are in memory), then plans the setting once, and reports
@@ -45,7 +45,7 @@ def child(shape: str, beam: int, expand: int, horizon: int, mode: str) -> dict[s
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from plan_latency import SHAPES, make
 
-    from comat_core.planner import PlannerConfig, plan_bytes
+    from comat_core.planning.planner import PlannerConfig, plan_bytes
 
     torch.set_num_threads(1)
     planner, agents = make(SHAPES[shape])

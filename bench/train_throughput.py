@@ -33,8 +33,8 @@ import torch
 from comat_core.config import ModelConfig, TrainConfig
 from comat_core.hardware import cpu_bf16, cpu_info, describe, resolve_precision
 from comat_core.model import COMAT
-from comat_core.train import autocast, make_optimizer
-from comat_core.windows import column_weights
+from comat_core.training.train import autocast, make_optimizer
+from comat_core.training.windows import column_weights
 
 
 def bench_config(dropout: float = 0.1) -> ModelConfig:

@@ -25,7 +25,7 @@ from comat_core.envs.base import MultiAgentEnv
 from comat_wire.agents import AgentHistory, AgentState, step_seed
 
 if TYPE_CHECKING:
-    from comat_core.planner import PlannerConfig
+    from comat_core.planning.planner import PlannerConfig
 
 @dataclass
 class Decision:

@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from comat_core.errors import ComatError
-from comat_core.recipes import RECIPES
+from comat_core.training.recipes import RECIPES
 
 STATE_FILE = "state.json"
 EVAL_SEED_BASE = 10_000
@@ -240,7 +240,7 @@ class Experiment:
     def trained(self, cell: Cell, dataset: Any) -> tuple[Path, dict[str, Any]]:
         """The run directory of the cell's model; a finished run is reused, an interrupted one resumed."""
         from comat_core.config import ModelConfig, TrainConfig
-        from comat_core.train import train
+        from comat_core.training.train import train
 
         context = VARIANTS[cell.variant].context
         key = f"{cell.env}/{cell.quality}/{context}/s{cell.seed}"

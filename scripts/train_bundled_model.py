@@ -49,9 +49,9 @@ def main(argv: list[str] | None = None) -> int:
     from comat_core.envs import make_env
     from comat_core.episode import run_planned_episodes
     from comat_core.manifest import MANIFEST_FILE, WEIGHTS_FILE
-    from comat_core.planner import Planner, PlannerConfig
-    from comat_core.recipes import RECIPES
-    from comat_core.train import train
+    from comat_core.planning.planner import Planner, PlannerConfig
+    from comat_core.training.recipes import RECIPES
+    from comat_core.training.train import train
 
     torch.set_num_threads(args.threads)
     t0 = time.perf_counter()

@@ -28,7 +28,7 @@ from pydantic import ValidationError
 from service.settings import LogLevel, Settings
 
 if TYPE_CHECKING:
-    from comat_core.planning import PlanningService
+    from comat_core.planning.service import PlanningService
     from comat_core.registry import Registry
 
 log = logging.getLogger("comat.serve")
@@ -220,7 +220,7 @@ def write_port_file(path: Path, info: dict[str, Any]) -> None:
 
 async def serve(settings: Settings) -> int:
     """Run both servers until SIGTERM or SIGINT; return the exit status."""
-    from comat_core.planning import PlanningService
+    from comat_core.planning.service import PlanningService
     from comat_core.registry import open_registry
 
     registry = open_registry(settings.home)
@@ -272,7 +272,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     setup_logging(settings.log_level)
     import torch
 
-    from comat_core import kernels
+    from comat_core.planning import kernels
 
     if settings.threads > 0:
         torch.set_num_threads(settings.threads)

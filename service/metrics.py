@@ -1,6 +1,6 @@
 """Prometheus metrics of the planning service (``comat_`` prefix, durations in seconds).
 
-One :class:`Metrics` per :class:`~comat_core.planning.PlanningService` (``metrics_for(service)``), on its own
+One :class:`Metrics` per :class:`~comat_core.planning.service.PlanningService` (``metrics_for(service)``), on its own
 collector registry so several servers in one process (tests) never clash. Both transports record into it:
 
 - ``comat_request_duration_seconds{transport, route, code}``: request latency, histogram.
@@ -17,7 +17,7 @@ import weakref
 
 from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 
-from comat_core.planning import BatchReport, PlanningService
+from comat_core.planning.service import BatchReport, PlanningService
 
 LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0)
 BATCH_BUCKETS = (1, 2, 4, 8, 16, 32, 64, 128, 256)

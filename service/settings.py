@@ -14,7 +14,7 @@ from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 if TYPE_CHECKING:  # imported when used: comat_core.planning loads torch, and --help should not wait for it
-    from comat_core.planning import ServiceConfig
+    from comat_core.planning.service import ServiceConfig
 
 LogLevel = Literal["debug", "info", "warning", "error"]
 
@@ -72,7 +72,7 @@ class Settings(BaseSettings):
 
     def service_config(self) -> ServiceConfig:
         """The planning service's knobs."""
-        from comat_core.planning import ServiceConfig
+        from comat_core.planning.service import ServiceConfig
 
         return ServiceConfig(
             max_batch=self.max_batch,

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from comat_core.data import cli
+from comat_core.cli import data as cli
 from comat_core.data.build import SMAX_RANDOM_PROB, build_dataset, plan_episodes
 from comat_core.data.dataset import MultiAgentDataset
 from comat_core.envs.policies import shipped_policies

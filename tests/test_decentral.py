@@ -10,7 +10,7 @@ import pytest
 from helpers import planner_model
 
 from comat_core.errors import InvalidRequest
-from comat_core.planner import Planner, PlannerConfig
+from comat_core.planning.planner import Planner, PlannerConfig
 from comat_wire.agents import AgentHistory, AgentState, Message, step_seed
 
 STEPS = 6  # past T_p = 3: the windows fill, then slide
@@ -95,7 +95,7 @@ def test_the_received_messages_are_what_the_plan_reads() -> None:
 def test_the_planning_service_plans_decentralized_requests_like_the_planner(tmp_path: Path) -> None:
     from servers import publish_tiny
 
-    from comat_core.planning import PlanningService, ServiceConfig
+    from comat_core.planning.service import PlanningService, ServiceConfig
     from comat_core.registry import open_registry
 
     registry = open_registry(tmp_path / "home")
@@ -134,7 +134,7 @@ def test_over_rest_each_agent_plans_alone_and_gets_the_joint_action(tmp_path: Pa
     import httpx
     from servers import agents_json, publish_tiny, rest_server
 
-    from comat_core.planning import PlanningService, ServiceConfig
+    from comat_core.planning.service import PlanningService, ServiceConfig
     from comat_core.registry import open_registry
 
     registry = open_registry(tmp_path / "home")

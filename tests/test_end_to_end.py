@@ -43,7 +43,7 @@ def train_tiny_smax(out: Path) -> Path:
     from comat_core.config import ModelConfig, TrainConfig
     from comat_core.data.build import assemble, run_episode, smax_actor
     from comat_core.envs import make_env
-    from comat_core.train import train
+    from comat_core.training.train import train
 
     with make_env("5m_vs_6m") as env:
         battles = [run_episode(env, smax_actor(0.0), i, np.random.default_rng(i)) for i in range(4)]

@@ -15,7 +15,7 @@ from client.evaluate import evaluate, latency_summary, main
 from client.transports import LocalTransport, open_transport, resolve_remote
 from comat_core.config import ModelConfig, TrainConfig
 from comat_core.errors import ComatError, InvalidRequest, ModelNotFound
-from comat_core.planner import Planner, PlannerConfig
+from comat_core.planning.planner import Planner, PlannerConfig
 from comat_core.registry import open_registry
 from comat_wire.agents import AgentHistory, step_seed
 
@@ -32,7 +32,7 @@ EPISODE_FIELDS = {"seed", "session_seed", "return", "length", "capped", "normali
 def train_tiny_halfcheetah(out: Path) -> Path:
     """A 1-layer, 16-wide COMAT trained 3 steps on 2 real medium episodes (seconds); returns its artifact dir."""
     from comat_core.data.build import build_dataset
-    from comat_core.train import train
+    from comat_core.training.train import train
 
     dataset = build_dataset("2-halfcheetah", "medium", episodes=2, seed=0)
     model_cfg = ModelConfig.for_env(dataset.env_spec(), n_embd=16, n_layer=1, n_head=2, n_bins=11,

@@ -28,7 +28,7 @@ from client.grpc import PlannerGrpcClient
 from client.http import PlannerHttpClient
 from comat_core.episode import AgentState, step_seed
 from comat_core.errors import DeadlineExceeded, InvalidRequest, ModelNotFound, QueueFull
-from comat_core.planning import PlanningService, ServiceConfig
+from comat_core.planning.service import PlanningService, ServiceConfig
 from comat_core.registry import Registry, open_registry
 from comat_wire.grpc import messages as convert
 from comat_wire.grpc._gen import planner_pb2 as pb
@@ -537,8 +537,8 @@ def test_every_planner_override_is_named_alike_everywhere() -> None:
     package's list and the planning service's type table: a field added in one place and not the others fails."""
     import dataclasses
 
-    from comat_core.planner import PlannerConfig
-    from comat_core.planning import _FIELD_TYPES
+    from comat_core.planning.planner import PlannerConfig
+    from comat_core.planning.service import _FIELD_TYPES
     from comat_wire.grpc.messages import PLANNER_FIELDS
     from service.rest.schemas import PlannerIn
 

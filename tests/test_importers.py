@@ -171,7 +171,7 @@ def test_quality_guess() -> None:
 def test_cli_import_og_marl_then_load(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     import argparse
 
-    from comat_core.data import cli
+    from comat_core.cli import data as cli
     from comat_core.data.dataset import MultiAgentDataset
 
     folder = tmp_path / "vault-poor"

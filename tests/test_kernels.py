@@ -12,10 +12,10 @@ import torch
 import torch.nn.functional as F
 from helpers import agent_states, plan_results, planner_model
 
-from comat_core import kernels
 from comat_core.artifact import LoadedModel
-from comat_core.planner import Planner, PlannerConfig, plan_bytes
-from comat_core.steppers import CachedStepper, KernelStepper, supports
+from comat_core.planning import kernels
+from comat_core.planning.planner import Planner, PlannerConfig, plan_bytes
+from comat_core.planning.steppers import CachedStepper, KernelStepper, supports
 
 LIB = kernels.load()
 REQUIRED = os.environ.get("COMAT_REQUIRE_KERNELS", "").lower() in ("1", "true", "yes")
@@ -206,7 +206,7 @@ def test_native_steps_give_the_torch_steppers_logits(precision: str) -> None:
     model = planner._model(precision)
     assert supports(model)
     agents = agent_states(model.config, 3)
-    from comat_core.request import encode_rows
+    from comat_core.planning.request import encode_rows
 
     rows = encode_rows(loaded, [agents], model.config.horizon)
     emb, cache = model.prefix(rows.prefix, rows.agent, rows.step_valid, capacity=rows.prefix.shape[1])

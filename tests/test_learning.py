@@ -16,7 +16,7 @@ from comat_core.envs import make_env
 from comat_core.episode import run_planned_episode
 from comat_core.errors import ArtifactError
 from comat_core.model.bc_mlp import BCConfig, BCPolicy, train_bc_mlp
-from comat_core.planner import Planner, PlannerConfig
+from comat_core.planning.planner import Planner, PlannerConfig
 
 SEEDS = (10_000, 10_001)
 STEPS = 100
@@ -46,7 +46,7 @@ def mean_return(policy: Planner | BCPolicy) -> float:
 
 
 def test_comat_trained_for_seconds_beats_random_actions(tmp_path: Path, medium: MultiAgentDataset) -> None:
-    from comat_core.train import train
+    from comat_core.training.train import train
 
     model = ModelConfig.for_env(medium.env_spec(), n_embd=32, n_layer=1, n_head=2, n_bins=32, context_len=1,
                                 horizon=0, dropout=0.0)

@@ -22,7 +22,7 @@ from comat_core.config import EnvSpec, ModelConfig
 from comat_core.errors import ArtifactError
 from comat_core.model import COMAT
 from comat_core.tokenizer import Tokenizer
-from comat_core.windows import column_weights, loss_mask
+from comat_core.training.windows import column_weights, loss_mask
 
 CONTEXTS = ["attention", "mlp", "none"]
 

@@ -8,11 +8,11 @@ import pytest
 import torch
 from helpers import agent_states, planner_model
 
-from comat_core import kernels
 from comat_core.artifact import LoadedModel
-from comat_core.planner import Planner
-from comat_core.request import encode_rows
-from comat_core.steppers import CachedStepper, KernelStepper, supports
+from comat_core.planning import kernels
+from comat_core.planning.planner import Planner
+from comat_core.planning.request import encode_rows
+from comat_core.planning.steppers import CachedStepper, KernelStepper, supports
 
 CONTEXT_LEN = 3
 

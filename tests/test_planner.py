@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 from comat_core.episode import AgentState
 from comat_core.errors import InvalidRequest
-from comat_core.planner import Planner, PlannerConfig
+from comat_core.planning.planner import Planner, PlannerConfig
 
 
 def make_planner(n_agents: int = 2, discrete: bool = False, context: str = "attention", seed: int = 0) -> Planner:
@@ -216,7 +216,7 @@ def test_fully_masked_agent_and_long_horizon_are_errors() -> None:
 
 
 def test_a_stop_check_ends_the_search_between_tokens() -> None:
-    from comat_core.planner import SearchStopped
+    from comat_core.planning.planner import SearchStopped
 
     planner = make_planner(2)
     asked = []

@@ -13,8 +13,8 @@ from servers import block_worker, make_agents, publish_tiny
 
 from comat_core.episode import step_seed
 from comat_core.errors import DeadlineExceeded, InvalidRequest, ModelNotFound, QueueFull
-from comat_core.planner import Planner, PlannerConfig, plan_bytes
-from comat_core.planning import BatchReport, PlanningService, PlanResult, ServiceClosed, ServiceConfig
+from comat_core.planning.planner import Planner, PlannerConfig, plan_bytes
+from comat_core.planning.service import BatchReport, PlanningService, PlanResult, ServiceClosed, ServiceConfig
 from comat_core.registry import Registry, open_registry
 
 FAST = {"beam_width": 4, "horizon": 1}

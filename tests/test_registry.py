@@ -336,7 +336,7 @@ def test_killed_publisher_leaves_no_visible_version(tmp_path: Path, point: str) 
 
 
 def test_registry_sources_never_unpickle() -> None:
-    sources = [*(REPO / "comat_core" / "registry").glob("*.py"), REPO / "comat_core" / "registry_cli.py"]
+    sources = [*(REPO / "comat_core" / "registry").glob("*.py"), REPO / "comat_core" / "cli" / "registry.py"]
     for path in sources:
         text = path.read_text()
         assert not re.search(r"^\s*(import|from)\s+(pickle|marshal|dill|joblib)\b", text, re.M), path

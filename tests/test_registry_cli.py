@@ -19,7 +19,7 @@ REPO = Path(__file__).resolve().parents[1]
 @pytest.fixture(autouse=True)
 def _only_registry_commands(monkeypatch: pytest.MonkeyPatch) -> None:
     # Isolates these tests from the other subcommands' modules.
-    monkeypatch.setattr(cli, "SUBCOMMAND_MODULES", ("comat_core.registry_cli",))
+    monkeypatch.setattr(cli, "SUBCOMMAND_MODULES", ("comat_core.cli.registry",))
 
 
 def run(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]:
@@ -115,7 +115,7 @@ def test_verify_exit_codes(capsys: pytest.CaptureFixture[str], home: str) -> Non
 
 def test_real_process_exit_code_and_stderr(home: str) -> None:
     script = (
-        "import sys; import comat_core.cli as c; c.SUBCOMMAND_MODULES = ('comat_core.registry_cli',); "
+        "import sys; import comat_core.cli as c; c.SUBCOMMAND_MODULES = ('comat_core.cli.registry',); "
         "sys.exit(c.main(sys.argv[1:]))"
     )
     proc = subprocess.run(

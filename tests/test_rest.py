@@ -15,7 +15,7 @@ from servers import RestServer, agents_json, block_worker, make_agents, publish_
 
 from client.http import AsyncPlannerHttpClient, PlannerHttpClient
 from comat_core.errors import DeadlineExceeded, InvalidRequest, ModelNotFound, QueueFull
-from comat_core.planning import PlanningService, ServiceConfig
+from comat_core.planning.service import PlanningService, ServiceConfig
 from comat_core.registry import Registry, open_registry
 from service.rest.deps import AppOptions
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from comat_core.sampling import expectation, filter_cdf, sample
+from comat_core.planning.sampling import expectation, filter_cdf, sample
 
 
 def test_filter_cdf_keeps_the_smallest_likely_set() -> None:

@@ -22,7 +22,7 @@ from schemathesis.specs.openapi.checks import (
 )
 from servers import publish_tiny, rest_server
 
-from comat_core.planning import PlanningService
+from comat_core.planning.service import PlanningService
 from comat_core.registry import open_registry
 from service.rest.deps import AppOptions
 from service.settings import Settings

@@ -14,7 +14,7 @@ from servers import publish_tiny
 
 from comat_core.episode import AgentState, step_seed
 from comat_core.errors import DeadlineExceeded, InvalidRequest, ModelNotFound
-from comat_core.planning import PlanningService, ServiceConfig
+from comat_core.planning.service import PlanningService, ServiceConfig
 from comat_core.registry import open_registry
 from service.grpc.sessions import Session, SessionAborted, SessionManager, SessionsFull
 from service.grpc.steps import OpenSpec, SessionModel, StepInput, check_step

@@ -20,7 +20,7 @@ from comat_core.config import ModelConfig, TrainConfig
 from comat_core.data.dataset import MultiAgentDataset
 from comat_core.data.synthetic import make_coupled_dataset
 from comat_core.errors import ArtifactError
-from comat_core.train import batch_indices, lr_at, prepare, split_episodes, train
+from comat_core.training.train import batch_indices, lr_at, prepare, split_episodes, train
 
 
 def tiny(dataset: MultiAgentDataset, **overrides: Any) -> ModelConfig:

@@ -10,7 +10,7 @@ from helpers import random_tokens, tiny_config, tiny_model
 
 from comat_core.config import ModelConfig
 from comat_core.data.dataset import MultiAgentDataset
-from comat_core.windows import WindowSampler, column_weights, loss_mask, window_starts
+from comat_core.training.windows import WindowSampler, column_weights, loss_mask, window_starts
 
 MASK_CONFIGS = [
     tiny_config(),
@@ -136,7 +136,7 @@ def test_sampler_rejects_wrong_token_shape() -> None:
 
 
 def test_short_histories_look_like_an_episode_start() -> None:
-    from comat_core.windows import history_drops
+    from comat_core.training.windows import history_drops
 
     config = tiny_config(n_agents=2, context_len=3, horizon=1)
     tokens = np.arange(40 * 2 * config.transition_dim).reshape(40, 2, config.transition_dim) % config.n_bins + 1
@@ -153,7 +153,7 @@ def test_short_histories_look_like_an_episode_start() -> None:
 
 def test_start_windows_fill_their_share_of_every_batch() -> None:
     from comat_core.config import TrainConfig
-    from comat_core.train import batch_windows
+    from comat_core.training.train import batch_windows
 
     config = tiny_config(n_agents=2, context_len=2, horizon=1)
     t_s = np.concatenate([np.arange(0, 99), np.arange(100, 199)])

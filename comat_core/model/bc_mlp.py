@@ -3,7 +3,7 @@
 Each agent has its own MLP from its current local observation (standardized with the training split's mean and
 standard deviation) to its action: mean-squared error on continuous actions, cross-entropy over the action set
 (with the legal mask at plan time) on discrete ones. No history, no context, no search. It is trained on the
-same episode split as :func:`comat_core.train.train` (``split_episodes`` with the same seed and validation
+same episode split as :func:`comat_core.training.train.train` (``split_episodes`` with the same seed and validation
 fraction), so a BC-MLP row and a COMAT row of a results table saw the same data.
 
 Artifacts are a directory with ``bc_mlp.safetensors`` (weights and normalization) and ``bc_mlp.json`` (format,
@@ -32,7 +32,7 @@ from comat_core.config import EnvSpec, _DictMixin
 from comat_core.data.dataset import MultiAgentDataset
 from comat_core.episode import AgentState
 from comat_core.errors import ArtifactError
-from comat_core.planner import AgentPlan, JointPlan, PlannerConfig
+from comat_core.planning.planner import AgentPlan, JointPlan, PlannerConfig
 
 FORMAT = "comat.bc_mlp/1"
 WEIGHTS = "bc_mlp.safetensors"
@@ -119,7 +119,7 @@ def train_bc_mlp(
     """Train BC-MLP on the training episodes of ``dataset`` and write its artifact to ``out_dir``."""
     from tqdm.auto import tqdm
 
-    from comat_core.train import split_episodes
+    from comat_core.training.train import split_episodes
 
     if threads:
         torch.set_num_threads(threads)
@@ -190,7 +190,7 @@ def is_bc_mlp(path: str | os.PathLike[str]) -> bool:
 
 
 class BCPolicy:
-    """A trained BC-MLP that answers :meth:`comat_core.planner.Planner.plan`'s call (the planner settings are
+    """A trained BC-MLP that answers :meth:`comat_core.planning.planner.Planner.plan`'s call (the planner settings are
     ignored: it has no search). It reads each agent's current observation only."""
 
     history_len = 0

@@ -26,7 +26,7 @@ from comat_core.model.context import (
     route_context,
 )
 from comat_core.model.transformer import Block, KVCache, attention_mask
-from comat_core.windows import column_weights, loss_mask
+from comat_core.training.windows import column_weights, loss_mask
 
 
 class COMAT(nn.Module):

@@ -15,8 +15,8 @@ import numpy as np
 from comat_core.artifact import LoadedModel
 from comat_core.episode import AgentState
 from comat_core.errors import InvalidRequest
-from comat_core.planner import AgentPlan
-from comat_core.planning import PlanResult
+from comat_core.planning.planner import AgentPlan
+from comat_core.planning.service import PlanResult
 from comat_core.registry import ModelSummary, ModelVersion
 from comat_wire.agents import Message, message_shape
 from comat_wire.grpc._gen import planner_pb2 as pb

@@ -20,7 +20,7 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
 from comat_core.errors import InvalidRequest, Unauthorized
-from comat_core.planning import PlanningService
+from comat_core.planning.service import PlanningService
 from comat_wire.grpc._gen import planner_pb2 as pb
 from service.auth import bearer, is_token
 from service.grpc.errors import abort

@@ -13,7 +13,7 @@ from collections.abc import AsyncIterator
 import grpc
 
 from comat_core.errors import ComatError, InvalidRequest
-from comat_core.planning import PlanningService
+from comat_core.planning.service import PlanningService
 from comat_wire.grpc._gen import planner_pb2 as pb
 from comat_wire.grpc._gen import planner_pb2_grpc as pb_grpc
 from comat_wire.grpc.status import status_of

@@ -34,7 +34,7 @@ import numpy as np
 from comat_core.artifact import LoadedModel
 from comat_core.episode import AgentState, step_seed
 from comat_core.errors import DeadlineExceeded, InvalidRequest, QueueFull, SessionAborted
-from comat_core.planning import PlanResult, ServiceConfig, planner_config
+from comat_core.planning.service import PlanResult, ServiceConfig, planner_config
 from comat_core.registry import ModelVersion
 from service.grpc.steps import OpenSpec, SessionModel, StepInput, StepOutput, check_step
 
@@ -46,7 +46,7 @@ class SessionsFull(QueueFull):
 
 
 class PlanBackend(Protocol):
-    """What sessions need of :class:`~comat_core.planning.PlanningService`."""
+    """What sessions need of :class:`~comat_core.planning.service.PlanningService`."""
 
     def loaded(self, ref: str) -> tuple[ModelVersion, LoadedModel]: ...
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from fastapi import FastAPI
 
-from comat_core.planning import PlanningService
+from comat_core.planning.service import PlanningService
 from service.metrics import Metrics, metrics_for
 from service.rest import errors, routes_health, routes_models, routes_plan
 from service.rest.deps import AppOptions

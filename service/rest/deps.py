@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 from fastapi import HTTPException, Request
 
-from comat_core.planning import PlanningService
+from comat_core.planning.service import PlanningService
 from service.auth import bearer, is_token
 from service.metrics import Metrics
 

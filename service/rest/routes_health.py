@@ -9,7 +9,7 @@ from fastapi import APIRouter, Depends
 from fastapi.responses import JSONResponse, PlainTextResponse, Response
 
 from comat_core.errors import ComatError
-from comat_core.planning import PlanningService
+from comat_core.planning.service import PlanningService
 from service.metrics import Metrics
 from service.rest.deps import AppOptions, get_metrics, get_options, get_service
 from service.rest.schemas import HealthOut

@@ -6,7 +6,7 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, Path
 
-from comat_core.planning import PlanningService
+from comat_core.planning.service import PlanningService
 from comat_core.registry.refs import MAX_VERSION
 from comat_wire.agents import message_shape
 from service.rest.deps import get_service, require_admin, require_api

@@ -9,8 +9,8 @@ from fastapi import APIRouter, Depends, Request
 
 from comat_core.episode import AgentState
 from comat_core.errors import InvalidRequest
-from comat_core.planning import PlanningService, PlanResult
-from comat_core.request import check_float32_range
+from comat_core.planning.request import check_float32_range
+from comat_core.planning.service import PlanningService, PlanResult
 from comat_wire.agents import Message
 from service.rest.deps import AppOptions, get_options, get_service, require_api
 from service.rest.schemas import AgentIn, AgentPlanRequest, AgentPlanResponse, ErrorOut, PlanRequest, PlanResponse

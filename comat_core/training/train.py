@@ -24,13 +24,13 @@ import torch
 import torch.distributed as dist
 
 from comat_core.artifact import save_artifact
-from comat_core.checkpoint import load_checkpoint, save_checkpoint
 from comat_core.config import ModelConfig, TrainConfig
 from comat_core.data.dataset import MultiAgentDataset
 from comat_core.hardware import resolve_precision
 from comat_core.model import COMAT
 from comat_core.tokenizer import Tokenizer, dataset_columns
-from comat_core.windows import WindowSampler, column_weights, history_drops, window_starts
+from comat_core.training.checkpoint import load_checkpoint, save_checkpoint
+from comat_core.training.windows import WindowSampler, column_weights, history_drops, window_starts
 
 LogFn = Callable[[dict[str, Any]], None]
 

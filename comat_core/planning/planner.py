@@ -22,16 +22,16 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
-from comat_core import kernels
 from comat_core.artifact import LoadedModel
 from comat_core.config import ModelConfig, _DictMixin
 from comat_core.episode import AgentState
 from comat_core.errors import InvalidRequest
 from comat_core.hardware import resolve_precision
 from comat_core.model import COMAT, ContextKV, KVCache
-from comat_core.request import encode_rows
-from comat_core.sampling import expectation, sample
-from comat_core.steppers import CachedStepper, KernelStepper, NaiveStepper, Workspace, supports
+from comat_core.planning import kernels
+from comat_core.planning.request import encode_rows
+from comat_core.planning.sampling import expectation, sample
+from comat_core.planning.steppers import CachedStepper, KernelStepper, NaiveStepper, Workspace, supports
 from comat_wire.agents import Message, message_shape
 
 Mode = Literal["beam", "greedy", "naive"]
@@ -194,7 +194,7 @@ class Planner:
         """``workers`` > 1 searches the agents of a call in that many threads (on CPU, with one torch thread
         each, this uses several cores better than intra-op threads do on these small products).
 
-        ``native``: run each token of the cached search as one native call (:mod:`comat_core.kernels`,
+        ``native``: run each token of the cached search as one native call (:mod:`comat_core.planning.kernels`,
         ``KernelStepper``); None does so on CPU wherever the library loads and the model's sizes suit it, False
         never (the pure-torch ``CachedStepper``), True requires it.
         """

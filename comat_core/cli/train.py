@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any, get_args
 
 from comat_core.config import ModelConfig, TrainConfig
-from comat_core.recipes import RECIPES
+from comat_core.training.recipes import RECIPES
 
 MODEL_FLAGS: dict[str, str] = {
     "n_embd": "embedding width d_e",
@@ -91,7 +91,7 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from comat_core.data.dataset import MultiAgentDataset
-    from comat_core.train import train
+    from comat_core.training.train import train
 
     if args.threads:
         torch.set_num_threads(args.threads)

@@ -3,7 +3,7 @@
 :class:`PlanningService` resolves a model reference through the registry on every request (so a moved alias
 serves its new version from the next request on, while requests already queued finish on the old one),
 validates the request synchronously (a bad request never reaches a batch), and hands it to the micro-batcher
-of its model version: one worker thread per version owning one :class:`~comat_core.planner.Planner`, fed by a
+of its model version: one worker thread per version owning one :class:`~comat_core.planning.planner.Planner`, fed by a
 bounded queue. The worker gathers up to ``max_batch`` queued requests with the same planner config (seeds
 aside: every request keeps its own) for at most ``max_wait_ms`` and plans them in one call, so throughput
 grows with concurrency. A full queue is refused (:class:`~comat_core.errors.QueueFull`) instead of letting
@@ -31,9 +31,9 @@ import numpy as np
 from comat_core.artifact import LoadedModel
 from comat_core.episode import AgentState
 from comat_core.errors import DeadlineExceeded, InvalidRequest, QueueFull, ServiceClosed
-from comat_core.planner import AgentPlan, Planner, PlannerConfig, SearchStopped, next_history, plan_bytes
+from comat_core.planning.planner import AgentPlan, Planner, PlannerConfig, SearchStopped, next_history, plan_bytes
+from comat_core.planning.request import validate_agents
 from comat_core.registry import ModelVersion, Registry
-from comat_core.request import validate_agents
 from comat_wire.agents import SEED_LIMIT, Message, message_shape
 
 log = logging.getLogger(__name__)
@@ -61,7 +61,7 @@ class ServiceConfig:
     """Largest ``beam_width * n_expand * planned agents`` of one request: the rows its search carries, which
     bound its memory and its time per token."""
     max_plan_bytes: int = 2 << 30
-    """Largest estimated working memory of one planner call (:func:`~comat_core.planner.plan_bytes`): a request
+    """Largest estimated working memory of one planner call (:func:`~comat_core.planning.planner.plan_bytes`): a request
     estimated above it is refused, and a batch takes queued requests only while their sum stays within it."""
     allow_naive: bool = True
     """Whether ``planner.mode`` 'naive' (the full-recomputation reference) is accepted; ``comat-serve`` turns it
@@ -279,7 +279,7 @@ class _Request:
     received: list[Message] | None = None
     """Decentralized: the messages the one planned agent received; None for a joint request."""
     bytes: int = 0
-    """The plan's estimated working memory (:func:`~comat_core.planner.plan_bytes`)."""
+    """The plan's estimated working memory (:func:`~comat_core.planning.planner.plan_bytes`)."""
 
 
 class _VersionWorker:

@@ -16,10 +16,10 @@ from collections.abc import Sequence
 from comat_core.errors import ComatError
 
 SUBCOMMAND_MODULES = (
-    "comat_core.train_cli",
-    "comat_core.registry_cli",
-    "comat_core.data.cli",
-    "comat_core.demo",
+    "comat_core.cli.train",
+    "comat_core.cli.registry",
+    "comat_core.cli.data",
+    "comat_core.cli.demo",
 )
 ENTRY_POINT_GROUP = "comat.commands"
 

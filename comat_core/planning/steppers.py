@@ -18,9 +18,9 @@ from typing import cast
 import torch
 import torch.nn.functional as F
 
-from comat_core import kernels
 from comat_core.model import COMAT, ContextKV, KVCache
 from comat_core.model.transformer import Block
+from comat_core.planning import kernels
 
 
 def _first_logits(model: COMAT, last_emb: torch.Tensor, t0: int, ctx: ContextKV | None, rows: int) -> torch.Tensor:

@@ -31,9 +31,9 @@ def run(args: argparse.Namespace) -> int:
     from comat_core.data.build import build_dataset
     from comat_core.envs import make_env
     from comat_core.episode import run_planned_episode
-    from comat_core.planner import Planner, PlannerConfig
+    from comat_core.planning.planner import Planner, PlannerConfig
     from comat_core.registry import open_registry
-    from comat_core.train import train
+    from comat_core.training.train import train
 
     work = args.workdir or Path(tempfile.mkdtemp(prefix="comat-demo-"))
     t0 = time.perf_counter()
