@@ -293,3 +293,31 @@ def test_a_batch_holds_no_more_than_the_memory_budget(registry: Registry) -> Non
     assert max(r.timings["batch_size"] for r in results) == 2
     assert sum(r.size for r in reports if r.size > 1) + sum(1 for r in reports if r.size == 1) >= 6
 
+
+
+def test_a_request_is_validated_once(registry: Registry, monkeypatch: pytest.MonkeyPatch) -> None:
+    """submit checks the agents into CheckedAgents; the planner's encoding trusts them and checks nothing again."""
+    from comat_core.planning import request
+
+    fields: list[str] = []
+    real = request._array
+
+    def counted(value: object, field: str, *args: object, **kwargs: object) -> np.ndarray:
+        fields.append(field)
+        return real(value, field, *args, **kwargs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(request, "_array", counted)
+    with PlanningService(registry, ServiceConfig(max_wait_ms=0.0)) as svc:
+        assert len(svc.plan("tiny", make_agents(), FAST).agents) == 2
+    assert fields.count("agents[0].observation") == 1 and fields.count("agents[1].history.actions") == 1
+
+
+def test_checked_agents_are_checked_again_for_another_model(registry: Registry, tmp_path: Path) -> None:
+    from comat_core.planning.request import validate_agents
+
+    loaded = registry.load("tiny:1")
+    checked = validate_agents(loaded, make_agents())
+    assert validate_agents(loaded, checked) is checked
+    three = publish_tiny(open_registry(tmp_path / "three"), tmp_path, n_agents=3)
+    with pytest.raises(InvalidRequest, match="3 agents"):
+        validate_agents(open_registry(tmp_path / "three").load(three.ref), checked)

@@ -242,7 +242,7 @@ class Planner:
     @torch.inference_mode()
     def plan(
         self,
-        requests: list[list[AgentState]],
+        requests: Sequence[Sequence[AgentState]],
         config: PlannerConfig | None = None,
         *,
         seeds: Sequence[int | None] | None = None,
@@ -317,7 +317,7 @@ class Planner:
     def _uniforms(
         self,
         config: PlannerConfig,
-        requests: list[list[AgentState]],
+        requests: Sequence[Sequence[AgentState]],
         planned: list[int],
         n_agents: int,
         seeds: Sequence[int | None] | None,

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 
 from comat_core.artifact import LoadedModel
+from comat_core.config import ModelConfig
 from comat_core.episode import AgentState
 from comat_core.errors import InvalidRequest
 
@@ -24,6 +26,19 @@ class Rows:
 
 
 _F32_MAX = float(np.finfo(np.float32).max)
+
+
+class CheckedAgents(tuple[AgentState, ...]):
+    """One request's agents as :func:`validate_agents` checked them against a model: the right count, shapes,
+    dtypes, ranges and masks. Encoding them for that model (:func:`encode_rows`, the planner) trusts them as
+    they are; for any other model they are checked again. Only :func:`validate_agents` makes one."""
+
+    config: ModelConfig
+
+    def __new__(cls, agents: Iterable[AgentState], config: ModelConfig) -> CheckedAgents:
+        self = super().__new__(cls, agents)
+        self.config = config
+        return self
 
 
 def _array(value: object, field: str, shape: tuple[int, ...], dtype: type = np.float32) -> np.ndarray:
@@ -56,12 +71,15 @@ def _steps(history: object) -> int:
     return int(shape[0]) if len(shape) >= 1 else -1
 
 
-def validate_agents(loaded: LoadedModel, agents: list[AgentState]) -> list[AgentState]:
+def validate_agents(loaded: LoadedModel, agents: Sequence[AgentState]) -> CheckedAgents:
     """Check every agent's arrays against the model's env spec; raise :class:`InvalidRequest` naming the field.
 
-    Returns the agents with their arrays converted to the right dtypes.
+    Returns the agents with their arrays converted to the right dtypes, as :class:`CheckedAgents` (agents already
+    checked against this model come back as they are).
     """
     cfg, spec = loaded.config, loaded.env_spec
+    if isinstance(agents, CheckedAgents) and agents.config is cfg:
+        return agents
     if len(agents) != cfg.n_agents:
         raise InvalidRequest(f"agents: the model plans for {cfg.n_agents} agents, got {len(agents)}", "agents")
     out = []
@@ -93,11 +111,12 @@ def validate_agents(loaded: LoadedModel, agents: list[AgentState]) -> list[Agent
             if not legal.any():
                 raise InvalidRequest(f"{f}.legal: every action is masked; at least one must be legal", f"{f}.legal")
         out.append(AgentState(obs, hobs, hact, hrew, legal))
-    return out
+    return CheckedAgents(out, cfg)
 
 
-def encode_rows(loaded: LoadedModel, requests: list[list[AgentState]], horizon: int) -> Rows:
-    """Validate and tokenize requests into planner rows (history left-padded to T_p and masked)."""
+def encode_rows(loaded: LoadedModel, requests: Sequence[Sequence[AgentState]], horizon: int) -> Rows:
+    """Tokenize requests into planner rows (history left-padded to T_p and masked), validating those that are
+    not :class:`CheckedAgents` of this model yet."""
     cfg = loaded.config
     if horizon > cfg.horizon:
         raise InvalidRequest(

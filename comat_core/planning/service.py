@@ -32,7 +32,7 @@ from comat_core.artifact import LoadedModel
 from comat_core.episode import AgentState
 from comat_core.errors import DeadlineExceeded, InvalidRequest, QueueFull, ServiceClosed
 from comat_core.planning.planner import AgentPlan, Planner, PlannerConfig, SearchStopped, next_history, plan_bytes
-from comat_core.planning.request import validate_agents
+from comat_core.planning.request import CheckedAgents, validate_agents
 from comat_core.registry import ModelVersion, Registry
 from comat_wire.agents import SEED_LIMIT, Message, message_shape
 
@@ -269,7 +269,7 @@ def _shape_empty_histories(agents: Sequence[AgentState], loaded: LoadedModel) ->
 
 @dataclass
 class _Request:
-    agents: list[AgentState]
+    agents: CheckedAgents  # validated once, at submit: the planner trusts them
     config: PlannerConfig  # seed cleared: requests with equal configs share a batch
     seed: int
     only: list[int] | None
