@@ -16,11 +16,8 @@ from comat_wire.agents import AgentState, Message
 from comat_wire.errors import InvalidRequest
 from comat_wire.grpc._gen import planner_pb2 as pb
 
-PLANNER_FIELDS = (
-    "beam_width", "horizon", "n_expand", "cdf_act", "discount", "mode", "precision", "seed", "return_trajectory",
-    "decoding",
-)
-"""Every field of ``PlannerOverrides`` (the same names as PlannerConfig's)."""
+PLANNER_FIELDS = tuple(f.name for f in pb.PlannerOverrides.DESCRIPTOR.fields)
+"""Every field of the contract's ``PlannerOverrides`` (the same names as PlannerConfig's: a test holds them equal)."""
 
 
 def set_action(msg: pb.AgentPlan | pb.StreamReply, action: np.ndarray | int) -> None:
