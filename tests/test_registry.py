@@ -118,6 +118,30 @@ def test_bare_name_is_default_alias_else_newest(reg: Registry, tmp_path: Path) -
     assert reg.resolve("m").version == 3
 
 
+def test_resolutions_are_cached_until_anything_is_committed(
+    reg: Registry, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A served plan resolves its model reference on every request: the answer is kept until the index changes,
+    and a move by another process (another connection) is seen at once."""
+    for seed in range(2):
+        reg.publish(make_artifact(tmp_path / f"a{seed}", seed), "m", aliases=["prod"] if seed == 0 else ())
+    reads: list[tuple[str, int]] = []
+    real = reg.index.get_version
+    monkeypatch.setattr(reg.index, "get_version", lambda name, v: (reads.append((name, v)), real(name, v))[1])
+    assert [reg.resolve("m@prod").version for _ in range(5)] == [1] * 5
+    assert len(reads) == 1
+    other = subprocess.run(  # another process moves the alias
+        [sys.executable, "-c", "import sys; from comat_core.registry import open_registry; "
+         "open_registry(sys.argv[1]).set_alias('m', 'prod', 2)", str(tmp_path / "home")],
+        capture_output=True, text=True, cwd=REPO)
+    assert other.returncode == 0, other.stderr
+    assert reg.resolve("m@prod").version == 2 and len(reads) == 2
+    reg.set_alias("m", "prod", 1)  # and a move through this registry
+    before = len(reads)
+    assert [reg.resolve("m@prod").version for _ in range(3)] == [1] * 3
+    assert len(reads) == before + 1
+
+
 def test_unknown_names_versions_and_aliases(reg: Registry, tmp_path: Path) -> None:
     reg.publish(make_artifact(tmp_path / "a"), "m", aliases=["staging"])
     with pytest.raises(ModelNotFound, match="no model named 'nope'"):

@@ -155,6 +155,11 @@ class IndexStore(abc.ABC):
     def check(self) -> list[str]:
         """Problems the index finds in itself (an empty list when healthy)."""
 
+    def generation(self) -> object | None:
+        """A value that changes, as seen from the calling thread, whenever anything has been committed to the
+        index since (by this process or any other); None when the store cannot tell (nothing is cached)."""
+        return None
+
 
 class BlobStore(abc.ABC):
     """Immutable content-addressed bytes, keyed by their sha256."""

@@ -10,6 +10,7 @@ from __future__ import annotations
 import hashlib
 import math
 import os
+import threading
 import time
 from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
@@ -84,6 +85,7 @@ class Registry:
         self.blobs = blobs
         self.loader: Loader = loader or _artifact_loader
         self.cache: ModelCache[Any] = ModelCache(cache_size)
+        self._resolved = threading.local()  # per thread: {ref: version} while the index's generation holds
 
     # -- publishing --
 
@@ -161,9 +163,23 @@ class Registry:
     def resolve(self, ref: str | ModelRef) -> ModelVersion:
         """The version a reference names; ``ModelNotFound`` names what is missing.
 
-        A bare name resolves through the alias ``default`` when it exists, else to the newest version.
+        A bare name resolves through the alias ``default`` when it exists, else to the newest version. Answers
+        are cached per reference until anything is committed to the index (an alias moved, a version published
+        or deleted, here or by another process), so serving a plan costs one ``generation`` check.
         """
-        parsed = parse_ref(ref)
+        generation = self.index.generation()
+        if generation is None:
+            return self._resolve(parse_ref(ref))
+        local = self._resolved
+        if getattr(local, "generation", None) != generation:
+            local.generation, local.refs = generation, {}
+        key = ref if isinstance(ref, str) else str(ref)
+        found: ModelVersion | None = local.refs.get(key)
+        if found is None:
+            found = local.refs[key] = self._resolve(parse_ref(ref))
+        return found
+
+    def _resolve(self, parsed: ModelRef) -> ModelVersion:
         for _ in range(3):  # an alias may move and its old target be deleted between the two reads
             version = self._target(parsed)
             found = self.index.get_version(parsed.name, version)

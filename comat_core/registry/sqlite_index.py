@@ -117,6 +117,11 @@ class SQLiteIndex(IndexStore):
         self._local.conn = (os.getpid(), conn)
         return conn
 
+    def generation(self) -> object | None:
+        """SQLite's ``data_version`` on this thread's read connection: it changes with every commit made by
+        any other connection, and writes here always take a connection of their own."""
+        return (os.getpid(), self._reader().execute("PRAGMA data_version").fetchone()[0])
+
     @contextmanager
     def _read(self) -> Iterator[sqlite3.Connection]:
         conn = self._reader()
