@@ -74,6 +74,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
     parser.add_argument("--out", type=Path, default=None, help="JSON (default: RUN/learning_curve.json)")
     parser.add_argument("--plot", type=Path, default=None, help="also draw the curve as a PNG")
+    parser.add_argument("--title", default=None, help="the plot's title (default: the run directory's name)")
     parser.add_argument("--reference", action="append", default=[], metavar="LABEL=RETURN",
                         help="a return to draw as a dashed line (the behaviour policy's, BC-MLP's); repeatable")
     args = parser.parse_args(argv)
@@ -119,12 +120,12 @@ def main(argv: list[str] | None = None) -> int:
     out.write_text(json.dumps(report, indent=1) + "\n")
     print(f"wrote {out}")
     if args.plot:
-        plot(report, list(configs), args.plot)
+        plot(report, list(configs), args.plot, args.title or args.run.name)
         print(f"wrote {args.plot}")
     return 0
 
 
-def plot(report: dict[str, Any], names: list[str], path: Path) -> None:
+def plot(report: dict[str, Any], names: list[str], path: Path, title: str) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -143,7 +144,7 @@ def plot(report: dict[str, Any], names: list[str], path: Path) -> None:
         ax.axhline(value, linestyle=style, linewidth=1, color="gray", label=label)
     ax.set_xlabel("training minutes" if use_time else "training steps")
     ax.set_ylabel(f"return over {report['episode_steps']} steps")
-    ax.set_title(f"{report['run']}: closed loop, {len(report['seeds'])} seeds")
+    ax.set_title(f"{title}: closed loop, {len(report['seeds'])} seeds")
     ax.grid(alpha=0.3)
     ax.legend()
     fig.tight_layout()
