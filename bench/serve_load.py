@@ -1,8 +1,20 @@
-"""Load on a running ``comat-serve``: agent plans per second and p50/p99 latency by concurrency and transport.
+"""Load on a running ``comat-serve``: agent plans per second and p50/p99 latency by concurrency, transport and
+mode, and the bytes each mode puts on the wire per agent and step.
 
-N concurrent agents = N closed-loop clients, each planning one agent of a 2-halfcheetah joint step per request
-(``plan_agents=[i % 2]``; the other agent's history is context), sending its next request as soon as the last
-is answered, for ``--seconds`` after a 1 s warm-up; each client is a thread. REST goes through
+N concurrent agents = N closed-loop clients, each planning one agent of a 2-halfcheetah step per request,
+sending its next request as soon as the last is answered, for ``--seconds`` after a 1 s warm-up; each client
+is a thread. The modes (``--modes``):
+
+* ``joint``: ``POST /v1/plan`` / ``Plan`` with every agent's history and ``plan_agents=[i % 2]`` (the other
+  agent's history is context);
+* ``decentral``: ``POST /v1/plan/agent`` / ``PlanAgent``, the agent's own history and the context messages of
+  its neighbours (zeros of the model's message shape), answered with the messages it sends next;
+* ``brokered`` (gRPC only): ``PlanStream`` sessions, N / 2 episodes of two agents, each agent sending only its
+  observation and reward per step while the server keeps the histories and steps the agents in lockstep
+  (concurrencies that are not a multiple of the agents are left out).
+
+Bytes per agent and step are the serialized request plus its answer: JSON bodies over REST, protobuf messages
+over gRPC (without HTTP/2 framing or headers). REST goes through
 ``client.http.PlannerHttpClient`` (one connection per client), gRPC through ``client.grpc.PlannerGrpcClient``
 (one channel shared by the clients). By default the script starts ``comat-serve`` itself twice (batching on,
 then ``--no-batching``) on free ports with a fresh registry holding the bundled model; ``--http-url`` and
@@ -36,7 +48,8 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import numpy as np
 
 from client.http import PlannerHttpClient
-from comat_core.episode import AgentState
+from comat_wire.agents import AgentState, Message
+from comat_wire.rest import agent_plan_body, plan_body
 
 REPO = Path(__file__).resolve().parents[1]
 MODEL = "halfcheetah-medium@default"
@@ -52,6 +65,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--max-wait-ms", type=float, default=2.0, help="--max-wait-ms of the started servers")
     p.add_argument("--server-threads", type=int, default=1, help="torch threads of the started servers")
     p.add_argument("--transports", nargs="+", default=["rest", "grpc"], choices=["rest", "grpc"])
+    p.add_argument("--modes", nargs="+", default=["joint", "decentral", "brokered"],
+                   choices=["joint", "decentral", "brokered"], help="what each request carries (see above)")
     p.add_argument("--http-url", default=None, help="measure this running server instead (e.g. http://host:8000)")
     p.add_argument("--grpc-target", default=None, help="gRPC target of that server (e.g. host:50051)")
     p.add_argument("--out", type=Path, default=REPO / "bench" / "results" / "serve_load.json")
@@ -113,30 +128,125 @@ def closed_loop(call: Callable[[int], Any], n: int, seconds: float) -> dict[str,
     return summarise(latencies, errors[0], seconds)
 
 
-def rest_cell(url: str, agents: list[AgentState], planner: dict[str, Any], n: int, seconds: float) -> Any:
+def neighbour_messages(version: dict[str, Any], agent: int) -> list[Message]:
+    """Context messages of the model's shape from each of ``agent``'s neighbours (zeros, every entry valid)."""
+    shape = version["message_shape"]
+    if shape is None:
+        return []
+    return [Message(j, agent, np.zeros(shape, np.float32), np.ones(shape[0], bool))
+            for j in version["config"]["neighbours"][agent]]
+
+
+def rest_cell(url: str, version: dict[str, Any], agents: list[AgentState], planner: dict[str, Any], mode: str,
+              n: int, seconds: float) -> Any:
     """One connection (a PlannerHttpClient) per client thread."""
     clients = [PlannerHttpClient(url) for _ in range(n)]
+    a = len(agents)
+    messages = [neighbour_messages(version, i) for i in range(a)]
+
+    def call(i: int) -> Any:
+        if mode == "decentral":
+            return clients[i].plan_agent(MODEL, i % a, agents[i % a], messages[i % a], {**planner, "seed": i})
+        return clients[i].plan(MODEL, agents, {**planner, "seed": i}, plan_agents=[i % a])
+
     try:
-        return closed_loop(
-            lambda i: clients[i].plan(MODEL, agents, {**planner, "seed": i}, plan_agents=[i % len(agents)]),
-            n,
-            seconds,
-        )
+        return closed_loop(call, n, seconds)
     finally:
         for c in clients:
             c.close()
 
 
-def grpc_cell(target: str, agents: list[AgentState], planner: dict[str, Any], n: int, seconds: float) -> Any:
-    """One channel (a PlannerGrpcClient) shared by every client thread."""
+def grpc_cell(target: str, version: dict[str, Any], agents: list[AgentState], planner: dict[str, Any], mode: str,
+              n: int, seconds: float) -> Any:
+    """One channel (a PlannerGrpcClient) shared by every client thread; brokered: one stream per agent."""
     from client.grpc import PlannerGrpcClient
 
+    a = len(agents)
+    messages = [neighbour_messages(version, i) for i in range(a)]
     with PlannerGrpcClient(target) as client:
-        return closed_loop(
-            lambda i: client.plan(MODEL, agents, {**planner, "seed": i}, plan_agents=[i % len(agents)], timeout_s=30),
-            n,
-            seconds,
-        )
+        if mode == "brokered":
+            return brokered_cell(client, agents, planner, n, seconds)
+
+        def call(i: int) -> Any:
+            if mode == "decentral":
+                return client.plan_agent(MODEL, i % a, agents[i % a], messages[i % a], {**planner, "seed": i},
+                                         timeout_s=30)
+            return client.plan(MODEL, agents, {**planner, "seed": i}, plan_agents=[i % a], timeout_s=30)
+
+        return closed_loop(call, n, seconds)
+
+
+def brokered_cell(client: Any, agents: list[AgentState], planner: dict[str, Any], n: int, seconds: float) -> Any:
+    """``n // len(agents)`` streaming sessions, one stream and thread per agent; the streams are cancelled once
+    the time is up (an agent whose partner has stopped would wait for it)."""
+    a = len(agents)
+    tag = f"{os.getpid()}-{time.monotonic_ns()}"
+    streams = [client.agent_stream(f"load-{tag}-{i // a}", MODEL, i % a, a, planner=planner, seed=i // a,
+                                   timeout_s=seconds + 60) for i in range(n)]
+    done = threading.Event()
+
+    def stop_streams() -> None:
+        done.wait(seconds + 3.0)
+        for st in streams:
+            st.cancel()
+
+    watchdog = threading.Thread(target=stop_streams)
+    watchdog.start()
+    try:
+        return closed_loop(lambda i: streams[i].step(agents[i % a].observation, None if streams[i].t == 0 else 0.5),
+                           n, seconds)
+    finally:
+        done.set()
+        watchdog.join()
+
+
+def wire_bytes(url: str, target: str | None, version: dict[str, Any], agents: list[AgentState],
+               planner: dict[str, Any]) -> dict[str, dict[str, int]]:
+    """Request + answer bytes per agent and step, by transport and mode, from one real exchange each."""
+    import httpx
+
+    a = len(agents)
+    out: dict[str, dict[str, int]] = {"rest": {}}
+    seeded = {**planner, "seed": 0}
+    joint = plan_body(MODEL, agents, seeded, [0])
+    alone = agent_plan_body(MODEL, 0, agents[0], neighbour_messages(version, 0), seeded)
+    with httpx.Client(base_url=url, timeout=60) as http:
+        for mode, path, body in (("joint", "/v1/plan", joint), ("decentral", "/v1/plan/agent", alone)):
+            answer = http.post(path, json=body)
+            answer.raise_for_status()
+            out["rest"][mode] = len(json.dumps(body, separators=(",", ":"))) + len(answer.content)
+    if target is None or not grpc_available():
+        return out
+    import grpc
+
+    from comat_wire.grpc import messages as convert
+    from comat_wire.grpc._gen import planner_pb2 as pb
+    from comat_wire.grpc._gen import planner_pb2_grpc as pb_grpc
+
+    with grpc.insecure_channel(target) as channel:
+        stub = pb_grpc.PlannerStub(channel)
+        req = convert.plan_request(MODEL, agents, seeded, [0])
+        out["grpc"] = {"joint": req.ByteSize() + stub.Plan(req, timeout=60).ByteSize()}
+        areq = convert.agent_plan_request(MODEL, 0, agents[0], neighbour_messages(version, 0), seeded)
+        out["grpc"]["decentral"] = areq.ByteSize() + stub.PlanAgent(areq, timeout=60).ByteSize()
+        sizes: list[int] = []
+
+        def one_agent(i: int) -> None:  # a session's streams step together: one thread per agent
+            step = pb.StreamRequest(step=pb.StreamStep(t=0, observation=np.asarray(agents[i].observation,
+                                                                                   np.float32).tolist()))
+            opened = pb.StreamRequest(open=pb.StreamOpen(session_id=f"bytes-{os.getpid()}", model=MODEL, agent=i,
+                                                         n_agents=a, planner=convert.planner_message(planner)))
+            call = stub.PlanStream(iter([opened, step, pb.StreamRequest(close=pb.StreamClose())]), timeout=60)
+            for reply in call:
+                sizes.append(step.ByteSize() + reply.ByteSize())
+
+        threads = [threading.Thread(target=one_agent, args=(i,)) for i in range(a)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        out["grpc"]["brokered"] = max(sizes)
+    return out
 
 
 @contextmanager
@@ -178,15 +288,24 @@ def run_pass(args: argparse.Namespace, url: str, target: str | None, label: str)
         version = client.version("halfcheetah-medium", ref)
     agents = request_agents(version)
     planner = {"beam_width": args.beam_width, "horizon": args.horizon}
-    cells: dict[str, Callable[..., Any]] = {"rest": lambda n: rest_cell(url, agents, planner, n, args.seconds)}
-    if "grpc" in args.transports and target is not None and grpc_available():
-        cells["grpc"] = lambda n: grpc_cell(target, agents, planner, n, args.seconds)
+    use_grpc = "grpc" in args.transports and target is not None and grpc_available()
+    sizes = wire_bytes(url, target if use_grpc else None, version, agents, planner)
+    cells: dict[str, Callable[..., Any]] = {
+        "rest": lambda mode, n: rest_cell(url, version, agents, planner, mode, n, args.seconds)}
+    if use_grpc:
+        cells["grpc"] = lambda mode, n: grpc_cell(str(target), version, agents, planner, mode, n, args.seconds)
     rows = []
     for transport in [t for t in args.transports if t in cells]:
-        for n in args.concurrency:
-            row = {"batching": label, "transport": transport, "concurrency": n, **cells[transport](n)}
-            print_row(row)
-            rows.append(row)
+        for mode in args.modes:
+            if mode == "brokered" and transport == "rest":
+                continue  # the brokered sessions are gRPC streams
+            for n in args.concurrency:
+                if mode == "brokered" and n % len(agents):
+                    continue  # whole episodes only
+                row = {"batching": label, "transport": transport, "mode": mode, "concurrency": n,
+                       "bytes_per_agent_step": sizes.get(transport, {}).get(mode), **cells[transport](mode, n)}
+                print_row(row)
+                rows.append(row)
     return rows
 
 
@@ -194,13 +313,15 @@ def print_row(row: dict[str, Any]) -> None:
     def fmt(v: float | None) -> str:
         return "-" if v is None else f"{v:.1f}"
 
-    print(f"{row['batching']:>8} {row['transport']:>5} {row['concurrency']:>5} {row['plans_per_s']:>9.1f} "
+    print(f"{row['batching']:>8} {row['transport']:>5} {row['mode']:>9} {row['concurrency']:>5} "
+          f"{row['bytes_per_agent_step'] or '-':>7} {row['plans_per_s']:>9.1f} "
           f"{fmt(row['p50_ms']):>8} {fmt(row['p99_ms']):>8} {row['errors']:>6}", flush=True)  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
-    print(f"{'batching':>8} {'proto':>5} {'conc':>5} {'plans/s':>9} {'p50 ms':>8} {'p99 ms':>8} {'errors':>6}")
+    print(f"{'batching':>8} {'proto':>5} {'mode':>9} {'conc':>5} {'bytes':>7} {'plans/s':>9} {'p50 ms':>8} "
+          f"{'p99 ms':>8} {'errors':>6}")
     rows: list[dict[str, Any]] = []
     if args.http_url:
         rows += run_pass(args, args.http_url, args.grpc_target, "server")
