@@ -119,6 +119,11 @@ def test_the_planning_service_plans_decentralized_requests_like_the_planner(tmp_
         with pytest.raises(InvalidRequest) as bad:
             svc.submit("tiny", [states[0]] * 2, planner_cfg, only=[0], received=[inbox[0], inbox[0]])
         assert bad.value.field == "messages"
+        with pytest.raises(InvalidRequest, match=r"none came from \[1\]") as missing:  # history, yet no message
+            svc.submit("tiny", [states[0]] * 2, planner_cfg, only=[0], received=[])
+        assert missing.value.field == "messages"
+        start = AgentState.start(states[0].observation, act_dim=2)  # the episode's first step goes without
+        assert svc.submit("tiny", [start] * 2, planner_cfg, only=[0], received=[]).result(30).messages
 
 
 def _rest_agent_body(agent: int, state: AgentState, inbox: list[dict], planner: dict) -> dict:

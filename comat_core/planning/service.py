@@ -196,9 +196,11 @@ def check_search_size(cfg: PlannerConfig, loaded: LoadedModel, n_agents: int, n_
     return need
 
 
-def check_messages(received: Sequence[Message], picked: list[int] | None, loaded: LoadedModel) -> list[Message]:
-    """A decentralized request's messages: for its one planned agent, from its neighbours, in the model's shape
-    (InvalidRequest naming ``messages[k]`` otherwise)."""
+def check_messages(received: Sequence[Message], picked: list[int] | None, loaded: LoadedModel,
+                   history_steps: int) -> list[Message]:
+    """A decentralized request's messages: for its one planned agent, from its neighbours, in the model's shape,
+    one from every neighbour once the agent has history (InvalidRequest naming ``messages[k]`` or ``messages``
+    otherwise). Only an episode's first step, with no history yet, goes without."""
     cfg = loaded.config
     if picked is None or len(picked) != 1:
         raise InvalidRequest("agent: a decentralized request plans exactly one agent", "agent")
@@ -223,6 +225,11 @@ def check_messages(received: Sequence[Message], picked: list[int] | None, loaded
         out.append(Message(int(m.sender), receiver, context, valid))
     if len({m.sender for m in out}) != len(out):
         raise InvalidRequest("messages: at most one message per neighbour", "messages")
+    missing = sorted(set(cfg.neighbours[receiver]) - {m.sender for m in out})
+    if history_steps and shape is not None and missing:
+        raise InvalidRequest(f"messages: agent {receiver} has {history_steps} history steps, so the model reads "
+                             f"its neighbours' messages, and none came from {missing} (only an episode's first "
+                             "step, with no history yet, goes without)", "messages")
     return out
 
 
@@ -538,7 +545,8 @@ class PlanningService:
             only=picked,
             deadline=deadline,
             submitted=submitted,
-            received=None if received is None else check_messages(received, picked, loaded),
+            received=None if received is None else check_messages(
+                received, picked, loaded, checked[picked[0]].history_observations.shape[0] if picked else 0),
             bytes=need,
         )
         while not worker.enqueue(request):  # it retired between lookup and enqueue
