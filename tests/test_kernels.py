@@ -84,13 +84,27 @@ def _ptr(t: torch.Tensor) -> int:
 
 
 @needs_kernels
+def test_the_library_compiles_without_a_warning() -> None:
+    import shutil
+    import subprocess
+
+    compiler = shutil.which(os.environ.get("CC", "cc"))
+    assert compiler is not None  # the library loaded, so it was built here
+    source = kernels._SOURCE
+    done = subprocess.run([compiler, *kernels._FLAGS, "-Wall", "-Wextra", "-Werror", "-fsyntax-only",
+                           str(source)], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+
+
+@needs_kernels
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+@pytest.mark.parametrize("hd", [16, 32, 64])  # the head sizes of the bundled model, the paper's, and a wider one
 @pytest.mark.parametrize(("groups", "per_group", "expand", "t0", "nb", "ne"),
                          [(2, 12, 2, 20, 17, 3), (3, 5, 1, 33, 6, 0), (1, 16, 2, 1, 0, 1), (2, 9, 1, 16, 1, 0)])
-def test_step_attention_matches_a_reference(dtype, groups, per_group, expand, t0, nb, ne) -> None:  # type: ignore[no-untyped-def]
+def test_step_attention_matches_a_reference(dtype, hd, groups, per_group, expand, t0, nb, ne) -> None:  # type: ignore[no-untyped-def]
     assert LIB is not None
     g = torch.Generator().manual_seed(t0 * 7 + nb)
-    heads, hd = 2, 16
+    heads = 2
     d, rows, write_exp = heads * hd, groups * per_group, int(expand > 1 or ne > 0)
     cap_p, cap_b, cap_e = -(-t0 // TILE) * TILE, 32, 5
     qkv = torch.randn(rows, 3 * d, generator=g).to(dtype)
@@ -173,6 +187,18 @@ def _loaded(n_agents: int = 2, discrete: bool = False, context: str = "attention
     """A small model the native stepper takes (head size 16)."""
     sizes: dict[str, object] = {"n_embd": 32, **overrides}
     return planner_model(n_agents, discrete, context, perturb=True, **sizes)
+
+
+@needs_kernels
+@pytest.mark.parametrize(("n_embd", "n_head"), [(64, 2), (128, 2)])  # head sizes 32 and 64
+def test_native_search_equals_torch_at_wider_heads(n_embd: int, n_head: int) -> None:
+    loaded = _loaded(2, n_embd=n_embd, n_head=n_head)
+    native, torch_only = Planner(loaded, native=True), Planner(loaded, native=False)
+    requests = [agent_states(loaded.model.config, 3, seed=1), agent_states(loaded.model.config, 1, seed=2)]
+    cfg = PlannerConfig(precision="fp32", beam_width=6, horizon=2, seed=3, decoding="bin")
+    got, want = plan_results(native.plan(requests, cfg)), plan_results(torch_only.plan(requests, cfg))
+    np.testing.assert_array_equal(got[0], want[0])
+    np.testing.assert_allclose(got[1], want[1], rtol=1e-4, atol=1e-5)
 
 
 @needs_kernels
