@@ -46,7 +46,7 @@ def fresh_kernels(monkeypatch: pytest.MonkeyPatch, tmp_path):  # type: ignore[no
 def test_library_is_built_once_then_loaded_from_its_cache(fresh_kernels) -> None:  # type: ignore[no-untyped-def]
     if kernels.load() is None and not REQUIRED:
         pytest.skip(kernels.status())
-    built = list(fresh_kernels.glob("step_attention-*.so"))
+    built = list(fresh_kernels.glob("token_step-*.so"))
     assert len(built) == 1 and kernels.status().startswith("loaded")
     stamp = built[0].stat().st_mtime_ns
     kernels.reset()

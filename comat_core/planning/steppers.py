@@ -255,7 +255,7 @@ class KernelStepper:
     ``Planner(workers=N)`` run in parallel. Results equal :class:`CachedStepper`'s up to float rounding.
     """
 
-    _BLOCK = 16  # the library's key tile (BLOCK in step_attention.c)
+    _BLOCK = 16  # the library's key tile (BLOCK in token_step.c)
 
     def __init__(
         self,
@@ -375,7 +375,7 @@ class KernelStepper:
         parent = torch.div(index, self.e, rounding_mode="floor")  # the beam each kept expansion came from
         cfg, k = self.model.config, index.numel()
         heads, hd = cfg.n_head, cfg.n_embd // cfg.n_head
-        # Beam keys are tiled, expansion keys and all values position-major (see step_attention.c).
+        # Beam keys are tiled, expansion keys and all values position-major (see token_step.c).
         for tiled, src, exp, dst in zip((1, 0), self.beam_kv, self.exp_kv, self.spare_kv, strict=True):
             for rows_from, part, cap, at, length, src_tiled in (
                 (parent, src, self.cap_b, 0, n, tiled), (index, exp, self.cap_e, n, m, 0)

@@ -1,9 +1,13 @@
 """Native CPU kernels of the planner, compiled on first use with the machine's C compiler.
 
-The beam search's attention is hundreds of tiny per-beam products per token; as torch ops each is a dispatch
-and a batched-matmul launch. ``step_attention.c`` does one layer's incremental attention (and the context
-aggregator's) for every row in one call, with no allocation and the GIL released, so the agents of a plan can
-be searched in parallel threads. The linear layers stay in torch (oneDNN, AMX for bf16 where the CPU has it).
+The beam search generates one token per row at a time; as torch ops every layer of that step is a handful of
+dispatches and tiny batched products per beam. ``token_step.c``'s ``comat_token_step`` runs one token's whole
+step for every row in one call: the token and position embeddings, each block (layer norms, the qkv and output
+projections, the incremental attention over the prefix, beam and expansion caches, the context aggregator's
+attention, the MLP), the final norm and the decoder, with no allocation and the GIL released, so the agents of a
+plan can be searched in parallel threads. Its linear layers call the BLAS that torch ships (MKL's ``sgemm_`` and,
+for bf16, ``cblas_gemm_bf16bf16f32``, looked up in ``libtorch_cpu``); the attention and layer-norm entry points
+are exported on their own too, for the tests.
 
 The library is built with ``$CC`` (default ``cc``) for this CPU (``-march=native``) into a cache directory
 (``$COMAT_KERNEL_CACHE``, else ``$XDG_CACHE_HOME/comat/kernels`` or ``~/.cache/comat/kernels``) named by a hash
@@ -26,7 +30,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-_SOURCE = Path(__file__).with_name("step_attention.c")
+_SOURCE = Path(__file__).with_name("token_step.c")
 _FLAGS = ["-O3", "-march=native", "-ffp-contract=fast", "-fopenmp-simd", "-fno-math-errno", "-fPIC", "-shared",
           "-std=c11"]
 _lock = threading.Lock()
@@ -39,12 +43,12 @@ _GATHER_ARGS = [_p, _p, _p] + [_i] * 13
 _NORM_ARGS = [_i, _i, _i, _p, _p, _p, _p, _p, _f]
 _TOKEN_ARGS = [_p] + [_i] * 7 + [_p]
 
-MAX_LAYERS = 64  # as in step_attention.c
+MAX_LAYERS = 64  # as in token_step.c
 _layers = ctypes.c_void_p * MAX_LAYERS
 
 
 class Model(ctypes.Structure):
-    """The C ``Model`` of step_attention.c: sizes, BLAS entry points and pointers to weights, caches, buffers."""
+    """The C ``Model`` of token_step.c: sizes, BLAS entry points and pointers to weights, caches, buffers."""
 
     _fields_ = [
         *((name, ctypes.c_int) for name in ("n_layer", "d", "heads", "vocab", "transition_dim", "bf16", "t0", "cap_p",
@@ -96,7 +100,7 @@ def cache_dir() -> Path:
 def _build(compiler: str) -> Path:
     source = _SOURCE.read_bytes()
     key = hashlib.sha256(b"\0".join([source, " ".join(_FLAGS).encode(), compiler.encode(), _cpu_id().encode()]))
-    out = cache_dir() / f"step_attention-{key.hexdigest()[:16]}.so"
+    out = cache_dir() / f"token_step-{key.hexdigest()[:16]}.so"
     if out.exists():
         return out
     out.parent.mkdir(parents=True, exist_ok=True)

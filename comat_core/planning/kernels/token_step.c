@@ -1,5 +1,8 @@
 /*
- * Incremental attention of COMAT's beam search: one layer, one new token per row.
+ * The native token step of COMAT's beam search. comat_token_step (at the end) runs one new token per row through
+ * the whole model: embeddings, every block, the final norm and the decoder, its linear layers on the BLAS the
+ * caller passes (torch's MKL). Its core, first below, is the incremental attention: one layer, one new token
+ * per row.
  *
  * The planner's rows are grouped: group g (one agent of one request) holds rows g*R .. g*R + R - 1, and while a
  * step's action and reward tokens are generated every beam is expanded into E consecutive rows. A row attends,
