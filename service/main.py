@@ -218,6 +218,18 @@ def write_port_file(path: Path, info: dict[str, Any]) -> None:
     os.replace(tmp, path)
 
 
+def bound_io_threads(loop: asyncio.AbstractEventLoop, n: int) -> None:
+    """Run blocking request work on at most ``n`` threads: ``asyncio.to_thread`` (plans, registry reads of both
+    transports) and Starlette's threadpool for the sync routes each get ``n``, instead of asyncio's
+    ``min(32, cpus + 4)`` and anyio's 40, so a burst leaves no more threads behind than that."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    import anyio.to_thread
+
+    loop.set_default_executor(ThreadPoolExecutor(max_workers=n, thread_name_prefix="comat-io"))
+    anyio.to_thread.current_default_thread_limiter().total_tokens = n
+
+
 async def serve(settings: Settings) -> int:
     """Run both servers until SIGTERM or SIGINT; return the exit status."""
     from comat_core.planning.service import PlanningService
@@ -228,6 +240,7 @@ async def serve(settings: Settings) -> int:
     service = PlanningService(registry, settings.service_config())
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
+    bound_io_threads(loop, settings.io_threads)
     for sig in (signal.SIGTERM, signal.SIGINT):
         loop.add_signal_handler(sig, stop.set)
     http, http_task, http_port = await _start_http(service, settings)

@@ -39,6 +39,11 @@ class Settings(BaseSettings):
         description="threads that search the agents of one planner call in parallel, each with --threads torch "
         "threads (plans do not depend on it; 2 puts one 2-agent plan on both cores of a 2-core machine)",
     )
+    io_threads: int = Field(
+        8, ge=1, le=256,
+        description="threads that run the blocking part of requests off the event loop (registry reads, validation, "
+        "queueing) for both transports; the process's threads stay bounded by it after bursts",
+    )
     max_batch: int = Field(16, ge=1, description="most requests planned in one planner call")
     max_wait_ms: float = Field(2.0, ge=0, description="how long a batch waits to fill, milliseconds")
     max_queue: int = Field(256, ge=1, description="queued requests per model version before 429 / RESOURCE_EXHAUSTED")

@@ -122,6 +122,37 @@ def test_a_plan_above_the_memory_budget_is_a_422_before_any_work(tmp_path: Path)
         assert httpx.post(f"{ports['url']}/v1/plan", json=body(), timeout=30).status_code == 200
 
 
+def test_a_burst_leaves_the_threads_bounded(tmp_path: Path) -> None:
+    """60 concurrent plans and model reads on a server with --io-threads 2: all answered, and afterwards the
+    process holds at most its idle threads plus the two of each pool that runs blocking work."""
+    import threading
+
+    publish_tiny(open_registry(tmp_path / "home"), tmp_path)
+    with comat_serve(tmp_path / "home", "--default-model", "tiny", "--io-threads", "2") as ports:
+        def threads() -> int:
+            status = Path(f"/proc/{ports['proc'].pid}/status").read_text()
+            return int(next(line for line in status.splitlines() if line.startswith("Threads:")).split()[1])
+
+        with httpx.Client(base_url=ports["url"], timeout=60) as warm:  # a plan and a read start both pools
+            assert warm.post("/v1/plan", json=body()).status_code == 200
+            assert warm.get("/v1/models/tiny").status_code == 200
+        idle = threads()
+        codes: list[int] = []
+
+        def one() -> None:
+            with httpx.Client(base_url=ports["url"], timeout=60) as client:
+                codes.extend([client.post("/v1/plan", json=body()).status_code,
+                              client.get("/v1/models/tiny").status_code])
+
+        burst = [threading.Thread(target=one) for _ in range(60)]
+        for t in burst:
+            t.start()
+        for t in burst:
+            t.join()
+        assert codes == [200] * 120
+        assert threads() <= idle + 2
+
+
 def test_writes_need_the_admin_token(http: httpx.Client) -> None:
     move = {"version": 2}
     missing = http.put("/v1/models/tiny/aliases/canary", json=move)
