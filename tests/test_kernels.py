@@ -66,6 +66,17 @@ def test_disabled_kernels_fall_back_to_torch(fresh_kernels, monkeypatch: pytest.
     assert len(plans[0].agents) == 2
 
 
+def test_a_library_of_another_interface_is_refused(fresh_kernels, monkeypatch: pytest.MonkeyPatch) -> None:  # type: ignore[no-untyped-def]
+    """The binding mirrors the C Model by hand: a library that speaks another interface version, or whose Model
+    has another size, is not called into; the planner falls back to torch."""
+    if kernels.load() is None and not REQUIRED:
+        pytest.skip(kernels.status())
+    kernels.reset()
+    monkeypatch.setattr(kernels, "ABI", kernels.ABI + 1)
+    assert kernels.load() is None and f"expects interface {kernels.ABI}" in kernels.status()
+    assert not Planner(_loaded()).native
+
+
 def test_missing_compiler_is_reported(fresh_kernels, monkeypatch: pytest.MonkeyPatch) -> None:  # type: ignore[no-untyped-def]
     monkeypatch.setenv("CC", "no-such-compiler-here")
     assert kernels.load() is None

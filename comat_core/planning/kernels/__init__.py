@@ -7,7 +7,8 @@ projections, the incremental attention over the prefix, beam and expansion cache
 attention, the MLP), the final norm and the decoder, with no allocation and the GIL released, so the agents of a
 plan can be searched in parallel threads. Its linear layers call the BLAS that torch ships (MKL's ``sgemm_`` and,
 for bf16, ``cblas_gemm_bf16bf16f32``, looked up in ``libtorch_cpu``); the attention and layer-norm entry points
-are exported on their own too, for the tests.
+are exported on their own too, for the tests. The C ``Model`` is mirrored below by hand, so a library is only
+called into once it reports the interface version (``ABI``) and ``Model`` size this binding expects.
 
 The library is built with ``$CC`` (default ``cc``) for this CPU (``-march=native``) into a cache directory
 (``$COMAT_KERNEL_CACHE``, else ``$XDG_CACHE_HOME/comat/kernels`` or ``~/.cache/comat/kernels``) named by a hash
@@ -43,6 +44,7 @@ _GATHER_ARGS = [_p, _p, _p] + [_i] * 13
 _NORM_ARGS = [_i, _i, _i, _p, _p, _p, _p, _p, _f]
 _TOKEN_ARGS = [_p] + [_i] * 7 + [_p]
 
+ABI = 1  # COMAT_ABI in token_step.c: the entry points' arguments and the Model layout below
 MAX_LAYERS = 64  # as in token_step.c
 _layers = ctypes.c_void_p * MAX_LAYERS
 
@@ -132,6 +134,12 @@ def _blas() -> tuple[int, int]:
 
 def _open(path: Path) -> Kernels:
     lib = ctypes.CDLL(str(path))
+    for name in ("comat_abi_version", "comat_model_size"):
+        getattr(lib, name).argtypes, getattr(lib, name).restype = [], ctypes.c_int
+    abi, size = lib.comat_abi_version(), lib.comat_model_size()
+    if abi != ABI or size != ctypes.sizeof(Model):
+        raise OSError(f"{path.name} speaks interface {abi} with a {size}-byte Model; this binding expects "
+                      f"interface {ABI} and {ctypes.sizeof(Model)} bytes")
     functions = {}
     for name, argtypes in (("step_attention", _STEP_ARGS), ("context_attention", _CONTEXT_ARGS),
                            ("gather", _GATHER_ARGS), ("add_layer_norm", _NORM_ARGS), ("token_step", _TOKEN_ARGS)):

@@ -674,6 +674,12 @@ typedef struct {
     void *logits;                    /* (rows, vocab) of the model's dtype */
 } Model;
 
+/* The interface the Python binding mirrors (comat_core/planning/kernels/__init__.py): bump COMAT_ABI with any
+ * change to an entry point's arguments or to Model; the binding refuses a library whose answers differ. */
+#define COMAT_ABI 1
+int comat_abi_version(void) { return COMAT_ABI; }
+int comat_model_size(void) { return (int)sizeof(Model); }
+
 /* y (rows, out) = x (rows, in) . w^T + b, w (out, in); x, w, b, y of the model's dtype; acc fp32 scratch. */
 static void linear(const Model *m, int rows, int in, int out, const void *x, const void *w, const void *b, void *y,
                    float *acc) {
