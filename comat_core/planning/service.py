@@ -38,6 +38,7 @@ from comat_wire.agents import SEED_LIMIT, Message, message_shape
 
 log = logging.getLogger(__name__)
 
+
 @dataclass(frozen=True)
 class ServiceConfig:
     """Deployment knobs of the planning service (the model's own hyperparameters travel with its weights)."""
