@@ -18,16 +18,16 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import argparse
 import json
 import platform
-import signal
 import statistics
-import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import httpx
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from serve_load import started_server
 
 from client.grpc import PlannerGrpcClient
 from comat_core.envs import make_env
@@ -36,21 +36,6 @@ from comat_wire.agents import AgentState
 
 SLOW = {"beam_width": 256, "n_expand": 4, "horizon": 2}
 SMALL = {"mode": "greedy"}
-
-
-def start_server(home: Path) -> tuple[subprocess.Popen[str], dict[str, int]]:
-    port_file = home.parent / "ports.json"
-    cmd = [sys.executable, "-m", "service.main", "--http-port", "0", "--grpc-port", "0", "--port-file",
-           str(port_file), "--home", str(home), "--threads", "1", "--log-level", "warning"]
-    proc = subprocess.Popen(cmd, env={**os.environ, "COMAT_HOME": str(home)}, text=True,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    until = time.monotonic() + 120
-    while not port_file.exists():
-        if proc.poll() is not None or time.monotonic() > until:
-            proc.kill()
-            raise SystemExit("comat-serve did not get ready")
-        time.sleep(0.05)
-    return proc, json.loads(port_file.read_text())
 
 
 def main() -> None:
@@ -67,56 +52,49 @@ def main() -> None:
     states = [AgentState.start(np.asarray(o, np.float32), act_dim=3) for o in obs]
     body = {"agents": [{"observation": np.asarray(o).tolist()} for o in obs]}
     rows: list[dict[str, object]] = []
-    with tempfile.TemporaryDirectory() as tmp:
-        home = Path(tmp) / "home"
-        home.mkdir()
-        proc, ports = start_server(home)
-        try:
-            http = httpx.Client(base_url=f"http://127.0.0.1:{ports['http_port']}", timeout=60)
-            grpc_client = PlannerGrpcClient(f"127.0.0.1:{ports['grpc_port']}")
-            for _ in range(3):  # warm: the model loaded, the workspaces grown
-                http.post("/v1/plan", json={**body, "planner": SLOW})
-            t = time.perf_counter()
+    with started_server("--threads", "1") as (url, target):
+        http = httpx.Client(base_url=url, timeout=60)
+        grpc_client = PlannerGrpcClient(str(target))
+        for _ in range(3):  # warm: the model loaded, the workspaces grown
             http.post("/v1/plan", json={**body, "planner": SLOW})
-            full_ms = (time.perf_counter() - t) * 1000
-            print(f"the slow plan without a deadline: {full_ms:.0f} ms")
+        t = time.perf_counter()
+        http.post("/v1/plan", json={**body, "planner": SLOW})
+        full_ms = (time.perf_counter() - t) * 1000
+        print(f"the slow plan without a deadline: {full_ms:.0f} ms")
 
-            def rest(deadline: float) -> str:
-                r = http.post("/v1/plan", json={**body, "planner": SLOW, "deadline_ms": deadline})
-                return str(r.status_code)
+        def rest(deadline: float) -> str:
+            r = http.post("/v1/plan", json={**body, "planner": SLOW, "deadline_ms": deadline})
+            return str(r.status_code)
 
-            def grpc(deadline: float) -> str:
-                try:
-                    grpc_client.plan("halfcheetah-medium", states, planner=SLOW, timeout_s=deadline / 1000)
-                    return "OK"
-                except DeadlineExceeded:
-                    return "DEADLINE_EXCEEDED"
+        def grpc(deadline: float) -> str:
+            try:
+                grpc_client.plan("halfcheetah-medium", states, planner=SLOW, timeout_s=deadline / 1000)
+                return "OK"
+            except DeadlineExceeded:
+                return "DEADLINE_EXCEEDED"
 
-            print(f"{'transport':>9} {'deadline':>8} {'status':>18} {'median ms':>9} {'max ms':>7} "
-                  f"{'over (median)':>13} {'next plan ms':>12}")
-            for transport, call in (("REST", rest), ("gRPC", grpc)):
-                for deadline in args.deadlines:
-                    waited, after, statuses = [], [], []
-                    for _ in range(args.repeats):
-                        t = time.perf_counter()
-                        statuses.append(call(deadline))
-                        waited.append((time.perf_counter() - t) * 1000)
-                        t = time.perf_counter()
-                        http.post("/v1/plan", json={**body, "planner": SMALL})
-                        after.append((time.perf_counter() - t) * 1000)
-                    row = {"transport": transport, "deadline_ms": deadline,
-                           "statuses": sorted(set(statuses)), "median_ms": round(statistics.median(waited), 1),
-                           "max_ms": round(max(waited), 1),
-                           "overshoot_median_ms": round(statistics.median(waited) - deadline, 1),
-                           "next_plan_median_ms": round(statistics.median(after), 1)}
-                    rows.append(row)
-                    print(f"{transport:>9} {deadline:>8.0f} {','.join(row['statuses']):>18} "  # type: ignore[arg-type]
-                          f"{row['median_ms']:>9} {row['max_ms']:>7} {row['overshoot_median_ms']:>13} "
-                          f"{row['next_plan_median_ms']:>12}", flush=True)
-            grpc_client.close()
-        finally:
-            proc.send_signal(signal.SIGTERM)
-            proc.wait(30)
+        print(f"{'transport':>9} {'deadline':>8} {'status':>18} {'median ms':>9} {'max ms':>7} "
+              f"{'over (median)':>13} {'next plan ms':>12}")
+        for transport, call in (("REST", rest), ("gRPC", grpc)):
+            for deadline in args.deadlines:
+                waited, after, statuses = [], [], []
+                for _ in range(args.repeats):
+                    t = time.perf_counter()
+                    statuses.append(call(deadline))
+                    waited.append((time.perf_counter() - t) * 1000)
+                    t = time.perf_counter()
+                    http.post("/v1/plan", json={**body, "planner": SMALL})
+                    after.append((time.perf_counter() - t) * 1000)
+                row = {"transport": transport, "deadline_ms": deadline,
+                       "statuses": sorted(set(statuses)), "median_ms": round(statistics.median(waited), 1),
+                       "max_ms": round(max(waited), 1),
+                       "overshoot_median_ms": round(statistics.median(waited) - deadline, 1),
+                       "next_plan_median_ms": round(statistics.median(after), 1)}
+                rows.append(row)
+                print(f"{transport:>9} {deadline:>8.0f} {','.join(row['statuses']):>18} "  # type: ignore[arg-type]
+                      f"{row['median_ms']:>9} {row['max_ms']:>7} {row['overshoot_median_ms']:>13} "
+                      f"{row['next_plan_median_ms']:>12}", flush=True)
+        grpc_client.close()
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({"machine": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
                                     "load_average": os.getloadavg(), "slow_plan_ms": round(full_ms, 1),

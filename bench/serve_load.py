@@ -250,14 +250,13 @@ def wire_bytes(url: str, target: str | None, version: dict[str, Any], agents: li
 
 
 @contextmanager
-def started_server(args: argparse.Namespace, batching: bool) -> Iterator[tuple[str, str | None]]:
-    """``comat-serve`` on free ports with a fresh registry (the bundled model), stopped with SIGTERM."""
-    with tempfile.TemporaryDirectory(prefix="comat-serve-load-") as tmp:
+def started_server(*flags: str) -> Iterator[tuple[str, str | None]]:
+    """``comat-serve`` with ``flags`` on free ports with a fresh registry (the bundled model), stopped with SIGTERM;
+    yields its REST URL and gRPC target (the benchmarks that need a real server share it)."""
+    with tempfile.TemporaryDirectory(prefix="comat-serve-bench-") as tmp:
         port_file = Path(tmp) / "ports.json"
         cmd = [sys.executable, "-m", "service.main", "--home", str(Path(tmp) / "home"), "--http-port", "0",
-               "--grpc-port", "0", "--port-file", str(port_file), "--threads", str(args.server_threads),
-               "--max-batch", str(args.max_batch), "--max-wait-ms", str(args.max_wait_ms), "--log-level", "warning",
-               "--batching" if batching else "--no-batching"]  # fmt: skip
+               "--grpc-port", "0", "--port-file", str(port_file), "--log-level", "warning", *flags]
         proc = subprocess.Popen(cmd, cwd=REPO, env={**os.environ, "OMP_WAIT_POLICY": "PASSIVE"})
         try:
             until = time.monotonic() + 120
@@ -327,7 +326,9 @@ def main(argv: list[str] | None = None) -> int:
         rows += run_pass(args, args.http_url, args.grpc_target, "server")
     else:
         for batching in (True, False):
-            with started_server(args, batching) as (url, target):
+            flags = ["--threads", str(args.server_threads), "--max-batch", str(args.max_batch), "--max-wait-ms",
+                     str(args.max_wait_ms), "--batching" if batching else "--no-batching"]
+            with started_server(*flags) as (url, target):
                 rows += run_pass(args, url, target, "on" if batching else "off")
     result = {
         "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
