@@ -8,20 +8,22 @@ ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_DISABLE_PIP_VERSION_CHECK=1
     OMP_WAIT_POLICY=PASSIVE COMAT_HOME=/home/comat/.comat MUJOCO_GL=disable
 
 RUN useradd --create-home --uid 10001 comat
-# A C compiler: the planner builds its native CPU kernels on first use (without one it plans in pure torch)
-RUN apt-get update && apt-get install -y --no-install-recommends gcc libc6-dev && rm -rf /var/lib/apt/lists/*
 WORKDIR /app
 
 # torch first, from the CPU index, in its own layer: it is most of the image and changes least often
 RUN pip install --no-cache-dir torch==2.13.0 --index-url https://download.pytorch.org/whl/cpu
 
-COPY pyproject.toml README.md ./
+COPY pyproject.toml setup.py README.md ./
 COPY comat_wire ./comat_wire
 COPY comat_core ./comat_core
 COPY service ./service
 COPY client ./client
 COPY comat_lab ./comat_lab
-RUN pip install --no-cache-dir .
+# The install compiles the planner's native CPU kernel (one library, a code path per CPU level); the compiler
+# goes again in the same layer: the installed kernel needs none at run time
+RUN apt-get update && apt-get install -y --no-install-recommends gcc libc6-dev \
+    && pip install --no-cache-dir . \
+    && apt-get purge -y --auto-remove gcc libc6-dev && rm -rf /var/lib/apt/lists/*
 
 USER comat
 RUN mkdir -p "$COMAT_HOME"

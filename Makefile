@@ -6,7 +6,7 @@ export OMP_WAIT_POLICY ?= PASSIVE
 
 .PHONY: setup demo test lint typecheck unit bench clean
 
-$(VENV)/.installed: pyproject.toml requirements/smax-no-deps.txt
+$(VENV)/.installed: pyproject.toml setup.py requirements/smax-no-deps.txt
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install -q torch==2.13.0
 	$(BIN)/pip install -q -e ".[dev,smax]"

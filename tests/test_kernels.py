@@ -43,11 +43,27 @@ def fresh_kernels(monkeypatch: pytest.MonkeyPatch, tmp_path):  # type: ignore[no
 
 
 # ------------------------------------------------------------------------------------------ build and fallback
-def test_library_is_built_once_then_loaded_from_its_cache(fresh_kernels) -> None:  # type: ignore[no-untyped-def]
+def test_the_installed_library_loads_without_a_compiler(fresh_kernels, monkeypatch: pytest.MonkeyPatch) -> None:  # type: ignore[no-untyped-def]
+    """``pip install`` compiles the library (setup.py); at run time it needs no C compiler, and builds nothing."""
+    if not kernels.INSTALLED.exists():
+        if REQUIRED:
+            pytest.fail(f"no installed library at {kernels.INSTALLED}: the install did not compile it")
+        pytest.skip("the package was installed without its compiled kernel")
+    assert kernels.built_from(kernels.INSTALLED) == kernels.build.source_hash()  # installed from these sources
+    monkeypatch.setenv("CC", "no-such-compiler-here")
+    lib = kernels.load()
+    assert lib is not None and lib.path == kernels.INSTALLED, kernels.status()
+    assert kernels.status().startswith("loaded installed")
+    assert not fresh_kernels.exists()  # nothing built
+
+
+def test_library_is_built_once_then_loaded_from_its_cache(fresh_kernels, monkeypatch: pytest.MonkeyPatch) -> None:  # type: ignore[no-untyped-def]
+    monkeypatch.setenv("COMAT_KERNELS", "build")  # as in a checkout whose sources changed since the install
     if kernels.load() is None and not REQUIRED:
         pytest.skip(kernels.status())
     built = list(fresh_kernels.glob("token_step-*.so"))
-    assert len(built) == 1 and kernels.status().startswith("loaded")
+    assert len(built) == 1 and "built here" in kernels.status(), kernels.status()
+    assert kernels.built_from(built[0]) == kernels.build.source_hash()
     stamp = built[0].stat().st_mtime_ns
     kernels.reset()
     assert kernels.load() is not None
@@ -78,9 +94,55 @@ def test_a_library_of_another_interface_is_refused(fresh_kernels, monkeypatch: p
 
 
 def test_missing_compiler_is_reported(fresh_kernels, monkeypatch: pytest.MonkeyPatch) -> None:  # type: ignore[no-untyped-def]
+    monkeypatch.setenv("COMAT_KERNELS", "build")
     monkeypatch.setenv("CC", "no-such-compiler-here")
     assert kernels.load() is None
     assert "no C compiler" in kernels.status()
+
+
+def test_a_cpu_level_the_machine_lacks_is_refused(fresh_kernels, monkeypatch: pytest.MonkeyPatch) -> None:  # type: ignore[no-untyped-def]
+    if kernels.load() is None and not REQUIRED:
+        pytest.skip(kernels.status())
+    monkeypatch.setenv("COMAT_KERNEL_VARIANT", "no-such-level")
+    kernels.reset()
+    assert kernels.load() is None and "COMAT_KERNEL_VARIANT=no-such-level" in kernels.status()
+
+
+def test_a_blas_that_is_not_the_reference_interface_is_refused(fresh_kernels, monkeypatch: pytest.MonkeyPatch) -> None:  # type: ignore[no-untyped-def]
+    """``COMAT_BLAS`` names the library whose ``sgemm_`` the kernel calls; one without it is refused with the
+    reason, and the planner runs in torch."""
+    if kernels.load() is None and not REQUIRED:
+        pytest.skip(kernels.status())
+    import ctypes.util
+
+    libm = ctypes.util.find_library("m")
+    assert libm is not None
+    monkeypatch.setenv("COMAT_BLAS", libm)
+    kernels.reset()
+    assert kernels.load() is None and "has no sgemm_" in kernels.status()
+
+
+@needs_kernels
+@pytest.mark.parametrize("level", ["v4", "v3", "base"])
+def test_every_cpu_level_plans_as_the_torch_stepper(level: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Each CPU level the library holds and this CPU runs gives the torch stepper's plans (up to float rounding);
+    the best one is what runs by default, the others are what other machines run."""
+    if level not in kernels.runnable():
+        pytest.skip(f"this CPU does not run level {level} (runs {kernels.runnable()})")
+    loaded = _loaded(n_agents=3)
+    cfg = PlannerConfig(precision="fp32", beam_width=6, horizon=2, seed=3)
+    states = [agent_states(loaded.model.config, h, seed=h) for h in (0, 2)]
+    want = plan_results(Planner(loaded, native=False).plan(states, cfg))
+    monkeypatch.setenv("COMAT_KERNEL_VARIANT", level)
+    kernels.reset()
+    try:
+        assert kernels.load() is not None and kernels.load().variant == level  # type: ignore[union-attr]
+        got = plan_results(Planner(loaded, native=True).plan(states, cfg))
+    finally:
+        monkeypatch.undo()
+        kernels.reset()
+    np.testing.assert_allclose(got[0], want[0], atol=1e-5)
+    np.testing.assert_allclose(got[1], want[1], rtol=1e-4, atol=1e-4)
 
 
 # ------------------------------------------------------------------------------------------ entry points
@@ -95,15 +157,18 @@ def _ptr(t: torch.Tensor) -> int:
 
 
 @needs_kernels
-def test_the_library_compiles_without_a_warning() -> None:
+@pytest.mark.parametrize("level", [name for name, _ in kernels.build.variants()] + ["dispatch"])
+def test_the_library_compiles_without_a_warning(level: str) -> None:
     import shutil
     import subprocess
 
     compiler = shutil.which(os.environ.get("CC", "cc"))
-    assert compiler is not None  # the library loaded, so it was built here
-    source = kernels._SOURCE
-    done = subprocess.run([compiler, *kernels._FLAGS, "-Wall", "-Wextra", "-Werror", "-fsyntax-only",
-                           str(source)], capture_output=True, text=True)
+    if compiler is None:
+        pytest.skip("no C compiler here (the installed library needs none)")
+    flags = dict(kernels.build.variants()).get(level, [])
+    source = kernels.build.SOURCES[1 if level == "dispatch" else 0]
+    done = subprocess.run([compiler, *kernels.build.COMMON, *flags, f"-DCOMAT_VARIANT={level}", "-Werror",
+                           "-fsyntax-only", str(source)], capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
 
 

@@ -215,9 +215,13 @@ class NaiveStepper:
 
 def supports(model: COMAT) -> bool:
     """Whether :class:`KernelStepper` can run ``model``: fp32 or bf16, head size a multiple of 16 up to 128, at
-    most 64 layers, 1024 wide and a window of 1000 tokens (the library's limits)."""
+    most 64 layers, 1024 wide and a window of 1000 tokens (the library's limits); bf16 only where the BLAS has a
+    bf16 product."""
     cfg = model.config
-    return (model.pos_emb.dtype in (torch.float32, torch.bfloat16) and (cfg.n_embd // cfg.n_head) % 16 == 0
+    lib = kernels.load()
+    dtype_ok = model.pos_emb.dtype == torch.float32 or (
+        model.pos_emb.dtype == torch.bfloat16 and lib is not None and lib.blas[1] != 0)
+    return (dtype_ok and (cfg.n_embd // cfg.n_head) % 16 == 0
             and cfg.n_embd // cfg.n_head <= 128 and cfg.n_layer <= 64 and cfg.n_embd <= 1024
             and cfg.block_size <= 1000 and cfg.n_adj * cfg.context_len <= 1000)
 

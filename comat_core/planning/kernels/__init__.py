@@ -1,20 +1,38 @@
-"""Native CPU kernels of the planner, compiled on first use with the machine's C compiler.
+"""Native CPU kernels of the planner: a C library built when the package is installed, or on first use.
 
 The beam search generates one token per row at a time; as torch ops every layer of that step is a handful of
-dispatches and tiny batched products per beam. ``token_step.c``'s ``comat_token_step`` runs one token's whole
-step for every row in one call: the token and position embeddings, each block (layer norms, the qkv and output
+dispatches and tiny batched products per beam. ``token_step.c``'s ``token_step`` runs one token's whole step for
+every row in one call: the token and position embeddings, each block (layer norms, the qkv and output
 projections, the incremental attention over the prefix, beam and expansion caches, the context aggregator's
 attention, the MLP), the final norm and the decoder, with no allocation and the GIL released, so the agents of a
-plan can be searched in parallel threads. Its linear layers call the BLAS that torch ships (MKL's ``sgemm_`` and,
-for bf16, ``cblas_gemm_bf16bf16f32``, looked up in ``libtorch_cpu``); the attention and layer-norm entry points
-are exported on their own too, for the tests. The C ``Model`` is mirrored below by hand, so a library is only
-called into once it reports the interface version (``ABI``) and ``Model`` size this binding expects.
+plan can be searched in parallel threads. The attention and layer-norm entry points are exported on their own
+too, for the tests.
 
-The library is built with ``$CC`` (default ``cc``) for this CPU (``-march=native``) into a cache directory
-(``$COMAT_KERNEL_CACHE``, else ``$XDG_CACHE_HOME/comat/kernels`` or ``~/.cache/comat/kernels``) named by a hash
-of the source, the flags and the CPU, so a second process loads it at once. Where there is no compiler, or with
-``COMAT_KERNELS=off``, :func:`load` returns None and the planner uses its pure-torch stepper (same results up to
-float rounding); :func:`status` says why.
+Where the library comes from, in order (:func:`load`; :func:`status` says which and why):
+
+1. The installed library, ``_token_step<EXT_SUFFIX>`` beside this file, compiled by ``setup.py`` at install time
+   (``pip install .`` or ``-e .``). It is used when it was built from these sources, and whatever its sources
+   where no C compiler is at hand: it needs none at run time.
+2. Otherwise (an edited checkout, or ``COMAT_KERNELS=build``) the same build at run time with ``$CC`` (default
+   ``cc``) into ``$COMAT_KERNEL_CACHE`` (else ``$XDG_CACHE_HOME/comat/kernels`` or ``~/.cache/comat/kernels``),
+   named by a hash of the sources and flags, so a second process loads it at once.
+3. Where neither loads, or with ``COMAT_KERNELS=off``, :func:`load` returns None and the planner uses its
+   pure-torch stepper (the same plans up to float rounding).
+
+CPU dispatch. ``build.py`` compiles ``token_step.c`` once per CPU level (x86-64-v4 with AVX-512, v3 with AVX2 and
+FMA, and the baseline; one level elsewhere) into the one library; ``dispatch.c`` reports which of them the running
+CPU executes, and the binding calls the best (``COMAT_KERNEL_VARIANT=v3`` or ``base`` picks a lower one).
+
+BLAS. The linear layers call two function pointers the binding passes in ``Model``: ``sgemm`` with the reference
+BLAS Fortran interface (``sgemm_``, LP64: 32-bit integers, column-major, arguments by reference; Netlib BLAS
+level 3), and, for bf16 models only, ``gemm_bf16`` with oneMKL's ``cblas_gemm_bf16bf16f32`` signature. By default
+both come from the MKL that torch's CPU library carries, the BLAS torch's own linear layers run on, so the native
+stepper's fp32 products are torch's; ``COMAT_BLAS=/path/to/libblas.so`` takes ``sgemm_`` from any LP64 BLAS
+instead (OpenBLAS, ``libmkl_rt``; bf16 plans then need ``cblas_gemm_bf16bf16f32`` in the same library). A
+provider is checked with a small product before use, so an ILP64 or broken library is refused, not called.
+
+Interface. The C ``Model`` is mirrored below by hand, so the library is only called into once it reports the
+interface version (``ABI``) and ``Model`` size this binding expects.
 """
 
 from __future__ import annotations
@@ -22,18 +40,18 @@ from __future__ import annotations
 import ctypes
 import hashlib
 import os
-import platform
+import shlex
 import shutil
-import subprocess
-import tempfile
+import sysconfig
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-_SOURCE = Path(__file__).with_name("token_step.c")
-_FLAGS = ["-O3", "-march=native", "-ffp-contract=fast", "-fopenmp-simd", "-fno-math-errno", "-fPIC", "-shared",
-          "-std=c11"]
+from comat_core.planning.kernels import build
+
+INSTALLED = Path(__file__).with_name("_token_step" + str(sysconfig.get_config_var("EXT_SUFFIX") or ".so"))
+"""Where ``setup.py`` puts the library it compiles at install time."""
 _lock = threading.Lock()
 _state: dict[str, object] = {}
 
@@ -79,17 +97,10 @@ class Kernels:
     add_layer_norm: Callable[..., int]
     token_step: Callable[..., int]
     blas: tuple[int, int]
-    """Addresses of torch's MKL ``sgemm_`` and ``cblas_gemm_bf16bf16f32``."""
+    """Addresses of ``sgemm_`` and ``cblas_gemm_bf16bf16f32`` (0 where the provider has none)."""
     path: Path
-
-
-def _cpu_id() -> str:
-    try:
-        info = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return platform.processor()
-    lines = [ln for ln in info.splitlines() if ln.startswith(("model name", "flags"))]
-    return "\n".join(sorted(set(lines)))
+    variant: str
+    """The CPU level whose code runs: 'v4', 'v3' or 'base'."""
 
 
 def cache_dir() -> Path:
@@ -99,80 +110,151 @@ def cache_dir() -> Path:
     return Path(root) / "comat" / "kernels"
 
 
-def _build(compiler: str) -> Path:
-    source = _SOURCE.read_bytes()
-    key = hashlib.sha256(b"\0".join([source, " ".join(_FLAGS).encode(), compiler.encode(), _cpu_id().encode()]))
-    out = cache_dir() / f"token_step-{key.hexdigest()[:16]}.so"
-    if out.exists():
-        return out
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=".so", dir=out.parent)
-    os.close(fd)
-    try:
-        proc = subprocess.run([compiler, *_FLAGS, str(_SOURCE), "-o", tmp, "-lm"], capture_output=True, text=True)
-        if proc.returncode != 0:
-            raise RuntimeError(f"{compiler} failed: {proc.stderr.strip()[-2000:]}")
-        os.replace(tmp, out)  # atomic: a concurrent builder loads either file, never a partial one
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return out
+def _build(compiler: list[str]) -> Path:
+    key = hashlib.sha256(f"{build.source_hash()}\0{shlex.join(compiler)}".encode()).hexdigest()[:16]
+    out = cache_dir() / f"token_step-{key}.so"
+    return out if out.exists() else build.compile_library(compiler, out)
+
+
+def _sgemm_works(address: int) -> bool:
+    """One 2 x 2 product through the reference interface: an ILP64 or broken ``sgemm_`` gives another answer."""
+    ptr, ref = ctypes.POINTER, ctypes.byref
+    fn = ctypes.CFUNCTYPE(None, ctypes.c_char_p, ctypes.c_char_p, *[ptr(ctypes.c_int)] * 3, ptr(ctypes.c_float),
+                          ptr(ctypes.c_float), ptr(ctypes.c_int), ptr(ctypes.c_float), ptr(ctypes.c_int),
+                          ptr(ctypes.c_float), ptr(ctypes.c_float), ptr(ctypes.c_int))(address)
+    two, one, zero = ctypes.c_int(2), ctypes.c_float(1.0), ctypes.c_float(0.0)
+    a, b, c = (ctypes.c_float * 4)(1, 2, 3, 4), (ctypes.c_float * 4)(5, 6, 7, 8), (ctypes.c_float * 4)()
+    fn(b"N", b"N", ref(two), ref(two), ref(two), ref(one), a, ref(two), b, ref(two), ref(zero), c, ref(two))
+    return list(c) == [23.0, 34.0, 31.0, 46.0]  # column-major [[1, 3], [2, 4]] @ [[5, 7], [6, 8]]
 
 
 def _blas() -> tuple[int, int]:
-    """The matrix products of the MKL that torch's CPU library carries (its own linear layers use them)."""
-    import torch  # the library is loaded with torch; asking for it again gives the same handle
+    """``sgemm_`` and ``cblas_gemm_bf16bf16f32`` of ``$COMAT_BLAS``, else of the MKL in torch's CPU library."""
+    if os.environ.get("COMAT_BLAS"):
+        lib, where = ctypes.CDLL(os.environ["COMAT_BLAS"]), f"COMAT_BLAS={os.environ['COMAT_BLAS']}"
+    else:
+        import torch  # the library is loaded with torch; asking for it again gives the same handle
 
-    lib = ctypes.CDLL(str(Path(torch.__file__).parent / "lib" / "libtorch_cpu.so"))
-    names = ("sgemm_", "cblas_gemm_bf16bf16f32")
-    try:
-        addresses = [ctypes.cast(getattr(lib, name), ctypes.c_void_p).value for name in names]
-    except AttributeError as exc:
-        raise OSError(f"torch's CPU library has no {exc.args[0]}") from None
-    return addresses[0] or 0, addresses[1] or 0
+        lib, where = ctypes.CDLL(str(Path(torch.__file__).parent / "lib" / "libtorch_cpu.so")), "torch's CPU library"
+    addresses = [ctypes.cast(getattr(lib, name), ctypes.c_void_p).value or 0 if hasattr(lib, name) else 0
+                 for name in ("sgemm_", "cblas_gemm_bf16bf16f32")]
+    if not addresses[0]:
+        raise OSError(f"{where} has no sgemm_")
+    if not _sgemm_works(addresses[0]):
+        raise OSError(f"the sgemm_ of {where} does not follow the LP64 reference interface")
+    return addresses[0], addresses[1]
+
+
+def _levels(lib: ctypes.CDLL) -> tuple[list[str], list[str]]:
+    """The CPU levels the library holds, and those of them this CPU runs, best first."""
+    lib.comat_cpu_runs.argtypes, lib.comat_cpu_runs.restype = [ctypes.c_char_p], ctypes.c_int
+    held = [name for name, _ in build.variants() if hasattr(lib, f"comat_{name}_token_step")]
+    return held, [name for name in held if lib.comat_cpu_runs(name.encode())]
+
+
+def _variant(lib: ctypes.CDLL) -> str:
+    """The best CPU level that this CPU runs and the library holds (or the one ``COMAT_KERNEL_VARIANT`` names)."""
+    held, runs = _levels(lib)
+    wanted = os.environ.get("COMAT_KERNEL_VARIANT")
+    if wanted:
+        if wanted not in runs:
+            raise OSError(f"COMAT_KERNEL_VARIANT={wanted}: this CPU runs {', '.join(runs) or 'none'} of the "
+                          f"library's levels {', '.join(held)}")
+        return wanted
+    if not runs:
+        raise OSError(f"this CPU runs none of the library's levels ({', '.join(held) or 'none'})")
+    return runs[0]
 
 
 def _open(path: Path) -> Kernels:
     lib = ctypes.CDLL(str(path))
-    for name in ("comat_abi_version", "comat_model_size"):
-        getattr(lib, name).argtypes, getattr(lib, name).restype = [], ctypes.c_int
-    abi, size = lib.comat_abi_version(), lib.comat_model_size()
+    variant = _variant(lib)
+    for name in ("abi_version", "model_size"):
+        fn = getattr(lib, f"comat_{variant}_{name}")
+        fn.argtypes, fn.restype = [], ctypes.c_int
+    abi, size = getattr(lib, f"comat_{variant}_abi_version")(), getattr(lib, f"comat_{variant}_model_size")()
     if abi != ABI or size != ctypes.sizeof(Model):
         raise OSError(f"{path.name} speaks interface {abi} with a {size}-byte Model; this binding expects "
                       f"interface {ABI} and {ctypes.sizeof(Model)} bytes")
     functions = {}
     for name, argtypes in (("step_attention", _STEP_ARGS), ("context_attention", _CONTEXT_ARGS),
                            ("gather", _GATHER_ARGS), ("add_layer_norm", _NORM_ARGS), ("token_step", _TOKEN_ARGS)):
-        fn = getattr(lib, f"comat_{name}")
+        fn = getattr(lib, f"comat_{variant}_{name}")
         fn.argtypes, fn.restype = argtypes, ctypes.c_int
         functions[name] = fn
-    return Kernels(**functions, blas=_blas(), path=path)
+    return Kernels(**functions, blas=_blas(), path=path, variant=variant)
+
+
+def built_from(path: Path) -> str:
+    """The source hash a library reports (:func:`build.source_hash` of the sources it was compiled from)."""
+    lib = ctypes.CDLL(str(path))
+    lib.comat_source_hash.argtypes, lib.comat_source_hash.restype = [], ctypes.c_char_p
+    return (lib.comat_source_hash() or b"").decode()
+
+
+def _installed(compiler: list[str] | None) -> tuple[Kernels | None, str, bool]:
+    """(kernels, why, final): the installed library when it matches these sources, or when there is no compiler
+    to build them; ``final`` where building here could give nothing better (it is these sources, refused)."""
+    if not INSTALLED.exists():
+        return None, "no installed library", False
+    try:
+        current = built_from(INSTALLED) == build.source_hash()
+    except (OSError, AttributeError) as exc:
+        return None, f"installed library unreadable: {exc}", False
+    if not current and compiler is not None:
+        return None, "the installed library was built from other sources", False
+    try:
+        kernels = _open(INSTALLED)
+    except OSError as exc:
+        return None, f"installed library refused: {exc}", current
+    note = "" if current else ", built from other sources (no C compiler here to rebuild them)"
+    return kernels, f"loaded installed {INSTALLED.name} ({kernels.variant}{note})", True
+
+
+def runnable() -> list[str]:
+    """The CPU levels of the loaded library that this CPU runs, best first ([] where none loaded)."""
+    kernels = load()
+    if kernels is None:
+        return []
+    return _levels(ctypes.CDLL(str(kernels.path)))[1]
 
 
 def load() -> Kernels | None:
-    """The kernels, built if needed (once per process); None where they cannot be (see :func:`status`)."""
+    """The kernels, once per process: installed, else built here; None where neither loads (see :func:`status`)."""
     with _lock:
         if "kernels" in _state:
             return _state["kernels"]  # type: ignore[return-value]
-        kernels: Kernels | None = None
-        if os.environ.get("COMAT_KERNELS", "auto").lower() in ("0", "off", "false", "no"):
-            _state["reason"] = "disabled by COMAT_KERNELS"
-        else:
-            compiler = os.environ.get("CC", "cc")
-            if shutil.which(compiler) is None:
-                _state["reason"] = f"no C compiler ({compiler!r} not found; set CC)"
-            else:
-                try:
-                    kernels = _open(_build(compiler))
-                    _state["reason"] = f"loaded {kernels.path.name}"
-                except (OSError, RuntimeError) as exc:
-                    _state["reason"] = f"build failed: {exc}"
-        _state["kernels"] = kernels
-        return kernels
+        _state["kernels"], _state["reason"] = _load()
+        return _state["kernels"]  # type: ignore[return-value]
+
+
+def _load() -> tuple[Kernels | None, str]:
+    mode = os.environ.get("COMAT_KERNELS", "auto").lower()
+    if mode in ("0", "off", "false", "no"):
+        return None, "disabled by COMAT_KERNELS"
+    compiler = shlex.split(os.environ.get("CC") or "cc")
+    if not compiler or shutil.which(compiler[0]) is None:
+        have: list[str] | None = None
+        missing = f"no C compiler ({os.environ.get('CC') or 'cc'!r} not found; set CC)"
+    else:
+        have, missing = compiler, ""
+    why = "COMAT_KERNELS=build"
+    if mode != "build":
+        kernels, why, final = _installed(have)
+        if kernels is not None or final:
+            return kernels, why
+    if have is None:
+        return None, f"{why}; {missing}"
+    try:
+        kernels = _open(_build(have))
+    except (OSError, RuntimeError) as exc:
+        return None, f"{why}; build failed: {exc}"
+    return kernels, f"loaded {kernels.path.name} ({kernels.variant}), built here: {why}"
 
 
 def status() -> str:
-    """Why :func:`load` gave what it gave ('loaded …', 'disabled …', 'no C compiler …', 'build failed …')."""
+    """Why :func:`load` gave what it gave ('loaded installed …', 'loaded … built here', 'disabled …', '… no C
+    compiler …', '… build failed …')."""
     load()
     return str(_state["reason"])
 

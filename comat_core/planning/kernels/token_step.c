@@ -1,7 +1,7 @@
 /*
- * The native token step of COMAT's beam search. comat_token_step (at the end) runs one new token per row through
- * the whole model: embeddings, every block, the final norm and the decoder, its linear layers on the BLAS the
- * caller passes (torch's MKL). Its core, first below, is the incremental attention: one layer, one new token
+ * The native token step of COMAT's beam search. token_step (at the end; exported as comat_<level>_token_step)
+ * runs one new token per row through the whole model: embeddings, every block, the final norm and the decoder,
+ * its linear layers on the BLAS the caller passes (kernels/__init__.py: the reference sgemm_ interface). Its core, first below, is the incremental attention: one layer, one new token
  * per row.
  *
  * The planner's rows are grouped: group g (one agent of one request) holds rows g*R .. g*R + R - 1, and while a
@@ -41,6 +41,16 @@
 #define SCORES (3 * MAX_KEYS) /* one row's scores: prefix, beam and expansion parts side by side */
 
 #define INLINE static inline __attribute__((always_inline))
+
+/* The library holds this file compiled once per CPU level (kernels/build.py: x86-64-v4, v3 and the baseline on
+ * x86-64), each with its entry points named comat_<variant>_<name>; dispatch.c says which levels the running CPU
+ * can execute, and the Python binding calls the best one. */
+#ifndef COMAT_VARIANT
+#define COMAT_VARIANT base
+#endif
+#define COMAT_PASTE(a, b, c) a##b##c
+#define COMAT_NAME(variant, name) COMAT_PASTE(comat_, variant, _##name)
+#define API(name) COMAT_NAME(COMAT_VARIANT, name)
 
 /* GCC/Clang vector extensions: sixteen floats are one AVX-512 register (two AVX or four SSE/NEON registers
  * elsewhere); the narrower ones serve the horizontal sums. */
@@ -416,7 +426,7 @@ INLINE void step_rows(const Step *a, int rows, int rows_per_group, int write_exp
  * of the beam part (write_exp = 0; then expand must be 1 and ne 0) or to position ne - 1 of the expansion part
  * (write_exp = 1). Returns 0, or -1 when a size is out of range (nothing is written then).
  */
-int comat_step_attention(int rows, int heads, int hd, int rows_per_group, int expand, int bf16, const void *qkv,
+int API(step_attention)(int rows, int heads, int hd, int rows_per_group, int expand, int bf16, const void *qkv,
                          void *out, const void *pk, const void *pv, const float *pbias, int t0, int cap_p, void *bk,
                          void *bv, const float *bbias, int nb, int cap_b, void *ek, void *ev, const float *ebias,
                          int ne, int cap_e, int write_exp, float scale) {
@@ -475,7 +485,7 @@ INLINE void context_row(int r, int h, int heads, int hd, int rows_per_group, int
  * k context keys its group received. ck, cv (G, H, cap_c, hd) position-major, cbias (G, cap_c) fp32; qkv
  * (rows, 3, H, hd), out (rows, H, hd). Returns 0, or -1 when a size is out of range.
  */
-int comat_context_attention(int rows, int heads, int hd, int rows_per_group, int bf16, const void *qkv, void *out,
+int API(context_attention)(int rows, int heads, int hd, int rows_per_group, int bf16, const void *qkv, void *out,
                             const void *ck, const void *cv, const float *cbias, int k, int cap_c, float scale) {
     if (hd < 16 || hd > MAX_HEAD_DIM || hd % 16 || rows_per_group < 1 || rows % rows_per_group) return -1;
     if (cap_c > MAX_KEYS || k < 0 || k > cap_c) return -1;
@@ -496,7 +506,7 @@ int comat_context_attention(int rows, int heads, int hd, int rows_per_group, int
  * position-major or tiled (src_tiled, see tile_at), dst is tiled when dst_tiled. Only filled positions move.
  * Returns 0, or -1 on a bad size or index (nothing is written then).
  */
-int comat_gather(void *dst, const void *src, const int64_t *index, int n_index, int layers, int heads, int hd,
+int API(gather)(void *dst, const void *src, const int64_t *index, int n_index, int layers, int heads, int hd,
                  int elem_size, int src_rows, int src_cap, int dst_rows, int dst_cap, int dst_pos, int n,
                  int src_tiled, int dst_tiled) {
     if (n < 0 || dst_pos < 0 || dst_pos + n > dst_cap || n > src_cap || n_index > dst_rows || hd < 1) return -1;
@@ -608,7 +618,7 @@ INLINE void add_layer_norm_rows(int rows, int d, const int bf16, void *x, const 
  * x, y, weight, bias and out hold the model's dtype (bf16 = 1: bf16, else fp32); out may not alias x.
  * Returns 0, or -1 on a bad size.
  */
-int comat_add_layer_norm(int rows, int d, int bf16, void *x, const void *y, const void *weight, const void *bias,
+int API(add_layer_norm)(int rows, int d, int bf16, void *x, const void *y, const void *weight, const void *bias,
                          void *out, float eps) {
     if (rows < 0 || d < 1 || d > 4 * MAX_KEYS) return -1;
 #define NORM(D)                                                                         \
@@ -677,8 +687,8 @@ typedef struct {
 /* The interface the Python binding mirrors (comat_core/planning/kernels/__init__.py): bump COMAT_ABI with any
  * change to an entry point's arguments or to Model; the binding refuses a library whose answers differ. */
 #define COMAT_ABI 1
-int comat_abi_version(void) { return COMAT_ABI; }
-int comat_model_size(void) { return (int)sizeof(Model); }
+int API(abi_version)(void) { return COMAT_ABI; }
+int API(model_size)(void) { return (int)sizeof(Model); }
 
 /* y (rows, out) = x (rows, in) . w^T + b, w (out, in); x, w, b, y of the model's dtype; acc fp32 scratch. */
 static void linear(const Model *m, int rows, int in, int out, const void *x, const void *w, const void *b, void *y,
@@ -718,7 +728,7 @@ static void gelu(const Model *m, void *x, int64_t n) {
 }
 
 static void norm(const Model *m, int rows, void *x, const void *y, const void *w, const void *b, void *out) {
-    comat_add_layer_norm(rows, m->d, m->bf16, x, y, w, b, out, m->eps); /* d <= 1024: checked by the caller */
+    API(add_layer_norm)(rows, m->d, m->bf16, x, y, w, b, out, m->eps); /* d <= 1024: checked by the caller */
 }
 
 /*
@@ -726,7 +736,7 @@ static void norm(const Model *m, int rows, void *x, const void *y, const void *w
  * caches get the new keys/values as comat_step_attention describes (nb, ne already counting the new token).
  * Returns 0, or -1 when a size is out of range.
  */
-int comat_token_step(const Model *m, int rows, int rows_per_group, int expand, int write_exp, int nb, int ne,
+int API(token_step)(const Model *m, int rows, int rows_per_group, int expand, int write_exp, int nb, int ne,
                      int pos, const int64_t *tokens) {
     const int d = m->d, hd = d / m->heads, c = m->transition_dim, col = pos % c;
     if (m->n_layer < 1 || m->n_layer > MAX_LAYERS || d % m->heads || rows < 1 || d > MAX_KEYS) return -1;
@@ -745,7 +755,7 @@ int comat_token_step(const Model *m, int rows, int rows_per_group, int expand, i
     for (int l = 0; l < m->n_layer; l++) {
         norm(m, rows, m->x, l ? m->y : NULL, m->ln1_w[l], m->ln1_b[l], m->h); /* y: the previous block's MLP */
         linear(m, rows, d, 3 * d, m->h, m->qkv_w[l], m->qkv_b[l], m->qkv, m->acc);
-        if (comat_step_attention(rows, m->heads, hd, rows_per_group, expand, m->bf16, m->qkv, m->h, m->pk[l],
+        if (API(step_attention)(rows, m->heads, hd, rows_per_group, expand, m->bf16, m->qkv, m->h, m->pk[l],
                                  m->pv[l], m->pbias, m->t0, m->cap_p, m->bk[l], m->bv[l], b_bias, nb, m->cap_b,
                                  m->ek[l], m->ev[l], e_bias, ne, m->cap_e, write_exp, m->scale))
             return -1;
@@ -759,7 +769,7 @@ int comat_token_step(const Model *m, int rows, int rows_per_group, int expand, i
     if (m->agg_qkv_w) { /* the context aggregator: attention over itself and the received context */
         norm(m, rows, m->h, NULL, m->agg_ln_w, m->agg_ln_b, m->y);
         linear(m, rows, d, 3 * d, m->y, m->agg_qkv_w, m->agg_qkv_b, m->qkv, m->acc);
-        if (comat_context_attention(rows, m->heads, hd, rows_per_group, m->bf16, m->qkv, m->y, m->ck, m->cv,
+        if (API(context_attention)(rows, m->heads, hd, rows_per_group, m->bf16, m->qkv, m->y, m->ck, m->cv,
                                     m->cbias, m->ctx_k, m->ctx_k, m->scale))
             return -1;
         linear(m, rows, d, d, m->y, m->agg_proj_w, m->agg_proj_b, m->x, m->acc);
