@@ -12,6 +12,7 @@ No printing, no I/O.
 from __future__ import annotations
 
 import copy
+import logging
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -33,6 +34,9 @@ from comat_core.planning.request import encode_rows
 from comat_core.planning.sampling import expectation, sample
 from comat_core.planning.steppers import CachedStepper, KernelStepper, NaiveStepper, Workspace, supports
 from comat_wire.agents import Message, message_shape
+
+log = logging.getLogger(__name__)
+_warned_fallback = threading.Event()
 
 Mode = Literal["beam", "greedy", "naive"]
 Decoding = Literal["expectation", "bin"]
@@ -216,6 +220,10 @@ class Planner:
             raise RuntimeError(f"native kernels requested but unavailable: {kernels.status()}, on {self.device}, "
                                f"for a model with supported sizes: {supports(self.model)}")
         self.native = available and native is not False
+        if native is None and self.device.type == "cpu" and not available and not _warned_fallback.is_set():
+            _warned_fallback.set()  # once per process: plans are right, only several times slower
+            log.warning("planning with the pure-torch stepper, not the native one: %s", kernels.status()
+                        if kernels.load() is None else "the model's sizes or dtype are not the library's")
         self._local = threading.local()  # per thread: the native stepper's reusable buffers
         centers = np.zeros((cfg.n_agents, cfg.transition_dim, cfg.vocab_size))
         centers[:, :, : loaded.tokenizer.n_bins] = loaded.tokenizer.centers
