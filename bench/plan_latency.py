@@ -14,7 +14,7 @@ does the same arithmetic outside torch), over each row's median, against a plain
 measured in the same run.
 
     python bench/plan_latency.py [--repeats 7] [--naive-repeats 1] [--skip-naive] [--naive-shapes ...]
-                                 [--shapes ...] [--out FILE]
+                                 [--shapes ...] [--levels all | v4 v3 base] [--out FILE]
 """
 
 from __future__ import annotations
@@ -91,6 +91,23 @@ def plan_flops(planner: Planner, agents: list[AgentState], cfg: PlannerConfig) -
     return float(counter.get_total_flops())
 
 
+def level_now() -> str | None:
+    lib = kernels.load()
+    return lib.variant if lib is not None else None
+
+
+def use_level(level: str) -> bool:
+    """Load the kernel library at CPU level ``level`` (COMAT_KERNEL_VARIANT); True if that changed the level."""
+    current = kernels.load()
+    if current is not None and current.variant == level:
+        return False
+    os.environ["COMAT_KERNEL_VARIANT"] = level
+    kernels.reset()
+    if kernels.load() is None:
+        raise SystemExit(f"level {level}: {kernels.status()}")
+    return True
+
+
 def summary(ms: list[float]) -> dict[str, float]:
     return {"median_ms": statistics.median(ms), "p90_ms": float(np.percentile(ms, 90)), "runs": len(ms)}
 
@@ -103,8 +120,12 @@ def main() -> None:
     p.add_argument("--naive-shapes", nargs="+", default=["2-halfcheetah"], choices=list(SHAPES),
                    help="shapes to time the naive reference on (4-ant's takes tens of minutes here)")
     p.add_argument("--shapes", nargs="+", default=list(SHAPES), choices=list(SHAPES))
+    p.add_argument("--levels", nargs="+", default=None,
+                   help="time the native rows at each of these CPU levels of the kernel library (v4 v3 base, or "
+                        "'all': every level this CPU runs), in this run; default: the level it picks")
     p.add_argument("--out", type=Path, default=Path("bench/results/plan_latency.json"))
     args = p.parse_args()
+    levels = kernels.runnable() if args.levels == ["all"] else args.levels or [None]
     print(describe(), flush=True)  # the CPU and the flags that decide what precision="auto" plans in
     results: dict[str, object] = {
         "machine": platform.processor() or platform.machine(),
@@ -136,12 +157,16 @@ def main() -> None:
                  for prec in ("fp32", "bf16")}
         for precision in ("fp32", "bf16"):
             cfg = PlannerConfig(seed=0, precision=precision)  # type: ignore[arg-type]
-            for stepper, threads in (("native", 1), ("native", 2), ("torch", 1), ("torch", 2)):
+            runs = [("native", 1, level) for level in levels] + [("native", 2, level) for level in levels]
+            for stepper, threads, level in [*runs, ("torch", 1, None), ("torch", 2, None)]:
+                if level is not None and use_level(level):
+                    native = {1: make(shape)[0], 2: make(shape, workers=2)[0]}
                 planner = native[threads] if stepper == "native" else torch_planner
                 torch.set_num_threads(threads if stepper == "torch" else 1)
                 stats = summary(time_plans(planner, agents, cfg, args.repeats))
                 record({
                     "shape": name, "stepper": stepper, "threads": threads, "precision": precision, **stats,
+                    "level": level_now() if stepper == "native" else None,
                     "gflop_per_plan": flops[precision] / 1e9,
                     "gflops": flops[precision] / 1e9 / (stats["median_ms"] / 1e3),
                     "matmul_gflops_1_thread": mm[precision],
@@ -153,10 +178,11 @@ def main() -> None:
                       for r in rows if r["shape"] == name and r["precision"] == "fp32"}
             record({"shape": name, "stepper": "naive", "threads": 2, "precision": "fp32", **naive, **cached})
     torch.set_num_threads(1)
-    print(f"\n{'shape':15} {'stepper':>7} {'thr':>3} {'prec':>5} {'median ms':>10} {'p90 ms':>9} {'GFLOP/s':>8}")
+    print(f"\n{'shape':15} {'stepper':>7} {'level':>5} {'thr':>3} {'prec':>5} {'median ms':>10} {'p90 ms':>9} "
+          f"{'GFLOP/s':>8}")
     for r in rows:
-        print(f"{r['shape']:15} {r['stepper']:>7} {r['threads']:>3} {r['precision']:>5} {r['median_ms']:>10.1f} "
-              f"{r['p90_ms']:>9.1f} {r.get('gflops', float('nan')):>8.1f}")
+        print(f"{r['shape']:15} {r['stepper']:>7} {r.get('level') or '-':>5} {r['threads']:>3} {r['precision']:>5} "
+              f"{r['median_ms']:>10.1f} {r['p90_ms']:>9.1f} {r.get('gflops', float('nan')):>8.1f}")
     print("plain matmul, 1 thread: " + ", ".join(
         f"{k} {v:.0f} GFLOP/s" for k, v in {"fp32": matmul_gflops(torch.float32),
                                             "bf16": matmul_gflops(torch.bfloat16)}.items()))
