@@ -145,6 +145,22 @@ def test_every_cpu_level_plans_as_the_torch_stepper(level: str, monkeypatch: pyt
     np.testing.assert_allclose(got[1], want[1], rtol=1e-4, atol=1e-4)
 
 
+@needs_kernels
+def test_below_the_top_cpu_level_the_planner_prefers_torch(monkeypatch: pytest.MonkeyPatch) -> None:
+    """At a level the library is slower than torch at (below x86-64-v4), plans go to the torch stepper unless the
+    caller asks for the native one; COMAT_KERNEL_VARIANT naming a level counts as asking."""
+    import dataclasses
+
+    lib = kernels.load()
+    assert lib is not None
+    loaded = _loaded()
+    monkeypatch.setitem(kernels._state, "kernels", dataclasses.replace(lib, preferred=False))
+    assert not Planner(loaded).native
+    assert Planner(loaded, native=True).native
+    monkeypatch.setitem(kernels._state, "kernels", lib)
+    assert Planner(loaded).native == (lib.variant == kernels.build.variants()[0][0] or lib.preferred)
+
+
 # ------------------------------------------------------------------------------------------ entry points
 def _tiled(keys: torch.Tensor) -> torch.Tensor:
     """(..., cap, hd) position-major keys -> the library's tiles (..., cap // 16, hd, 16), same storage size."""

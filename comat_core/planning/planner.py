@@ -219,11 +219,13 @@ class Planner:
         if native and not available:
             raise RuntimeError(f"native kernels requested but unavailable: {kernels.status()}, on {self.device}, "
                                f"for a model with supported sizes: {supports(self.model)}")
-        self.native = available and native is not False
-        if native is None and self.device.type == "cpu" and not available and not _warned_fallback.is_set():
-            _warned_fallback.set()  # once per process: plans are right, only several times slower
+        lib = kernels.load()
+        self.native = available and (native is True or (native is None and lib is not None and lib.preferred))
+        if native is None and self.device.type == "cpu" and not self.native and not _warned_fallback.is_set():
+            _warned_fallback.set()  # once per process: plans are right, only slower
             log.warning("planning with the pure-torch stepper, not the native one: %s", kernels.status()
-                        if kernels.load() is None else "the model's sizes or dtype are not the library's")
+                        if lib is None else "the model's sizes or dtype are not the library's" if not available
+                        else f"this CPU runs the library at level {lib.variant}, where it is slower than torch")
         self._local = threading.local()  # per thread: the native stepper's reusable buffers
         centers = np.zeros((cfg.n_agents, cfg.transition_dim, cfg.vocab_size))
         centers[:, :, : loaded.tokenizer.n_bins] = loaded.tokenizer.centers

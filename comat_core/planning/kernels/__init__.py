@@ -101,6 +101,11 @@ class Kernels:
     path: Path
     variant: str
     """The CPU level whose code runs: 'v4', 'v3' or 'base'."""
+    preferred: bool = True
+    """Whether the planner takes the native stepper by default: at the architecture's top level, or at the level
+    ``COMAT_KERNEL_VARIANT`` asks for. Below x86-64-v4 its attention runs out of registers and the 2-halfcheetah
+    plan took 2-3.5x the time of the pure-torch stepper (``docs/planner.md``), so the planner plans in torch
+    there unless asked (``Planner(native=True)``)."""
 
 
 def cache_dir() -> Path:
@@ -182,7 +187,8 @@ def _open(path: Path) -> Kernels:
         fn = getattr(lib, f"comat_{variant}_{name}")
         fn.argtypes, fn.restype = argtypes, ctypes.c_int
         functions[name] = fn
-    return Kernels(**functions, blas=_blas(), path=path, variant=variant)
+    preferred = variant == build.variants()[0][0] or bool(os.environ.get("COMAT_KERNEL_VARIANT"))
+    return Kernels(**functions, blas=_blas(), path=path, variant=variant, preferred=preferred)
 
 
 def built_from(path: Path) -> str:
