@@ -102,20 +102,27 @@ INLINE void copy_elem(void *dst, int64_t to, const void *src, int64_t from, int 
         ((float *)dst)[to] = ((const float *)src)[from];
 }
 
-/* exp(x) for x <= 0 (Cephes' single-precision polynomial, about 1 ulp); vectorizable, unlike libm's expf. */
+/* Cephes' single-precision exp, written once for floats and for vectors of them: x (at least -87) is split into
+ * z ln2 + r, z rounded to nearest by the 1.5 * 2^23 trick (floorf would not vectorize without -ffast-math), and
+ * exp(r) is the polynomial p; the caller scales p by 2^z. */
+#define EXP_REDUCE(x, z, r)                                                                                        \
+    z = ((x) * 1.44269504088896341f + 12582912.0f) - 12582912.0f;                                                  \
+    r = ((x) - z * 0.693359375f) + z * 2.12194440e-4f
+#define EXP_POLY(p, r)                                                                                             \
+    p = p * r + 1.3981999507e-3f;                                                                                  \
+    p = p * r + 8.3334519073e-3f;                                                                                  \
+    p = p * r + 4.1665795894e-2f;                                                                                  \
+    p = p * r + 1.6666665459e-1f;                                                                                  \
+    p = p * r + 5.0000001201e-1f;                                                                                  \
+    p = p * r * r + r + 1.0f
+#define EXP_P0 1.9875691500e-4f
+
+/* exp(x) for x <= 0 (about 1 ulp); vectorizable, unlike libm's expf. */
 static inline float exp_nonpositive(float x) {
     x = x < -87.0f ? -87.0f : x;
-    /* round to nearest by the 1.5 * 2^23 trick (floorf would not vectorize without -ffast-math) */
-    const float z = (x * 1.44269504088896341f + 12582912.0f) - 12582912.0f;
-    float r = x - z * 0.693359375f;
-    r = r + z * 2.12194440e-4f;
-    float p = 1.9875691500e-4f;
-    p = p * r + 1.3981999507e-3f;
-    p = p * r + 8.3334519073e-3f;
-    p = p * r + 4.1665795894e-2f;
-    p = p * r + 1.6666665459e-1f;
-    p = p * r + 5.0000001201e-1f;
-    p = p * r * r + r + 1.0f;
+    float z, r, p = EXP_P0;
+    EXP_REDUCE(x, z, r);
+    EXP_POLY(p, r);
     uint32_t bits = (uint32_t)((int32_t)z + 127) << 23;
     float s;
     memcpy(&s, &bits, sizeof s);
@@ -180,18 +187,12 @@ INLINE v16 select16(i32x16 mask, v16 a, v16 b) { /* mask ? a : b, lane by lane *
     return (v16)(((i32x16)a & mask) | ((i32x16)b & ~mask));
 }
 
-/* exp_nonpositive on sixteen lanes (the same polynomial). */
+/* exp_nonpositive on sixteen lanes (the same reduction and polynomial). */
 INLINE v16 exp16(v16 x) {
     x = select16(x < splat16(-87.0f), splat16(-87.0f), x);
-    const v16 z = (x * 1.44269504088896341f + 12582912.0f) - 12582912.0f;
-    const v16 r = (x - z * 0.693359375f) + z * 2.12194440e-4f;
-    v16 p = splat16(1.9875691500e-4f);
-    p = p * r + 1.3981999507e-3f;
-    p = p * r + 8.3334519073e-3f;
-    p = p * r + 4.1665795894e-2f;
-    p = p * r + 1.6666665459e-1f;
-    p = p * r + 5.0000001201e-1f;
-    p = p * r * r + r + 1.0f;
+    v16 z, r, p = splat16(EXP_P0);
+    EXP_REDUCE(x, z, r);
+    EXP_POLY(p, r);
     const i32x16 bits = (__builtin_convertvector(z, i32x16) + 127) << 23;
     return p * (v16)bits;
 }
