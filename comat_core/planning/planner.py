@@ -215,11 +215,11 @@ class Planner:
         self.model = loaded.model.to(self.device).eval().requires_grad_(False)  # serving never needs gradients
         self._bf16: COMAT | None = None
         cfg = self.model.config
-        available = self.device.type == "cpu" and kernels.load() is not None and supports(self.model)
+        lib = kernels.load()
+        available = self.device.type == "cpu" and lib is not None and supports(self.model)
         if native and not available:
             raise RuntimeError(f"native kernels requested but unavailable: {kernels.status()}, on {self.device}, "
                                f"for a model with supported sizes: {supports(self.model)}")
-        lib = kernels.load()
         self.native = available and (native is True or (native is None and lib is not None and lib.preferred))
         if native is None and self.device.type == "cpu" and not self.native and not _warned_fallback.is_set():
             _warned_fallback.set()  # once per process: plans are right, only slower
