@@ -11,7 +11,8 @@ fp32 and bf16, on 1 and 2 threads, for both steppers:
 
 GFLOP/s: the FLOPs of one plan as torch's FlopCounterMode counts them on the torch stepper (the native stepper
 does the same arithmetic outside torch), over each row's median, against a plain (8192x128)@(128x512) matmul
-measured in the same run.
+measured in the same run on one thread; "ceiling" is the plan's GFLOP/s as a share of that rate times the
+plan's threads (the goal is 60%).
 
     python bench/plan_latency.py [--repeats 7] [--naive-repeats 1] [--skip-naive] [--naive-shapes ...]
                                  [--shapes ...] [--levels all | v4 v3 base] [--out FILE]
@@ -164,12 +165,15 @@ def main() -> None:
                 planner = native[threads] if stepper == "native" else torch_planner
                 torch.set_num_threads(threads if stepper == "torch" else 1)
                 stats = summary(time_plans(planner, agents, cfg, args.repeats))
+                gflops = flops[precision] / 1e9 / (stats["median_ms"] / 1e3)
                 record({
                     "shape": name, "stepper": stepper, "threads": threads, "precision": precision, **stats,
                     "level": level_now() if stepper == "native" else None,
                     "gflop_per_plan": flops[precision] / 1e9,
-                    "gflops": flops[precision] / 1e9 / (stats["median_ms"] / 1e3),
+                    "gflops": gflops,
                     "matmul_gflops_1_thread": mm[precision],
+                    # the ceiling: the same run's plain matmul rate, once per thread the plan uses
+                    "ceiling_fraction": gflops / (mm[precision] * threads),
                 })
         if not args.skip_naive and name in args.naive_shapes:
             torch.set_num_threads(2)
@@ -179,10 +183,11 @@ def main() -> None:
             record({"shape": name, "stepper": "naive", "threads": 2, "precision": "fp32", **naive, **cached})
     torch.set_num_threads(1)
     print(f"\n{'shape':15} {'stepper':>7} {'level':>5} {'thr':>3} {'prec':>5} {'median ms':>10} {'p90 ms':>9} "
-          f"{'GFLOP/s':>8}")
+          f"{'GFLOP/s':>8} {'ceiling':>8}")
     for r in rows:
         print(f"{r['shape']:15} {r['stepper']:>7} {r.get('level') or '-':>5} {r['threads']:>3} {r['precision']:>5} "
-              f"{r['median_ms']:>10.1f} {r['p90_ms']:>9.1f} {r.get('gflops', float('nan')):>8.1f}")
+              f"{r['median_ms']:>10.1f} {r['p90_ms']:>9.1f} {r.get('gflops', float('nan')):>8.1f} "
+              f"{100 * r.get('ceiling_fraction', float('nan')):>7.0f}%")
     print("plain matmul, 1 thread: " + ", ".join(
         f"{k} {v:.0f} GFLOP/s" for k, v in {"fp32": matmul_gflops(torch.float32),
                                             "bf16": matmul_gflops(torch.bfloat16)}.items()))
