@@ -61,6 +61,8 @@ typedef uint32_t u32x16 __attribute__((vector_size(64)));
 typedef int32_t i32x16 __attribute__((vector_size(64)));
 typedef uint16_t u16x16 __attribute__((vector_size(32)));
 
+INLINE v16 splat16(float x) { return (v16){x, x, x, x, x, x, x, x, x, x, x, x, x, x, x, x}; }
+
 /* Element i of a tensor of the model's dtype, as fp32 (bf16 widens exactly). */
 INLINE float ld1(const void *p, int64_t i, int bf16) {
     if (bf16) {
@@ -168,7 +170,7 @@ INLINE void score_tiles(float (*s)[SCORES], int off, float (*q)[MAX_HEAD_DIM], c
         const int64_t tile = at + (int64_t)t * hd;
         for (int i = 0; i < hd; i++) {
             const v16 k = ld16(keys, tile + (int64_t)i * BLOCK, bf16);
-            for (int j = 0; j < QUERIES; j++) a[j] += q[j][i] * k;
+            for (int j = 0; j < QUERIES; j++) a[j] += splat16(q[j][i]) * k;
         }
         for (int j = 0; j < QUERIES; j++) stf16(&s[j][off + t], a[j]);
     }
@@ -180,8 +182,6 @@ INLINE float hsum16(v16 v) {
     const v4 b = __builtin_shufflevector(a, a, 0, 1, 2, 3) + __builtin_shufflevector(a, a, 4, 5, 6, 7);
     return (b[0] + b[2]) + (b[1] + b[3]);
 }
-
-INLINE v16 splat16(float x) { return (v16){x, x, x, x, x, x, x, x, x, x, x, x, x, x, x, x}; }
 
 INLINE v16 select16(i32x16 mask, v16 a, v16 b) { /* mask ? a : b, lane by lane */
     return (v16)(((i32x16)a & mask) | ((i32x16)b & ~mask));
@@ -283,7 +283,7 @@ INLINE void add_values(const int nq, float (*acc)[MAX_HEAD_DIM], float (*w)[SCOR
             const int64_t v = at + (int64_t)t * hd + c0;
             for (int c = 0; c < nc; c++) {
                 const v16 y = ld16(values, v + 16 * c, bf16);
-                for (int j = 0; j < nq; j++) a[j][c] += w[j][off + t] * y;
+                for (int j = 0; j < nq; j++) a[j][c] += splat16(w[j][off + t]) * y;
             }
         }
         for (int j = 0; j < nq; j++)
@@ -322,7 +322,7 @@ INLINE void score_tiles_rows(float (*s)[SCORES], int off, float (*q)[MAX_HEAD_DI
         for (int j = 0; j < QUERIES; j++) acc[j] = b;
         for (int i = 0; i < hd; i++)
             for (int j = 0; j < QUERIES; j++)
-                acc[j] += q[j][i] * ld16(keys, at[j] + (int64_t)t * hd + (int64_t)i * BLOCK, bf16);
+                acc[j] += splat16(q[j][i]) * ld16(keys, at[j] + (int64_t)t * hd + (int64_t)i * BLOCK, bf16);
         for (int j = 0; j < QUERIES; j++) stf16(&s[j][off + t], acc[j]);
     }
 }
@@ -351,7 +351,7 @@ INLINE void add_values_rows(float (*acc)[MAX_HEAD_DIM], float (*w)[SCORES], int 
         for (int t = 0; t < n; t++)
             for (int c = 0; c < nc; c++)
                 for (int j = 0; j < QUERIES; j++)
-                    a[j][c] += w[j][off + t] * ld16(values, at[j] + (int64_t)t * hd + c0 + 16 * c, bf16);
+                    a[j][c] += splat16(w[j][off + t]) * ld16(values, at[j] + (int64_t)t * hd + c0 + 16 * c, bf16);
         for (int j = 0; j < QUERIES; j++)
             for (int c = 0; c < nc; c++) stf16(acc[j] + c0 + 16 * c, a[j][c]);
     }
@@ -367,7 +367,7 @@ INLINE void attend_block(const Step *a, Scratch *x, const int hd, const int bf16
     for (int j = 0; j < QUERIES; j++) {
         const int r = r0 + (j < n_q ? j : n_q - 1);
         const int64_t at = (int64_t)r * 3 * d + (int64_t)h * hd;
-        for (int c = 0; c < hd; c += 16) stf16(q_[j] + c, ld16(a->qkv, at + c, bf16) * a->scale);
+        for (int c = 0; c < hd; c += 16) stf16(q_[j] + c, ld16(a->qkv, at + c, bf16) * splat16(a->scale));
         beam_at[j] = ((int64_t)(r / e) * heads + h) * a->cap_b * hd;
         exp_at[j] = ((int64_t)r * heads + h) * a->cap_e * hd;
     }
@@ -561,10 +561,10 @@ INLINE void norm_rows_registers(int rows, const int d, const int bf16, void *x, 
         }
         v16 sum = v[0];
         for (int c = 1; c < nv; c++) sum += v[c];
-        const float mean = hsum16(sum) / (float)d;
+        const v16 mean = splat16(hsum16(sum) / (float)d);
         v16 sq = (v[0] - mean) * (v[0] - mean);
         for (int c = 1; c < nv; c++) sq += (v[c] - mean) * (v[c] - mean);
-        const float inv = 1.0f / sqrtf(hsum16(sq) / (float)d + eps);
+        const v16 inv = splat16(1.0f / sqrtf(hsum16(sq) / (float)d + eps));
         for (int c = 0; c < nv; c++) st16(out, at + 16 * c, (v[c] - mean) * inv * w[c] + b[c], bf16);
     }
 }
