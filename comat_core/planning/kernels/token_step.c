@@ -183,13 +183,29 @@ INLINE float hsum16(v16 v) {
     return (b[0] + b[2]) + (b[1] + b[3]);
 }
 
+/* a < b lane by lane (all ones where true). Below AVX-512 the comparison is made on the 8-lane halves: GCC
+ * otherwise assembles a 16-lane mask element by element. */
+INLINE i32x16 lt16(v16 a, v16 b) {
+#if defined(__AVX__) && !defined(__AVX512F__)
+    typedef int32_t i32x8 __attribute__((vector_size(32)));
+    const v8 a0 = __builtin_shufflevector(a, a, 0, 1, 2, 3, 4, 5, 6, 7);
+    const v8 a1 = __builtin_shufflevector(a, a, 8, 9, 10, 11, 12, 13, 14, 15);
+    const v8 b0 = __builtin_shufflevector(b, b, 0, 1, 2, 3, 4, 5, 6, 7);
+    const v8 b1 = __builtin_shufflevector(b, b, 8, 9, 10, 11, 12, 13, 14, 15);
+    const i32x8 m0 = a0 < b0, m1 = a1 < b1;
+    return __builtin_shufflevector(m0, m1, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
+#else
+    return a < b;
+#endif
+}
+
 INLINE v16 select16(i32x16 mask, v16 a, v16 b) { /* mask ? a : b, lane by lane */
     return (v16)(((i32x16)a & mask) | ((i32x16)b & ~mask));
 }
 
 /* exp_nonpositive on sixteen lanes (the same reduction and polynomial). */
 INLINE v16 exp16(v16 x) {
-    x = select16(x < splat16(-87.0f), splat16(-87.0f), x);
+    x = select16(lt16(x, splat16(-87.0f)), splat16(-87.0f), x);
     v16 z, r, p = splat16(EXP_P0);
     EXP_REDUCE(x, z, r);
     EXP_POLY(p, r);
@@ -200,7 +216,7 @@ INLINE v16 exp16(v16 x) {
 /* The exact GELU, 0.5 x (1 + erf(x / sqrt 2)), on sixteen lanes. erfc is Numerical Recipes' Chebyshev fit
  * (fractional error below 1.2e-7 for every argument), so the result is within about 1 ulp of torch's. */
 INLINE v16 gelu16(v16 x) {
-    const v16 z = select16(x < splat16(0.0f), -x, x) * 0.70710678118654752440f;
+    const v16 z = select16(lt16(x, splat16(0.0f)), -x, x) * 0.70710678118654752440f;
     const v16 t = 1.0f / (1.0f + 0.5f * z);
     v16 p = splat16(0.17087277f);
     p = p * t - 0.82215223f;
@@ -213,7 +229,7 @@ INLINE v16 gelu16(v16 x) {
     p = p * t + 1.00002368f;
     p = p * t - 1.26551223f;
     const v16 erfc = t * exp16(p - z * z);
-    return 0.5f * x * select16(x < splat16(0.0f), erfc, 2.0f - erfc);
+    return 0.5f * x * select16(lt16(x, splat16(0.0f)), erfc, 2.0f - erfc);
 }
 
 /* Sixteen lanes rounded to bf16 and returned as the floats they now are (NaN kept). */
