@@ -146,9 +146,9 @@ def test_every_cpu_level_plans_as_the_torch_stepper(level: str, monkeypatch: pyt
 
 
 @needs_kernels
-def test_below_the_top_cpu_level_the_planner_prefers_torch(monkeypatch: pytest.MonkeyPatch) -> None:
-    """At a level the library is slower than torch at (below x86-64-v4), plans go to the torch stepper unless the
-    caller asks for the native one; COMAT_KERNEL_VARIANT naming a level counts as asking."""
+def test_where_the_library_is_slower_the_planner_prefers_torch(monkeypatch: pytest.MonkeyPatch) -> None:
+    """At a level the library is slower than torch at (x86-64's SSE2 baseline), plans go to the torch stepper
+    unless the caller asks for the native one; COMAT_KERNEL_VARIANT naming a level counts as asking."""
     import dataclasses
 
     lib = kernels.load()
@@ -158,7 +158,14 @@ def test_below_the_top_cpu_level_the_planner_prefers_torch(monkeypatch: pytest.M
     assert not Planner(loaded).native
     assert Planner(loaded, native=True).native
     monkeypatch.setitem(kernels._state, "kernels", lib)
-    assert Planner(loaded).native == (lib.variant == kernels.build.variants()[0][0] or lib.preferred)
+    assert Planner(loaded).native == lib.preferred
+    assert lib.preferred == (kernels.preferred_at(lib.variant) or "COMAT_KERNEL_VARIANT" in os.environ)
+
+
+def test_the_native_stepper_is_preferred_at_every_level_but_the_x86_baseline() -> None:
+    assert kernels.preferred_at("v4", "x86_64") and kernels.preferred_at("v3", "x86_64")
+    assert not kernels.preferred_at("base", "x86_64")
+    assert kernels.preferred_at("base", "aarch64")  # the only level there
 
 
 # ------------------------------------------------------------------------------------------ entry points

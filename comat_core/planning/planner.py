@@ -225,7 +225,8 @@ class Planner:
             _warned_fallback.set()  # once per process: plans are right, only slower
             log.warning("planning with the pure-torch stepper, not the native one: %s", kernels.status()
                         if lib is None else "the model's sizes or dtype are not the library's" if not available
-                        else f"this CPU runs the library at level {lib.variant}, where it is slower than torch")
+                        else f"this CPU runs the library at level {lib.variant}, where it is slower than torch "
+                        f"(COMAT_KERNEL_VARIANT={lib.variant} takes it anyway)")
         self._local = threading.local()  # per thread: the native stepper's reusable buffers
         centers = np.zeros((cfg.n_agents, cfg.transition_dim, cfg.vocab_size))
         centers[:, :, : loaded.tokenizer.n_bins] = loaded.tokenizer.centers

@@ -102,10 +102,10 @@ class Kernels:
     variant: str
     """The CPU level whose code runs: 'v4', 'v3' or 'base'."""
     preferred: bool = True
-    """Whether the planner takes the native stepper by default: at the architecture's top level, or at the level
-    ``COMAT_KERNEL_VARIANT`` asks for. Below x86-64-v4 its attention runs out of registers and the 2-halfcheetah
-    plan took 2-3.5x the time of the pure-torch stepper (``docs/planner.md``), so the planner plans in torch
-    there unless asked (``Planner(native=True)``)."""
+    """Whether the planner takes the native stepper by default: at every level but x86-64's SSE2 baseline, and
+    at the level ``COMAT_KERNEL_VARIANT`` asks for. On the baseline the 2-halfcheetah plan took 1.3x the time of
+    the pure-torch stepper on one thread (``docs/planner.md``), so the planner plans in torch there unless asked
+    (``Planner(native=True)``)."""
 
 
 def cache_dir() -> Path:
@@ -187,8 +187,16 @@ def _open(path: Path) -> Kernels:
         fn = getattr(lib, f"comat_{variant}_{name}")
         fn.argtypes, fn.restype = argtypes, ctypes.c_int
         functions[name] = fn
-    preferred = variant == build.variants()[0][0] or bool(os.environ.get("COMAT_KERNEL_VARIANT"))
+    preferred = preferred_at(variant) or bool(os.environ.get("COMAT_KERNEL_VARIANT"))
     return Kernels(**functions, blas=_blas(), path=path, variant=variant, preferred=preferred)
+
+
+def preferred_at(variant: str, machine: str | None = None) -> bool:
+    """Whether the library beats the torch stepper at this CPU level: everywhere but x86-64's SSE2 baseline (where
+    it is the only level, as on other architectures, there is nothing to compare it with but torch, and it is
+    taken)."""
+    levels = [name for name, _ in build.variants(machine)]
+    return variant != "base" or len(levels) == 1
 
 
 def built_from(path: Path) -> str:

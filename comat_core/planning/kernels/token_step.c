@@ -152,6 +152,38 @@ INLINE v16 ldf16(const float *p) {
 
 INLINE void stf16(float *p, v16 v) { memcpy(p, &v, sizeof v); }
 
+/* x86-64-v3 (AVX2): the attention's loops below in 8-lane vectors, 4 rows a pass, whose accumulators and loads
+ * fit its 16 registers (the 16-lane loops' 8 rows need 32 of them there). Each lane does the same arithmetic in
+ * the same order as in the 16-lane loops, so the results are the same bit for bit (docs/planner.md). */
+#if defined(__AVX2__) && !defined(__AVX512F__)
+#define NARROW 1
+#define NR 4
+typedef uint16_t u16x8 __attribute__((vector_size(16)));
+typedef uint32_t u32x8 __attribute__((vector_size(32)));
+
+INLINE v8 ld8(const void *p, int64_t i, int bf16) {
+    v8 f;
+    if (bf16) {
+        u16x8 h;
+        memcpy(&h, (const uint16_t *)p + i, sizeof h);
+        const u32x8 w = __builtin_convertvector(h, u32x8) << 16;
+        memcpy(&f, &w, sizeof f);
+    } else {
+        memcpy(&f, (const float *)p + i, sizeof f);
+    }
+    return f;
+}
+INLINE v8 ldf8(const float *p) {
+    v8 f;
+    memcpy(&f, p, sizeof f);
+    return f;
+}
+INLINE void stf8(float *p, v8 v) { memcpy(p, &v, sizeof v); }
+INLINE v8 splat8(float x) { return (v8){x, x, x, x, x, x, x, x}; }
+#else
+#define NARROW 0
+#endif
+
 /*
  * Keys are stored in tiles of BLOCK positions: within a (row, head) region of cap * hd elements, key dimension
  * i of position t is at (t / BLOCK) * BLOCK * hd + i * BLOCK + t % BLOCK. Scoring a tile for a query is then
@@ -161,6 +193,7 @@ INLINE int64_t tile_at(int t, int i, int hd) { return (int64_t)(t / BLOCK) * BLO
 
 /* s[j][0..n) = q[j] . key[t] + bias[t] for the QUERIES rows of a block over the tiled keys at `at` that they
  * share (the prefix: each key vector is loaded once for all rows), whole tiles. */
+#if !NARROW
 INLINE void score_tiles(float (*s)[SCORES], int off, float (*q)[MAX_HEAD_DIM], const void *keys, int64_t at,
                         const float *bias, int n, const int hd, const int bf16) {
     for (int t = 0; t < n; t += BLOCK) {
@@ -175,6 +208,28 @@ INLINE void score_tiles(float (*s)[SCORES], int off, float (*q)[MAX_HEAD_DIM], c
         for (int j = 0; j < QUERIES; j++) stf16(&s[j][off + t], a[j]);
     }
 }
+#else
+INLINE void score_tiles(float (*s)[SCORES], int off, float (*q)[MAX_HEAD_DIM], const void *keys, int64_t at,
+                        const float *bias, int n, const int hd, const int bf16) {
+    for (int j0 = 0; j0 < QUERIES; j0 += NR)
+        for (int t = 0; t < n; t += BLOCK) {
+            v8 a[NR][2];
+            const v8 b0 = ldf8(bias + t), b1 = ldf8(bias + t + 8);
+            for (int j = 0; j < NR; j++) a[j][0] = b0, a[j][1] = b1;
+            const int64_t tile = at + (int64_t)t * hd;
+            for (int i = 0; i < hd; i++) {
+                const int64_t k = tile + (int64_t)i * BLOCK;
+                const v8 k0 = ld8(keys, k, bf16), k1 = ld8(keys, k + 8, bf16);
+                for (int j = 0; j < NR; j++) {
+                    const v8 qi = splat8(q[j0 + j][i]);
+                    a[j][0] += qi * k0;
+                    a[j][1] += qi * k1;
+                }
+            }
+            for (int j = 0; j < NR; j++) stf8(&s[j0 + j][off + t], a[j][0]), stf8(&s[j0 + j][off + t + 8], a[j][1]);
+        }
+}
+#endif
 
 INLINE float hsum16(v16 v) {
     const v8 a = __builtin_shufflevector(v, v, 0, 1, 2, 3, 4, 5, 6, 7) +
@@ -288,6 +343,7 @@ INLINE float exp_weights(float *s, int n, float m) {
 }
 
 /* acc[j] += sum_t w[j][t] * values[t] for nq rows over n position-major values (n, hd) at `at`. */
+#if !NARROW
 INLINE void add_values(const int nq, float (*acc)[MAX_HEAD_DIM], float (*w)[SCORES], int off, const void *values,
                        int64_t at, int n, const int hd, const int bf16) {
     for (int c0 = 0; c0 < hd; c0 += 32) { /* two vectors of 16 per row at a time */
@@ -306,6 +362,34 @@ INLINE void add_values(const int nq, float (*acc)[MAX_HEAD_DIM], float (*w)[SCOR
             for (int c = 0; c < nc; c++) stf16(acc[j] + c0 + 16 * c, a[j][c]);
     }
 }
+#else
+INLINE void add_values_pass(const int nr, float (*acc)[MAX_HEAD_DIM], float (*w)[SCORES], int off,
+                            const void *values, int64_t at, int n, const int hd, const int bf16) {
+    for (int c0 = 0; c0 < hd; c0 += 16) {
+        v8 a[NR][2];
+        for (int j = 0; j < nr; j++) a[j][0] = ldf8(acc[j] + c0), a[j][1] = ldf8(acc[j] + c0 + 8);
+        for (int t = 0; t < n; t++) {
+            const int64_t v = at + (int64_t)t * hd + c0;
+            const v8 y0 = ld8(values, v, bf16), y1 = ld8(values, v + 8, bf16);
+            for (int j = 0; j < nr; j++) {
+                const v8 wj = splat8(w[j][off + t]);
+                a[j][0] += wj * y0;
+                a[j][1] += wj * y1;
+            }
+        }
+        for (int j = 0; j < nr; j++) stf8(acc[j] + c0, a[j][0]), stf8(acc[j] + c0 + 8, a[j][1]);
+    }
+}
+
+INLINE void add_values(const int nq, float (*acc)[MAX_HEAD_DIM], float (*w)[SCORES], int off, const void *values,
+                       int64_t at, int n, const int hd, const int bf16) {
+    if (nq < NR) {
+        for (int j = 0; j < nq; j++) add_values_pass(1, acc + j, w + j, off, values, at, n, hd, bf16);
+        return;
+    }
+    for (int j0 = 0; j0 < nq; j0 += NR) add_values_pass(NR, acc + j0, w + j0, off, values, at, n, hd, bf16);
+}
+#endif
 
 typedef struct {
     int heads, hd, expand, bf16;
@@ -330,6 +414,7 @@ typedef struct {
 
 /* Row j's keys at offset at[j] (rows of one beam share them): s[j][0..n) = q[j] . key[t] + bias[t] over tiled
  * keys, whole tiles; every row is its own dependency chain, so a block of rows keeps the FMA units busy. */
+#if !NARROW
 INLINE void score_tiles_rows(float (*s)[SCORES], int off, float (*q)[MAX_HEAD_DIM], const void *keys,
                              const int64_t *at, const float *bias, int n, const int hd, const int bf16) {
     for (int t = 0; t < n; t += BLOCK) {
@@ -342,6 +427,26 @@ INLINE void score_tiles_rows(float (*s)[SCORES], int off, float (*q)[MAX_HEAD_DI
         for (int j = 0; j < QUERIES; j++) stf16(&s[j][off + t], acc[j]);
     }
 }
+#else
+INLINE void score_tiles_rows(float (*s)[SCORES], int off, float (*q)[MAX_HEAD_DIM], const void *keys,
+                             const int64_t *at, const float *bias, int n, const int hd, const int bf16) {
+    for (int j0 = 0; j0 < QUERIES; j0 += NR)
+        for (int t = 0; t < n; t += BLOCK) {
+            v8 acc[NR][2];
+            const v8 b0 = ldf8(bias + t), b1 = ldf8(bias + t + 8);
+            for (int j = 0; j < NR; j++) acc[j][0] = b0, acc[j][1] = b1;
+            for (int i = 0; i < hd; i++)
+                for (int j = 0; j < NR; j++) {
+                    const int64_t k = at[j0 + j] + (int64_t)t * hd + (int64_t)i * BLOCK;
+                    const v8 qi = splat8(q[j0 + j][i]);
+                    acc[j][0] += qi * ld8(keys, k, bf16);
+                    acc[j][1] += qi * ld8(keys, k + 8, bf16);
+                }
+            for (int j = 0; j < NR; j++)
+                stf8(&s[j0 + j][off + t], acc[j][0]), stf8(&s[j0 + j][off + t + 8], acc[j][1]);
+        }
+}
+#endif
 
 /* The same over position-major keys (n, hd) for nq rows (the expansion part and the received context: a few
  * positions each). */
@@ -357,6 +462,7 @@ INLINE void score_positions(const int nq, float (*s)[SCORES], int off, float (*q
 }
 
 /* acc[j] += sum_t w[j][t] * values_j[t], row j's position-major values (n, hd) at offset at[j]. */
+#if !NARROW
 INLINE void add_values_rows(float (*acc)[MAX_HEAD_DIM], float (*w)[SCORES], int off, const void *values,
                             const int64_t *at, int n, const int hd, const int bf16) {
     for (int c0 = 0; c0 < hd; c0 += 32) { /* two vectors of 16 per row at a time */
@@ -372,6 +478,24 @@ INLINE void add_values_rows(float (*acc)[MAX_HEAD_DIM], float (*w)[SCORES], int 
             for (int c = 0; c < nc; c++) stf16(acc[j] + c0 + 16 * c, a[j][c]);
     }
 }
+#else
+INLINE void add_values_rows(float (*acc)[MAX_HEAD_DIM], float (*w)[SCORES], int off, const void *values,
+                            const int64_t *at, int n, const int hd, const int bf16) {
+    for (int j0 = 0; j0 < QUERIES; j0 += NR)
+        for (int c0 = 0; c0 < hd; c0 += 16) {
+            v8 a[NR][2];
+            for (int j = 0; j < NR; j++) a[j][0] = ldf8(acc[j0 + j] + c0), a[j][1] = ldf8(acc[j0 + j] + c0 + 8);
+            for (int t = 0; t < n; t++)
+                for (int j = 0; j < NR; j++) {
+                    const int64_t v = at[j0 + j] + (int64_t)t * hd + c0;
+                    const v8 wj = splat8(w[j0 + j][off + t]);
+                    a[j][0] += wj * ld8(values, v, bf16);
+                    a[j][1] += wj * ld8(values, v + 8, bf16);
+                }
+            for (int j = 0; j < NR; j++) stf8(acc[j0 + j] + c0, a[j][0]), stf8(acc[j0 + j] + c0 + 8, a[j][1]);
+        }
+}
+#endif
 
 /* Rows r0 .. r0 + n_q - 1 of group g, head h. The block is always QUERIES rows wide (the last row repeated:
  * computed like the others, never stored), so every loop has a constant trip count over the rows. */
