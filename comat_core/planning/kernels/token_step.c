@@ -131,26 +131,29 @@ static inline float exp_nonpositive(float x) {
     return p * s;
 }
 
-INLINE v16 ld16(const void *p, int64_t i, int bf16) {
-    v16 f;
-    if (bf16) {
-        u16x16 h;
-        memcpy(&h, (const uint16_t *)p + i, sizeof h);
-        const u32x16 w = __builtin_convertvector(h, u32x16) << 16;
-        memcpy(&f, &w, sizeof f);
-    } else {
-        memcpy(&f, (const float *)p + i, sizeof f);
-    }
-    return f;
-}
+/* ldN: N elements of the model's dtype at i as fp32 (bf16 widens exactly); ldfN / stfN: N floats. VT is the
+ * N-float vector, HT and WT the 16- and 32-bit integer vectors of N lanes. */
+#define LOADERS(N, VT, HT, WT)                                                                                     \
+    INLINE VT ld##N(const void *p, int64_t i, int bf16) {                                                          \
+        VT f;                                                                                                      \
+        if (bf16) {                                                                                                \
+            HT h;                                                                                                  \
+            memcpy(&h, (const uint16_t *)p + i, sizeof h);                                                         \
+            const WT w = __builtin_convertvector(h, WT) << 16;                                                     \
+            memcpy(&f, &w, sizeof f);                                                                              \
+        } else {                                                                                                   \
+            memcpy(&f, (const float *)p + i, sizeof f);                                                            \
+        }                                                                                                          \
+        return f;                                                                                                  \
+    }                                                                                                              \
+    INLINE VT ldf##N(const float *p) {                                                                             \
+        VT f;                                                                                                      \
+        memcpy(&f, p, sizeof f);                                                                                   \
+        return f;                                                                                                  \
+    }                                                                                                              \
+    INLINE void stf##N(float *p, VT v) { memcpy(p, &v, sizeof v); }
 
-INLINE v16 ldf16(const float *p) {
-    v16 f;
-    memcpy(&f, p, sizeof f);
-    return f;
-}
-
-INLINE void stf16(float *p, v16 v) { memcpy(p, &v, sizeof v); }
+LOADERS(16, v16, u16x16, u32x16)
 
 /* x86-64-v3 (AVX2): the attention's loops below in 8-lane vectors, 4 rows a pass, whose accumulators and loads
  * fit its 16 registers (the 16-lane loops' 8 rows need 32 of them there). Each lane does the same arithmetic in
@@ -161,24 +164,7 @@ INLINE void stf16(float *p, v16 v) { memcpy(p, &v, sizeof v); }
 typedef uint16_t u16x8 __attribute__((vector_size(16)));
 typedef uint32_t u32x8 __attribute__((vector_size(32)));
 
-INLINE v8 ld8(const void *p, int64_t i, int bf16) {
-    v8 f;
-    if (bf16) {
-        u16x8 h;
-        memcpy(&h, (const uint16_t *)p + i, sizeof h);
-        const u32x8 w = __builtin_convertvector(h, u32x8) << 16;
-        memcpy(&f, &w, sizeof f);
-    } else {
-        memcpy(&f, (const float *)p + i, sizeof f);
-    }
-    return f;
-}
-INLINE v8 ldf8(const float *p) {
-    v8 f;
-    memcpy(&f, p, sizeof f);
-    return f;
-}
-INLINE void stf8(float *p, v8 v) { memcpy(p, &v, sizeof v); }
+LOADERS(8, v8, u16x8, u32x8)
 INLINE v8 splat8(float x) { return (v8){x, x, x, x, x, x, x, x}; }
 #else
 #define NARROW 0
