@@ -192,9 +192,9 @@ def _open(path: Path) -> Kernels:
 
 
 def preferred_at(variant: str, machine: str | None = None) -> bool:
-    """Whether the library beats the torch stepper at this CPU level: everywhere but x86-64's SSE2 baseline (where
-    it is the only level, as on other architectures, there is nothing to compare it with but torch, and it is
-    taken)."""
+    """Whether the planner takes the library by default at this CPU level: everywhere but x86-64's SSE2 baseline,
+    where it is slower than the torch stepper. On other architectures the baseline is the only level; it is taken
+    there, not measured against torch."""
     levels = [name for name, _ in build.variants(machine)]
     return variant != "base" or len(levels) == 1
 
