@@ -163,6 +163,7 @@ LOADERS(16, v16, u16x16, u32x16)
 #define NR 4
 typedef uint16_t u16x8 __attribute__((vector_size(16)));
 typedef uint32_t u32x8 __attribute__((vector_size(32)));
+typedef int32_t i32x8 __attribute__((vector_size(32)));
 
 LOADERS(8, v8, u16x8, u32x8)
 INLINE v8 splat8(float x) { return (v8){x, x, x, x, x, x, x, x}; }
@@ -224,11 +225,10 @@ INLINE float hsum16(v16 v) {
     return (b[0] + b[2]) + (b[1] + b[3]);
 }
 
-/* a < b lane by lane (all ones where true). Below AVX-512 the comparison is made on the 8-lane halves: GCC
- * otherwise assembles a 16-lane mask element by element. */
+/* a < b lane by lane (all ones where true). On AVX2 the comparison is made on the 8-lane halves: GCC otherwise
+ * assembles a 16-lane mask element by element. */
 INLINE i32x16 lt16(v16 a, v16 b) {
-#if defined(__AVX__) && !defined(__AVX512F__)
-    typedef int32_t i32x8 __attribute__((vector_size(32)));
+#if NARROW
     const v8 a0 = __builtin_shufflevector(a, a, 0, 1, 2, 3, 4, 5, 6, 7);
     const v8 a1 = __builtin_shufflevector(a, a, 8, 9, 10, 11, 12, 13, 14, 15);
     const v8 b0 = __builtin_shufflevector(b, b, 0, 1, 2, 3, 4, 5, 6, 7);
@@ -369,11 +369,9 @@ INLINE void add_values_pass(const int nr, float (*acc)[MAX_HEAD_DIM], float (*w)
 
 INLINE void add_values(const int nq, float (*acc)[MAX_HEAD_DIM], float (*w)[SCORES], int off, const void *values,
                        int64_t at, int n, const int hd, const int bf16) {
-    if (nq < NR) {
-        for (int j = 0; j < nq; j++) add_values_pass(1, acc + j, w + j, off, values, at, n, hd, bf16);
-        return;
-    }
-    for (int j0 = 0; j0 < nq; j0 += NR) add_values_pass(NR, acc + j0, w + j0, off, values, at, n, hd, bf16);
+    int j0 = 0; /* whole passes (a constant row count keeps the accumulators in registers), then row by row */
+    for (; j0 + NR <= nq; j0 += NR) add_values_pass(NR, acc + j0, w + j0, off, values, at, n, hd, bf16);
+    for (; j0 < nq; j0++) add_values_pass(1, acc + j0, w + j0, off, values, at, n, hd, bf16);
 }
 #endif
 
