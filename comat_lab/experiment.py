@@ -80,7 +80,9 @@ class Scale:
     notes: tuple[str, ...] = ()
     """How this scale departs from the paper's protocol (printed with the results)."""
     bc_mlp: dict[str, Any] = field(default_factory=dict)
-    """BCConfig overrides of the BC-MLP baseline (hidden, layers, max_steps, ...)."""
+    """BCConfig overrides of the BC-MLP baseline (hidden, layers, max_steps, shared, ...)."""
+    dataset_batch: int = 0
+    """SMAX only: build the datasets this many battles at a time in one jitted, vmapped loop (0: one by one)."""
 
     def to_dict(self) -> dict[str, Any]:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in self.__dict__.items()}
@@ -110,7 +112,7 @@ PRESETS: dict[str, Scale] = {
     ),
     "smax-cpu": Scale(
         "smax-cpu", ("5m_vs_6m",), ("good", "medium"), ("COMAT", "MAT", "COMAT-BC", "BC-MLP"), (0, 1),
-        dataset_episodes=1000,
+        dataset_episodes=10_000, dataset_batch=256,
         model=dict(n_embd=64, n_layer=2, n_head=4, context_len=1, horizon=1, dropout=0.0),
         train=dict(batch_size=32, learning_rate=1e-3, max_steps=1500, val_fraction=0.05, precision="fp32",
                    eval_every=250, checkpoint_every=250),
@@ -122,8 +124,10 @@ PRESETS: dict[str, Scale] = {
             "agent, so a window of five agents is about 8x a 2-halfcheetah one at the same T_p",
             "1,500 steps of 32 windows: about 4 s a step on 2 cores, an hour and a half per sequence-model cell",
             "evaluation: 2 training seeds x 32 battles with legal-action masks; planner beam 8, horizon 1",
+            "datasets of 10,000 battles (about 185,000 steps; OG-MARL's are larger still), built 256 at a time",
+            "BC-MLP: one MLP shared by the five marines, with a one-hot agent index (parameter sharing)",
         ),
-        bc_mlp=dict(max_steps=5000),
+        bc_mlp=dict(max_steps=6000, shared=True),
     ),
     "full": Scale(
         "full", ("2-halfcheetah", "4-ant"), ("expert", "medium", "medium-replay", "medium-expert"),
@@ -227,7 +231,12 @@ class Experiment:
             return MultiAgentDataset.load(path)
         self.options.log(f"building dataset {env} {quality}: {self.scale.dataset_episodes} episodes")
         start = time.perf_counter()
-        ds = build_dataset(env, quality, self.scale.dataset_episodes, seed=0)
+        if self.scale.dataset_batch:
+            from comat_core.data.smax_batch import build_smax_batched
+
+            ds = build_smax_batched(env, quality, self.scale.dataset_episodes, seed=0, batch=self.scale.dataset_batch)
+        else:
+            ds = build_dataset(env, quality, self.scale.dataset_episodes, seed=0)
         path.parent.mkdir(parents=True, exist_ok=True)
         digest = ds.save(path)
         self.state.datasets[f"{env}/{quality}"] = {

@@ -68,6 +68,26 @@ def test_bc_mlp_beats_random_actions_and_round_trips(tmp_path: Path, medium: Mul
         BCPolicy.load(tmp_path)
 
 
+def test_a_shared_bc_mlp_is_one_network_that_tells_the_agents_apart(tmp_path: Path,
+                                                                     medium: MultiAgentDataset) -> None:
+    import torch
+
+    result = train_bc_mlp(medium, BCConfig(hidden=32, max_steps=200, eval_every=100, val_fraction=0.25,
+                                           shared=True), tmp_path, progress=False)
+    policy = BCPolicy.load(tmp_path)
+    model, spec = policy.model, medium.env_spec()
+    assert policy.meta["config"]["shared"] is True and np.isfinite(result.metrics["val_loss"])
+    assert [w.shape[0] for w in model.weights] == [1, 1, 1]  # one set of weights for both agents
+    assert model.weights[0].shape[1] == spec.obs_dim + spec.n_agents  # the observation and a one-hot index
+    assert torch.equal(model.obs_mean[0], model.obs_mean[1]) and torch.equal(model.obs_std[0], model.obs_std[1])
+    same = torch.as_tensor(medium.observations[:5, :1]).float().expand(-1, spec.n_agents, -1)
+    out = model(same)  # both agents see the same observation: only the index tells them apart
+    assert out.shape == (5, spec.n_agents, spec.act_dim) and not torch.allclose(out[:, 0], out[:, 1])
+    per_agent = BCConfig(hidden=32, max_steps=1, val_fraction=0.25)
+    train_bc_mlp(medium, per_agent, tmp_path / "own", progress=False)
+    assert [w.shape[0] for w in BCPolicy.load(tmp_path / "own").model.weights] == [2, 2, 2]
+
+
 @pytest.mark.parametrize("config", [PlannerConfig(mode="greedy"), PlannerConfig(beam_width=8, horizon=1, seed=3)],
                          ids=["greedy", "beam"])
 def test_episodes_in_lockstep_play_as_they_do_alone(config: PlannerConfig) -> None:
@@ -103,3 +123,6 @@ def test_cli_trains_a_bc_mlp_that_comat_eval_plays(tmp_path: Path, medium: Multi
     assert result["n_episodes"] == 1 and result["max_steps"] == 20
     assert main(["train", "--method", "bc-mlp", "--dataset", str(tmp_path / "medium.h5"), "--out", str(out),
                  "--publish", "x", "--no-progress"]) == 2
+    assert main(["train", "--method", "bc-mlp", "--dataset", str(tmp_path / "medium.h5"), "--out",
+                 str(tmp_path / "shared"), "--max-steps", "5", "--bc-shared", "--no-progress"]) == 0
+    assert json.loads((tmp_path / "shared" / "bc_mlp.json").read_text())["config"]["shared"] is True

@@ -79,9 +79,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--method", choices=("comat", "bc-mlp"), default="comat",
                    help="comat: the sequence model (COMAT, COMAT-MLP or MAT by --context); bc-mlp: the baseline, a "
                    "per-agent MLP from the current observation to the action, on the same split (uses --batch-size, "
-                   "--learning-rate, --max-steps, --val-fraction, --seed, --bc-hidden, --bc-layers)")
+                   "--learning-rate, --max-steps, --val-fraction, --seed, --bc-hidden, --bc-layers, --bc-shared)")
     p.add_argument("--bc-hidden", type=int, default=256, help="bc-mlp: hidden width")
     p.add_argument("--bc-layers", type=int, default=2, help="bc-mlp: hidden layers")
+    p.add_argument("--bc-shared", action="store_true",
+                   help="bc-mlp: one MLP for all agents, fed the observation and a one-hot of the agent's index "
+                   "(parameter sharing; for teams of like units such as SMAX's, not for MuJoCo sub-bodies)")
     _add_dataclass_flags(p.add_argument_group("model"), ModelConfig, MODEL_FLAGS, list(MODEL_FLAGS))
     _add_dataclass_flags(p.add_argument_group("training"), TrainConfig, TRAIN_HELP, None)
     p.set_defaults(func=run)
@@ -125,7 +128,7 @@ def _run_bc_mlp(args: argparse.Namespace, dataset: Any) -> int:
     split = {k: v for k, v in RECIPES[args.preset].train.items() if k in ("val_fraction", "seed")}  # COMAT's split
     given = {k: getattr(args, k) for k in ("batch_size", "learning_rate", "max_steps", "val_fraction", "seed")
              if hasattr(args, k)}
-    config = BCConfig(hidden=args.bc_hidden, layers=args.bc_layers, **{**split, **given})
+    config = BCConfig(hidden=args.bc_hidden, layers=args.bc_layers, shared=args.bc_shared, **{**split, **given})
     result = train_bc_mlp(dataset, config, args.out, progress=not args.no_progress)
     print(json.dumps({"artifact": str(result.artifact_dir), **result.metrics}, indent=1))
     return 0

@@ -2,7 +2,9 @@
 
 Each agent has its own MLP from its current local observation (standardized with the training split's mean and
 standard deviation) to its action: mean-squared error on continuous actions, cross-entropy over the action set
-(with the legal mask at plan time) on discrete ones. No history, no context, no search. It is trained on the
+(with the legal mask at plan time) on discrete ones. No history, no context, no search. With ``shared`` the agents
+share one MLP (parameter sharing, as SMAC baselines train teams of like units), fed each agent's observation and
+a one-hot of its index, standardized with statistics pooled over the agents. It is trained on the
 same episode split as :func:`comat_core.training.train.train` (``split_episodes`` with the same seed and validation
 fraction), so a BC-MLP row and a COMAT row of a results table saw the same data.
 
@@ -54,6 +56,10 @@ class BCConfig(_DictMixin):
     """The same meaning (and, at the same value and seed, the same split) as TrainConfig.val_fraction."""
     eval_every: int = 1000
     seed: int = 0
+    shared: bool = False
+    """One MLP for all agents, fed the agent's observation and a one-hot of its index (parameter sharing). For
+    teams of like units (SMAX: five marines see the same kind of features); MuJoCo sub-bodies observe different
+    joints, so there each agent keeps its own MLP."""
 
     def __post_init__(self) -> None:
         for name in ("hidden", "layers", "batch_size", "max_steps", "eval_every"):
@@ -66,15 +72,19 @@ class BCConfig(_DictMixin):
 
 
 class BCMLP(nn.Module):
-    """One MLP per agent, run for all agents at once: observations (B, A, obs_dim) -> (B, A, out)."""
+    """One MLP per agent (or one for all with ``shared``), run for all agents at once: observations
+    (B, A, obs_dim) -> (B, A, out)."""
 
-    def __init__(self, n_agents: int, obs_dim: int, out_dim: int, hidden: int, layers: int) -> None:
+    def __init__(self, n_agents: int, obs_dim: int, out_dim: int, hidden: int, layers: int,
+                 shared: bool = False) -> None:
         super().__init__()
-        sizes = [obs_dim] + [hidden] * layers + [out_dim]
+        self.n_agents, self.shared = n_agents, shared
+        sizes = [obs_dim + (n_agents if shared else 0)] + [hidden] * layers + [out_dim]
+        nets = 1 if shared else n_agents
         self.weights = nn.ParameterList(
-            nn.Parameter(torch.randn(n_agents, i, o) * math.sqrt(2.0 / i)) for i, o in itertools.pairwise(sizes)
+            nn.Parameter(torch.randn(nets, i, o) * math.sqrt(2.0 / i)) for i, o in itertools.pairwise(sizes)
         )
-        self.biases = nn.ParameterList(nn.Parameter(torch.zeros(n_agents, o)) for o in sizes[1:])
+        self.biases = nn.ParameterList(nn.Parameter(torch.zeros(nets, o)) for o in sizes[1:])
         self.obs_mean: torch.Tensor
         self.obs_std: torch.Tensor
         self.register_buffer("obs_mean", torch.zeros(n_agents, obs_dim))
@@ -82,8 +92,11 @@ class BCMLP(nn.Module):
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         x = (obs - self.obs_mean) / self.obs_std
+        a = self.n_agents
+        if self.shared:  # the agent's index, one-hot, beside its observation
+            x = torch.cat([x, torch.eye(a, dtype=x.dtype, device=x.device).expand(x.shape[0], a, a)], dim=-1)
         for k, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
-            x = torch.einsum("bai,aio->bao", x, w) + b
+            x = torch.einsum("bai,aio->bao", x, w.expand(a, -1, -1)) + b
             if k < len(self.weights) - 1:
                 x = F.relu(x)
         return x
@@ -131,9 +144,11 @@ def train_bc_mlp(
     train_rows = np.concatenate([np.arange(starts[e], ends[e]) for e in train_ep])
     obs, act = _targets(dataset, train_rows)
     out_dim = spec.n_actions if spec.discrete else spec.act_dim
-    model = BCMLP(spec.n_agents, spec.obs_dim, out_dim, config.hidden, config.layers)
-    model.obs_mean.copy_(obs.mean(dim=0))
-    model.obs_std.copy_(obs.std(dim=0).clamp(min=1e-6))
+    model = BCMLP(spec.n_agents, spec.obs_dim, out_dim, config.hidden, config.layers, config.shared)
+    pooled = (0, 1) if config.shared else 0  # shared: one standardization, so like observations map alike
+    std = obs.std(dim=pooled)
+    model.obs_mean.copy_(obs.mean(dim=pooled).expand_as(model.obs_mean))
+    model.obs_std.copy_(torch.where(std > 1e-6, std, 1.0).expand_as(model.obs_std))  # a constant feature: 1
     val = None
     if len(val_ep):
         val = _targets(dataset, np.concatenate([np.arange(starts[e], ends[e]) for e in val_ep]))
@@ -215,7 +230,7 @@ class BCPolicy:
             raise ArtifactError(f"{p / META}: expected format {FORMAT!r}, got {meta.get('format')!r}")
         spec, config = EnvSpec.from_dict(meta["env"]), BCConfig.from_dict(meta["config"])
         model = BCMLP(spec.n_agents, spec.obs_dim, spec.n_actions if spec.discrete else spec.act_dim,
-                      config.hidden, config.layers)
+                      config.hidden, config.layers, config.shared)
         try:
             model.load_state_dict(tensors, strict=True)
         except RuntimeError as exc:
