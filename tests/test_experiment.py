@@ -117,3 +117,22 @@ def test_cli_dry_run_and_help(capsys: pytest.CaptureFixture[str]) -> None:
     with pytest.raises(SystemExit):
         comat_main(["experiment", "--help"])
     assert "COMAT-BC" in capsys.readouterr().out
+
+
+@pytest.mark.smax
+def test_a_smax_grid_builds_its_data_in_batches_and_trains_the_shared_bc_mlp(tmp_path: Path) -> None:
+    from comat_core.data.dataset import MultiAgentDataset
+    from comat_core.data.smax_batch import build_smax_batched
+    from comat_core.model.bc_mlp import BCPolicy
+
+    smax = PRESETS["smax-cpu"]
+    assert smax.dataset_batch > 0 and smax.bc_mlp["shared"] is True
+    scale = replace(smax, qualities=("good",), variants=("BC-MLP",), seeds=(0,), dataset_episodes=3,
+                    dataset_batch=2, eval_episodes=2, bc_mlp=dict(smax.bc_mlp, hidden=16, max_steps=20))
+    doc, logs = run(tmp_path / "exp", scale)
+    assert doc["complete"] and any(m.startswith("building dataset 5m_vs_6m good") for m in logs)
+    data = MultiAgentDataset.load(tmp_path / "exp" / doc["table"]["5m_vs_6m/good"]["dataset"]["path"])
+    assert data.sha256() == build_smax_batched("5m_vs_6m", "good", 3, seed=0, batch=2).sha256()
+    cell = doc["cells"]["5m_vs_6m/good/BC-MLP/s0"]
+    assert BCPolicy.load(tmp_path / "exp" / cell["model"]).meta["config"]["shared"] is True
+    assert cell["eval"]["n_episodes"] == 2 and 0.0 <= cell["eval"]["win_rate"] <= 1.0
