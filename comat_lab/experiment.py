@@ -115,7 +115,7 @@ PRESETS: dict[str, Scale] = {
         dataset_episodes=10_000, dataset_batch=256,
         model=dict(n_embd=64, n_layer=2, n_head=4, context_len=1, horizon=1, dropout=0.0),
         train=dict(batch_size=32, learning_rate=1e-3, max_steps=1500, val_fraction=0.05, precision="fp32",
-                   eval_every=250, checkpoint_every=250),
+                   eval_every=250, checkpoint_every=250, action_weight=20.0),
         eval_episodes=32, eval_max_steps=None, planner=dict(beam_width=8, horizon=1, n_expand=2),
         notes=(
             "Table III's shape on SMAX 5m_vs_6m (the SMAC stand-in), levels from the shipped MAPPO team "
@@ -126,6 +126,7 @@ PRESETS: dict[str, Scale] = {
             "evaluation: 2 training seeds x 32 battles with legal-action masks; planner beam 8, horizon 1",
             "datasets of 10,000 battles (about 185,000 steps; OG-MARL's are larger still), built 256 at a time",
             "BC-MLP: one MLP shared by the five marines, with a one-hot agent index (parameter sharing)",
+            "the action token weighted 20 in the loss: it is 1 of a step's 143 tokens (paper: every token 1)",
         ),
         bc_mlp=dict(max_steps=6000, shared=True),
     ),
