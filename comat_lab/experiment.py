@@ -232,12 +232,7 @@ class Experiment:
             return MultiAgentDataset.load(path)
         self.options.log(f"building dataset {env} {quality}: {self.scale.dataset_episodes} episodes")
         start = time.perf_counter()
-        if self.scale.dataset_batch:
-            from comat_core.data.smax_batch import build_smax_batched
-
-            ds = build_smax_batched(env, quality, self.scale.dataset_episodes, seed=0, batch=self.scale.dataset_batch)
-        else:
-            ds = build_dataset(env, quality, self.scale.dataset_episodes, seed=0)
+        ds = build_dataset(env, quality, self.scale.dataset_episodes, seed=0, batch=self.scale.dataset_batch)
         path.parent.mkdir(parents=True, exist_ok=True)
         digest = ds.save(path)
         self.state.datasets[f"{env}/{quality}"] = {

@@ -70,13 +70,7 @@ def run_build(args: argparse.Namespace) -> int:
             bar.update(1)
             bar.set_postfix(steps=steps)
 
-        if args.batch:
-            from comat_core.data.smax_batch import build_smax_batched
-
-            ds = build_smax_batched(args.env, args.quality, args.episodes, seed=args.seed, batch=args.batch,
-                                    progress=progress)
-        else:
-            ds = build_dataset(args.env, args.quality, args.episodes, seed=args.seed, progress=progress)
+        ds = build_dataset(args.env, args.quality, args.episodes, seed=args.seed, progress=progress, batch=args.batch)
     digest = ds.save(args.out)
     print(f"wrote {args.out} ({ds.n_steps} transitions, sha256 {digest[:16]}, {time.monotonic() - start:.1f} s)")
     print(format_card(ds))

@@ -184,9 +184,17 @@ def iter_episodes(env: MultiAgentEnv, quality: str, episodes: int, seed: int) ->
 
 
 def build_dataset(
-    env_name: str, quality: str, episodes: int, seed: int = 0, progress: Callable[[int], None] | None = None
+    env_name: str, quality: str, episodes: int, seed: int = 0, progress: Callable[[int], None] | None = None,
+    batch: int = 0,
 ) -> MultiAgentDataset:
-    """Build ``episodes`` episodes of ``env_name`` at ``quality``; calls ``progress(steps)`` per episode."""
+    """Build ``episodes`` episodes of ``env_name`` at ``quality``; calls ``progress(steps)`` per episode.
+
+    ``batch`` > 0 (SMAX maps only) plays that many battles at a time in one jitted, vmapped loop
+    (:func:`comat_core.data.smax_batch.build_smax_batched`): other random streams than one by one."""
+    if batch:
+        from comat_core.data.smax_batch import build_smax_batched
+
+        return build_smax_batched(env_name, quality, episodes, seed=seed, batch=batch, progress=progress)
     plan_episodes(env_name, quality, 1)  # fail on a bad name before starting a simulator
     start = time.monotonic()
     played: list[Episode] = []
