@@ -205,8 +205,9 @@ class _JointRemote(Transport):
 
     client: Any
 
+    @abstractmethod
     def _plan(self, agents: list[AgentState], planner: dict[str, Any]) -> dict[str, Any]:
-        raise NotImplementedError
+        """One joint plan request: the server's answer as JSON-like data."""
 
     def act(self, t: int, agents: list[AgentState]) -> Decision:
         start = time.perf_counter()
