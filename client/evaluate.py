@@ -173,6 +173,19 @@ def summarize(env: MultiAgentEnv, transport: Transport, results: list[EpisodeRes
     }
 
 
+def summary_line(result: dict[str, Any]) -> str:
+    """The one-line summary ``comat-eval`` prints to stderr: return, normalized score or win rate, latency."""
+    model = result["model"]
+    norm = "" if result["normalized_mean"] is None else f", normalized {result['normalized_mean']:.1f}"
+    win = "" if result["win_rate"] is None else f", win rate {result['win_rate']:.2f}"
+    lockstep = result.get("lockstep", 1)
+    per = (f"ms per agent decision (a planner call for {lockstep} episodes in lockstep)" if lockstep > 1
+           else "ms per agent decision")
+    return (f"{result['env']} {model['name']}:{model['version']} via {result['transport']}: return "
+            f"{result['return_mean']:.2f} ± {result['return_std']:.2f} over {result['n_episodes']} episode(s)"
+            f"{norm}{win}, p50 {result['latency_ms']['p50']:.1f} {per}")
+
+
 def evaluate(transport: Transport, env_name: str, seeds: Sequence[int], *, planner_seed: int = 0,
              max_steps: int | None = None, progress: bool = True, frames_dir: Path | None = None,
              frame_size: tuple[int, int] = (480, 320), frame_every: int = 1, batch: int | None = None,
@@ -371,11 +384,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("comat-eval: interrupted", file=sys.stderr)
         return 130
-    model = result["model"]
-    norm = "" if result["normalized_mean"] is None else f", normalized {result['normalized_mean']:.1f}"
-    print(f"{result['env']} {model['name']}:{model['version']} via {result['transport']}: return "
-          f"{result['return_mean']:.2f} ± {result['return_std']:.2f} over {result['n_episodes']} episode(s){norm}, "
-          f"p50 {result['latency_ms']['p50']:.1f} ms per agent decision", file=sys.stderr)
+    print(summary_line(result), file=sys.stderr)
     print(json.dumps(result, indent=2))
     return 0
 

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from client.evaluate import evaluate, latency_summary, main
+from client.evaluate import evaluate, latency_summary, main, summary_line
 from client.transports import LocalTransport, open_transport, resolve_remote
 from comat_core.config import ModelConfig, TrainConfig
 from comat_core.errors import ComatError, InvalidRequest, ModelNotFound
@@ -62,7 +62,12 @@ def test_a_short_episode_writes_the_documented_json_and_plot(model: str, tmp_pat
                  "--horizon", "1", "--out", str(out), "--plot", str(plot), "--no-progress"])
     assert code == 0
     result = json.loads(out.read_text())
-    assert json.loads(capsys.readouterr().out) == result
+    printed = capsys.readouterr()
+    assert json.loads(printed.out) == result
+    # the summary says what a latency is when the episodes share planner calls, and has no win rate here
+    assert printed.err.startswith(f"2-halfcheetah tiny-hc:1 via local: return {result['return_mean']:.2f} ± ")
+    assert "over 2 episode(s), normalized " in printed.err and "win rate" not in printed.err
+    assert printed.err.rstrip().endswith("ms per agent decision (a planner call for 2 episodes in lockstep)")
     assert set(result) >= RESULT_FIELDS
     assert (result["env"], result["transport"], result["model"]) == ("2-halfcheetah", "local",
                                                                      {"name": "tiny-hc", "version": 1})
@@ -79,6 +84,14 @@ def test_a_short_episode_writes_the_documented_json_and_plot(model: str, tmp_pat
     assert result["latency_ms"]["n"] == 2 * 6 * 2  # one decision per agent per step
     assert 0 < result["latency_ms"]["p50"] <= result["latency_ms"]["p90"] <= result["latency_ms"]["p99"]
     assert plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_the_summary_line_gives_a_smac_task_its_win_rate_and_one_episode_its_plain_latency() -> None:
+    result = {"env": "5m_vs_6m", "model": {"name": "smax", "version": 3}, "transport": "grpc-stream",
+              "return_mean": 0.42, "return_std": 0.09, "n_episodes": 32, "normalized_mean": None,
+              "win_rate": 0.125, "latency_ms": {"p50": 12.5}, "lockstep": 1}
+    assert summary_line(result) == ("5m_vs_6m smax:3 via grpc-stream: return 0.42 ± 0.09 over 32 episode(s), "
+                                    "win rate 0.12, p50 12.5 ms per agent decision")
 
 
 def test_the_same_seeds_give_the_same_returns(model: str) -> None:
