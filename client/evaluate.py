@@ -178,12 +178,11 @@ def summary_line(result: dict[str, Any]) -> str:
     model = result["model"]
     norm = "" if result["normalized_mean"] is None else f", normalized {result['normalized_mean']:.1f}"
     win = "" if result["win_rate"] is None else f", win rate {result['win_rate']:.2f}"
-    lockstep = result.get("lockstep", 1)
-    per = (f"ms per agent decision (a planner call for {lockstep} episodes in lockstep)" if lockstep > 1
-           else "ms per agent decision")
+    lockstep = result["lockstep"]
+    shared = f" (a planner call for {lockstep} episodes in lockstep)" if lockstep > 1 else ""
     return (f"{result['env']} {model['name']}:{model['version']} via {result['transport']}: return "
             f"{result['return_mean']:.2f} ± {result['return_std']:.2f} over {result['n_episodes']} episode(s)"
-            f"{norm}{win}, p50 {result['latency_ms']['p50']:.1f} {per}")
+            f"{norm}{win}, p50 {result['latency_ms']['p50']:.1f} ms per agent decision{shared}")
 
 
 def evaluate(transport: Transport, env_name: str, seeds: Sequence[int], *, planner_seed: int = 0,
