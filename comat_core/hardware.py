@@ -39,6 +39,20 @@ def cpu_bf16() -> list[str]:
     return [f for f in BF16_FLAGS if f in cpu_info()[1]]
 
 
+@functools.lru_cache(maxsize=1)
+def l2_cache_bytes(default: int = 1 << 20) -> int:
+    """The first CPU's level-2 cache in bytes (from sysfs; ``default`` where the system does not say)."""
+    try:
+        for index in sorted(Path("/sys/devices/system/cpu/cpu0/cache").glob("index*")):
+            if (index / "level").read_text().strip() == "2":
+                size = (index / "size").read_text().strip().upper()
+                scale = {"K": 1 << 10, "M": 1 << 20}.get(size[-1:], 1)
+                return int(size.rstrip("KM")) * scale
+    except (OSError, ValueError):
+        pass
+    return default
+
+
 def resolve_precision(precision: str, device: torch.device | str = "cpu") -> Literal["fp32", "bf16"]:
     """``"auto"`` -> bf16 on a GPU or a CPU with bf16 hardware, fp32 elsewhere; other values pass through."""
     if precision in ("fp32", "bf16"):

@@ -359,6 +359,63 @@ def test_native_steps_give_the_torch_steppers_logits(precision: str) -> None:
 
 
 @needs_kernels
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_a_top1_run_equals_its_tokens_stepped_one_by_one(precision: str) -> None:
+    """The observation tokens of a search step in one native call give bit for bit the tokens and logits of one
+    step per token with an argmax between, whatever chunks of rows the call goes through."""
+    loaded = _loaded(3)
+    planner = Planner(loaded, native=True)
+    model = planner._model(precision)
+    cfg = model.config
+    from comat_core.planning.request import encode_rows
+
+    rows = encode_rows(loaded, [agent_states(cfg, 3, seed=6)], cfg.horizon)
+    emb, cache = model.prefix(rows.prefix, rows.agent, rows.step_valid, capacity=rows.prefix.shape[1])
+    ctx = planner._contexts(model, emb, rows.step_valid, 1)
+    width, e, pos, n = 32, 2, rows.prefix.shape[1], cfg.obs_dim
+    g = torch.Generator().manual_seed(1)
+    keep = torch.cat([torch.randperm(width * e, generator=g)[:width] + a * width * e for a in range(3)])
+    action = torch.randint(0, 8, (3 * width * e,), generator=g)
+
+    def stepper() -> KernelStepper:  # an action token on every expansion, then the kept beams
+        s = KernelStepper(model, rows.prefix, rows.agent, rows.step_valid, (emb, cache), ctx, width * e, 40, e)
+        s.step(action, pos, ctx)
+        s.select(keep)
+        return s
+
+    one_by_one = stepper()
+    logits = one_by_one.step(action[keep] % 5, pos + 1, ctx)
+    want = [action[keep] % 5]
+    for k in range(1, n):
+        want.append(logits.argmax(dim=-1))
+        logits = one_by_one.step(want[-1], pos + 1 + k, ctx)
+    for chunk in (None, 16, 32, 64, 96):  # the stepper's choice; half a group, one, two, all three (>= MIN_ROWS)
+        run = stepper()
+        if chunk is not None:
+            run._chunk_rows = lambda n, c=chunk: c  # type: ignore[method-assign]
+        tokens, last = run.top1_run(action[keep] % 5, pos + 1, n)
+        torch.testing.assert_close(tokens, torch.stack(want, dim=1), rtol=0, atol=0)
+        torch.testing.assert_close(last, logits, rtol=0, atol=0)
+        assert run.beam_len == one_by_one.beam_len
+
+
+@needs_kernels
+def test_a_top1_run_rejects_chunks_that_split_groups_unevenly() -> None:
+    loaded = _loaded(2)
+    planner = Planner(loaded, native=True)
+    model = planner._model("fp32")
+    from comat_core.planning.request import encode_rows
+
+    rows = encode_rows(loaded, [agent_states(model.config, 3, seed=6)], model.config.horizon)
+    emb, cache = model.prefix(rows.prefix, rows.agent, rows.step_valid, capacity=rows.prefix.shape[1])
+    s = KernelStepper(model, rows.prefix, rows.agent, rows.step_valid, (emb, cache), None, 8, 40, 1)
+    s.expanding = False
+    s._chunk_rows = lambda n: 3  # type: ignore[method-assign]  # neither a multiple nor a divisor of 8
+    with pytest.raises(RuntimeError, match="token_run rejected"):
+        s.top1_run(torch.zeros(16, dtype=torch.int64), rows.prefix.shape[1], 4)
+
+
+@needs_kernels
 def test_native_plans_do_not_depend_on_workers_or_batch() -> None:
     loaded = _loaded(3)
     one, two = Planner(loaded, native=True), Planner(loaded, native=True, workers=2)

@@ -32,7 +32,14 @@ from comat_core.model import COMAT, ContextKV, KVCache
 from comat_core.planning import kernels
 from comat_core.planning.request import encode_rows
 from comat_core.planning.sampling import expectation, sample
-from comat_core.planning.steppers import CachedStepper, KernelStepper, NaiveStepper, Workspace, supports
+from comat_core.planning.steppers import (
+    MIN_ROWS,
+    CachedStepper,
+    KernelStepper,
+    NaiveStepper,
+    Workspace,
+    supports,
+)
 from comat_wire.agents import Message, message_shape
 
 log = logging.getLogger(__name__)
@@ -60,8 +67,6 @@ class SearchStopped(Exception):
     """A plan's ``stop`` check said to stop: the search ended between two tokens, with nothing returned."""
 
 
-_MIN_ROWS = 16
-"""Below this many rows a CPU matrix product's rounding can change with the row count (above, it does not)."""
 
 
 def _same_threads(n: int) -> None:
@@ -180,7 +185,7 @@ def plan_bytes(model: ModelConfig, config: PlannerConfig, n_agents: int, n_plann
     if config.mode == "naive":  # every token recomputes its row's whole sequence, one layer at a time
         t = t0 + max_new
         per_row += 2 * t + 2 * heads * t * t + 18 * t * d
-    groups = n_planned if not greedy else -(-n_planned // _MIN_ROWS) * _MIN_ROWS
+    groups = n_planned if not greedy else -(-n_planned // MIN_ROWS) * MIN_ROWS
     values = prefix + groups * (per_group + width * expand * per_row)
     return word * values * 5 // 4  # a quarter on top for the allocator's rounding and the tensors not counted
 
@@ -267,7 +272,8 @@ class Planner:
         from their neighbours (decentralized planning, :meth:`plan_agent`): they replace the messages the
         planner would compute from the request's other agents, whose histories are then never read.
 
-        ``stop`` is asked before every generated token; when it answers True the search ends there and
+        ``stop`` is asked before every generated token (the native stepper: before each step's observation
+        tokens, which it generates in one call); when it answers True the search ends there and
         :class:`SearchStopped` is raised (the planning service stops plans whose deadlines all passed).
 
         ``seeds[r]`` overrides ``config.seed`` for request r. ``only[r]`` names the agents of request r to plan
@@ -353,7 +359,7 @@ class Planner:
         """Every agent's outgoing context from its own history, delivered to its neighbours within its request.
 
         ``emb`` are the prefix embeddings; by causality their history part is what the history alone gives.
-        The requests are repeated up to at least ``_MIN_ROWS`` agents first: the context modules' products run
+        The requests are repeated up to at least ``MIN_ROWS`` agents first: the context modules' products run
         over a handful of rows per agent, and over so few rows their rounding changes with the row count, which
         would make a plan depend on what shares its batch.
         """
@@ -361,7 +367,7 @@ class Planner:
             return None
         cfg = model.config
         n = emb.shape[0]
-        reps = -(-_MIN_ROWS // n)  # ceil
+        reps = -(-MIN_ROWS // n)  # ceil
         hist = emb[:, : cfg.context_len * cfg.transition_dim].repeat(reps, 1, 1)  # only the history is read
         msg, ok = model.send_context(hist, step_valid.repeat(reps, 1))
         if received is not None:  # decentralized: what the neighbours sent replaces what their rows would give
@@ -422,7 +428,7 @@ class Planner:
         emb, _ = model.prefix(rows.prefix.to(self.device), rows.agent.to(self.device), step_valid,
                               capacity=rows.prefix.shape[1])
         n = emb.shape[0]
-        reps = -(-_MIN_ROWS // n)  # the same rows as the joint plan's _contexts, for the same rounding
+        reps = -(-MIN_ROWS // n)  # the same rows as the joint plan's _contexts, for the same rounding
         hist = emb[:, : cfg.context_len * cfg.transition_dim].repeat(reps, 1, 1)
         msg, ok = model.send_context(hist, step_valid.repeat(reps, 1))
         out = []
@@ -531,8 +537,8 @@ class _Part:
 
     def run(self, index: torch.Tensor | None) -> _Found:
         groups = self.prefix.shape[0] if index is None else index.numel()
-        pad = -groups % _MIN_ROWS if self.config.mode == "greedy" else 0
-        if pad:  # greedy runs one row per group: repeat the first group up to a multiple of _MIN_ROWS rows
+        pad = -groups % MIN_ROWS if self.config.mode == "greedy" else 0
+        if pad:  # greedy runs one row per group: repeat the first group up to a multiple of MIN_ROWS rows
             index = torch.arange(groups, device=self.prefix.device) if index is None else index
             index = torch.cat([index, index[:1].expand(pad)])
         part = self if index is None else self.select(index)
@@ -570,7 +576,7 @@ class _Search:
         self.cfg = model.config
         self.groups, self.t0 = prefix.shape
         greedy = config.mode == "greedy"
-        # Greedy runs one row per group, over a multiple of _MIN_ROWS rows in all (_Part.run pads the groups):
+        # Greedy runs one row per group, over a multiple of MIN_ROWS rows in all (_Part.run pads the groups):
         # over fewer rows a CPU product's rounding can change with the row count, and a plan must not depend on
         # what shares its batch.
         self.width = 1 if greedy else config.beam_width
@@ -598,6 +604,23 @@ class _Search:
         logits = self.stepper.step(tokens, self.pos, ctx)
         self.pos += 1
         return logits
+
+    def _observation(self, logits: torch.Tensor, ctx: ContextKV | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """The next observation's tokens, each top-1 (N, obs_dim), and the logits after them. The native stepper
+        takes them in one call (``stop`` is then asked once, before it); the others token by token."""
+        first = logits.argmax(dim=-1)
+        if isinstance(self.stepper, KernelStepper):
+            if self.stop is not None and self.stop():
+                raise SearchStopped(f"stopped at window position {self.pos}")
+            tokens, logits = self.stepper.top1_run(first, self.pos, self.cfg.obs_dim)
+            self.pos += self.cfg.obs_dim
+            return tokens, logits
+        obs = [first]
+        logits = self._append(first, ctx)
+        for _ in range(self.cfg.obs_dim - 1):
+            obs.append(logits.argmax(dim=-1))
+            logits = self._append(obs[-1], ctx)
+        return torch.stack(obs, dim=1), logits
 
     def _draw(self, rows: int) -> torch.Tensor:
         """The next uniform draw of every current row; the draws' columns follow the row order."""
@@ -663,12 +686,8 @@ class _Search:
                 break
             rewards, logits = rewards[flat], logits[flat]
             self.stepper.select(flat)
-            obs = []
-            for _ in range(cfg.obs_dim):
-                token = logits.argmax(dim=-1)  # observation tokens: top-1
-                obs.append(token)
-                logits = self._append(token, ctx)
-            history.append(torch.stack(obs, dim=1))
+            obs, logits = self._observation(logits, ctx)
+            history.append(obs)
             again = torch.arange(self.groups * w, device=logits.device).repeat_interleave(e)
             rewards, first_actions, first_values = rewards[again], first_actions[again], first_values[again]
             logits = logits[again]

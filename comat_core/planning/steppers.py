@@ -18,9 +18,13 @@ from typing import cast
 import torch
 import torch.nn.functional as F
 
+from comat_core import hardware
 from comat_core.model import COMAT, ContextKV, KVCache
 from comat_core.model.transformer import Block
 from comat_core.planning import kernels
+
+MIN_ROWS = 16
+"""Below this many rows a CPU matrix product's rounding can change with the row count (above, it does not)."""
 
 
 def _first_logits(model: COMAT, last_emb: torch.Tensor, t0: int, ctx: ContextKV | None, rows: int) -> torch.Tensor:
@@ -398,19 +402,23 @@ class KernelStepper:
         """Start a new step: every beam becomes E expansion rows (nothing is copied)."""
         self.expanding, self.rows = True, self.rows * self.e
 
-    def step(self, tokens: torch.Tensor, pos: int, ctx: ContextKV | None) -> torch.Tensor:
-        """Append one token per row (N,) at window position ``pos``; returns next-token logits (N, V)."""
-        n = tokens.shape[0]
+    def _bases(self, n: int) -> torch.Tensor:
+        """Each of ``n`` rows' first embedding row: (agent * C) * V."""
         base = self._row_base.get(n)
-        if base is None:  # each row's agent's first embedding row: (agent * C) * V
+        if base is None:
             cfg = self.model.config
             agents = self.agent_g.repeat_interleave(n // self.groups)
             base = self._row_base[n] = (agents * cfg.transition_dim * cfg.vocab_size).contiguous()
+        return base
+
+    def step(self, tokens: torch.Tensor, pos: int, ctx: ContextKV | None) -> torch.Tensor:
+        """Append one token per row (N,) at window position ``pos``; returns next-token logits (N, V)."""
+        n = tokens.shape[0]
         if self.expanding:
             self.exp_len += 1
         else:
             self.beam_len += 1
-        self._m.row_base = base.data_ptr()
+        self._m.row_base = self._bases(n).data_ptr()
         tokens = tokens.contiguous()
         if self.lib.token_step(
             ctypes.byref(self._m), n, self.rows, self.e if self.expanding else 1, int(self.expanding),
@@ -418,3 +426,29 @@ class KernelStepper:
         ):
             raise RuntimeError("token_step rejected its sizes or tokens")
         return self.logits[:n].clone()  # the buffer is rewritten by the next step
+
+    def top1_run(self, first: torch.Tensor, pos: int, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Append ``n`` tokens per beam row, ``first`` (N,) and then each next token top-1, from window position
+        ``pos``: the same tokens and logits as ``n`` calls of :meth:`step` with an argmax between them, in one
+        native call that takes the rows a chunk at a time through all ``n`` tokens, so that a chunk's caches stay
+        in the core's cache. Returns the tokens (N, n) and the logits after the last one (N, V)."""
+        assert not self.expanding, "a top-1 run appends to beams, not to expansions"
+        rows = first.shape[0]
+        self._m.row_base = self._bases(rows).data_ptr()
+        tokens = torch.empty(n, rows, dtype=torch.int64)
+        tokens[0] = first
+        if self.lib.token_run(ctypes.byref(self._m), rows, self.rows, self.beam_len, pos, n, tokens.data_ptr(),
+                              self._chunk_rows(n)):
+            raise RuntimeError("token_run rejected its sizes or tokens")
+        self.beam_len += n
+        return tokens.t(), self.logits[:rows].clone()
+
+    def _chunk_rows(self, n: int) -> int:
+        """Rows per chunk of a top-1 run: as many whole groups as keep a chunk's beam and prefix keys and values
+        within half the L2 cache, at least one, and at least MIN_ROWS rows where the search has them, so that
+        every row rounds alike whatever its chunk. (Chunks of part of a group, which the library also takes,
+        keep less in cache than they lose in the matrix products' speed.)"""
+        cfg, per = self.model.config, self.rows
+        per_position = cfg.n_layer * 2 * cfg.n_embd * self.logits.element_size()  # keys and values, every layer
+        groups = hardware.l2_cache_bytes() // 2 // (per_position * (per * (self.beam_len + n) + self.pk.shape[3]))
+        return per * min(max(groups, 1, -(-MIN_ROWS // per)), self.groups)

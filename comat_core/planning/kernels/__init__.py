@@ -5,8 +5,9 @@ dispatches and tiny batched products per beam. ``token_step.c``'s ``token_step``
 every row in one call: the token and position embeddings, each block (layer norms, the qkv and output
 projections, the incremental attention over the prefix, beam and expansion caches, the context aggregator's
 attention, the MLP), the final norm and the decoder, with no allocation and the GIL released, so the agents of a
-plan can be searched in parallel threads. The attention and layer-norm entry points are exported on their own
-too, for the tests.
+plan can be searched in parallel threads. ``token_run`` takes a step's observation tokens (each the argmax of
+the logits before it) in one call, the rows a chunk at a time through all of them. The attention and
+layer-norm entry points are exported on their own too, for the tests.
 
 Where the library comes from, in order (:func:`load`; :func:`status` says which and why):
 
@@ -61,8 +62,9 @@ _CONTEXT_ARGS = [_i] * 5 + [_p] * 5 + [_i, _i, _f]
 _GATHER_ARGS = [_p, _p, _p] + [_i] * 13
 _NORM_ARGS = [_i, _i, _i, _p, _p, _p, _p, _p, _f]
 _TOKEN_ARGS = [_p] + [_i] * 7 + [_p]
+_RUN_ARGS = [_p] + [_i] * 5 + [_p, _i]
 
-ABI = 1  # COMAT_ABI in token_step.c: the entry points' arguments and the Model layout below
+ABI = 2  # COMAT_ABI in token_step.c: the entry points' arguments and the Model layout below
 MAX_LAYERS = 64  # as in token_step.c
 _layers = ctypes.c_void_p * MAX_LAYERS
 
@@ -96,6 +98,7 @@ class Kernels:
     gather: Callable[..., int]
     add_layer_norm: Callable[..., int]
     token_step: Callable[..., int]
+    token_run: Callable[..., int]
     blas: tuple[int, int]
     """Addresses of ``sgemm_`` and ``cblas_gemm_bf16bf16f32`` (0 where the provider has none)."""
     path: Path
@@ -183,7 +186,8 @@ def _open(path: Path) -> Kernels:
                       f"interface {ABI} and {ctypes.sizeof(Model)} bytes")
     functions = {}
     for name, argtypes in (("step_attention", _STEP_ARGS), ("context_attention", _CONTEXT_ARGS),
-                           ("gather", _GATHER_ARGS), ("add_layer_norm", _NORM_ARGS), ("token_step", _TOKEN_ARGS)):
+                           ("gather", _GATHER_ARGS), ("add_layer_norm", _NORM_ARGS), ("token_step", _TOKEN_ARGS),
+                           ("token_run", _RUN_ARGS)):
         fn = getattr(lib, f"comat_{variant}_{name}")
         fn.argtypes, fn.restype = argtypes, ctypes.c_int
         functions[name] = fn

@@ -811,7 +811,7 @@ typedef struct {
 
 /* The interface the Python binding mirrors (comat_core/planning/kernels/__init__.py): bump COMAT_ABI with any
  * change to an entry point's arguments or to Model; the binding refuses a library whose answers differ. */
-#define COMAT_ABI 1
+#define COMAT_ABI 2
 int API(abi_version)(void) { return COMAT_ABI; }
 int API(model_size)(void) { return (int)sizeof(Model); }
 
@@ -922,6 +922,66 @@ int API(token_step)(const Model *m, int rows, int rows_per_group, int expand, in
         const float *b = (const float *)m->head_b + (int64_t)col * v;
         for (int r = 0; r < rows; r++)
             for (int i = 0; i < v; i++) out[(int64_t)r * v + i] += b[i];
+    }
+    return 0;
+}
+
+
+/* Row r's top-1 token over its logits (the first maximum, as torch.argmax; a NaN wins, the first one). */
+INLINE int64_t top1(const void *logits, int64_t at, int v, int bf16) {
+    float best = ld1(logits, at, bf16);
+    int64_t arg = 0;
+    if (best != best) return 0;
+    for (int i = 1; i < v; i++) {
+        const float x = ld1(logits, at + i, bf16);
+        if (x > best) best = x, arg = i;
+        else if (x != x) return i;
+    }
+    return arg;
+}
+
+/*
+ * n tokens per row taken top-1, one after the other, with no sampling in between (the observation tokens of a
+ * search step): tokens (n, rows) int64 holds each row's first token in its first row on entry and the tokens
+ * chosen after it in the others on return; the logits after the last token are in m->logits. Rows are beams
+ * (not expanding), nb the beam part's length before the first token, pos the first token's window position.
+ *
+ * The rows go through all n tokens chunk_rows rows at a time (whole groups, or a divisor of a group), so a
+ * chunk's caches stay in the core's cache from one token to the next instead of being streamed from memory
+ * once per token for every row. The scratch buffers are shared by the chunks. A row's arithmetic does not
+ * depend on the chunk it is in, as long as a chunk has at least as many rows as a matrix product needs for
+ * that (the caller's choice of chunk_rows). Returns 0, or -1 when a size or token is out of range.
+ */
+int API(token_run)(const Model *m, int rows, int rows_per_group, int nb, int pos, int n, int64_t *tokens,
+                    int chunk_rows) {
+    if (rows < 1 || rows_per_group < 1 || rows % rows_per_group || n < 1 || chunk_rows < 1 || nb < 0) return -1;
+    if (chunk_rows % rows_per_group && rows_per_group % chunk_rows) return -1;
+    if (nb + n > m->cap_b) return -1;
+    const int es = m->bf16 ? 2 : 4, hd = m->d / m->heads;
+    const int per_group = chunk_rows < rows_per_group ? chunk_rows : rows_per_group; /* the chunk's groups */
+    for (int r0 = 0; r0 < rows; r0 += chunk_rows) {
+        const int cr = rows - r0 < chunk_rows ? rows - r0 : chunk_rows, g0 = r0 / rows_per_group;
+        Model c = *m; /* the chunk's view: its rows, beams, groups; the scratch from the start */
+        c.row_base = m->row_base + r0;
+        c.logits = (char *)m->logits + (int64_t)r0 * m->vocab * es;
+        c.pbias = m->pbias + (int64_t)g0 * m->cap_p;
+        for (int l = 0; l < m->n_layer; l++) {
+            const int64_t p_off = (int64_t)g0 * m->heads * m->cap_p * hd * es;
+            const int64_t b_off = (int64_t)r0 * m->heads * m->cap_b * hd * es;
+            c.pk[l] = (const char *)m->pk[l] + p_off, c.pv[l] = (const char *)m->pv[l] + p_off;
+            c.bk[l] = (char *)m->bk[l] + b_off, c.bv[l] = (char *)m->bv[l] + b_off;
+        }
+        if (m->agg_qkv_w) {
+            const int64_t c_off = (int64_t)g0 * m->heads * m->ctx_k * hd * es;
+            c.ck = (const char *)m->ck + c_off, c.cv = (const char *)m->cv + c_off;
+            c.cbias = m->cbias + (int64_t)g0 * m->ctx_k;
+        }
+        for (int k = 0; k < n; k++) {
+            int64_t *now = tokens + (int64_t)k * rows + r0;
+            if (API(token_step)(&c, cr, per_group, 1, 0, nb + k + 1, 0, pos + k, now)) return -1;
+            if (k + 1 < n)
+                for (int r = 0; r < cr; r++) now[rows + r] = top1(c.logits, (int64_t)r * m->vocab, m->vocab, m->bf16);
+        }
     }
     return 0;
 }
