@@ -67,8 +67,6 @@ class SearchStopped(Exception):
     """A plan's ``stop`` check said to stop: the search ended between two tokens, with nothing returned."""
 
 
-
-
 def _same_threads(n: int) -> None:
     """Give a search thread the creating thread's intra-op thread count: OpenMP keeps it per thread, and a new
     thread would otherwise run oneDNN's and MKL's products with one OpenMP thread per core."""

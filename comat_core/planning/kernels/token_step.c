@@ -926,7 +926,6 @@ int API(token_step)(const Model *m, int rows, int rows_per_group, int expand, in
     return 0;
 }
 
-
 /* Row r's top-1 token over its logits (the first maximum, as torch.argmax; a NaN wins, the first one). */
 INLINE int64_t top1(const void *logits, int64_t at, int v, int bf16) {
     float best = ld1(logits, at, bf16);
