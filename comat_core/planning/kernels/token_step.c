@@ -957,16 +957,17 @@ int API(token_run)(const Model *m, int rows, int rows_per_group, int nb, int pos
     if (chunk_rows % rows_per_group && rows_per_group % chunk_rows) return -1;
     if (nb + n > m->cap_b) return -1;
     const int es = m->bf16 ? 2 : 4, hd = m->d / m->heads;
-    const int per_group = chunk_rows < rows_per_group ? chunk_rows : rows_per_group; /* the chunk's groups */
+    /* rows per group within a chunk: a chunk of part of a group is a group of its own */
+    const int per_group = chunk_rows < rows_per_group ? chunk_rows : rows_per_group;
     for (int r0 = 0; r0 < rows; r0 += chunk_rows) {
         const int cr = rows - r0 < chunk_rows ? rows - r0 : chunk_rows, g0 = r0 / rows_per_group;
         Model c = *m; /* the chunk's view: its rows, beams, groups; the scratch from the start */
         c.row_base = m->row_base + r0;
         c.logits = (char *)m->logits + (int64_t)r0 * m->vocab * es;
         c.pbias = m->pbias + (int64_t)g0 * m->cap_p;
+        const int64_t p_off = (int64_t)g0 * m->heads * m->cap_p * hd * es;
+        const int64_t b_off = (int64_t)r0 * m->heads * m->cap_b * hd * es;
         for (int l = 0; l < m->n_layer; l++) {
-            const int64_t p_off = (int64_t)g0 * m->heads * m->cap_p * hd * es;
-            const int64_t b_off = (int64_t)r0 * m->heads * m->cap_b * hd * es;
             c.pk[l] = (const char *)m->pk[l] + p_off, c.pv[l] = (const char *)m->pv[l] + p_off;
             c.bk[l] = (char *)m->bk[l] + b_off, c.bv[l] = (char *)m->bv[l] + b_off;
         }
