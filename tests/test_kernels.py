@@ -322,6 +322,15 @@ def test_native_search_equals_torch_and_naive(n_agents, discrete, context, beam_
             np.testing.assert_allclose(got[1], want[1], rtol=1e-4, atol=1e-5)
 
 
+def _encoded(planner: Planner, model, agents):  # type: ignore[no-untyped-def]
+    """One request's rows, its prefix pass (embeddings, cache) and its agents' contexts, as a plan starts."""
+    from comat_core.planning.request import encode_rows
+
+    rows = encode_rows(planner.loaded, [agents], model.config.horizon)
+    emb, cache = model.prefix(rows.prefix, rows.agent, rows.step_valid, capacity=rows.prefix.shape[1])
+    return rows, emb, cache, planner._contexts(model, emb, rows.step_valid, 1)
+
+
 @needs_kernels
 @pytest.mark.parametrize("precision", ["fp32", "bf16"])
 def test_native_steps_give_the_torch_steppers_logits(precision: str) -> None:
@@ -330,12 +339,7 @@ def test_native_steps_give_the_torch_steppers_logits(precision: str) -> None:
     planner = Planner(loaded, native=True)
     model = planner._model(precision)
     assert supports(model)
-    agents = agent_states(model.config, 3)
-    from comat_core.planning.request import encode_rows
-
-    rows = encode_rows(loaded, [agents], model.config.horizon)
-    emb, cache = model.prefix(rows.prefix, rows.agent, rows.step_valid, capacity=rows.prefix.shape[1])
-    ctx = planner._contexts(model, emb, rows.step_valid, 1)
+    rows, emb, cache, ctx = _encoded(planner, model, agent_states(model.config, 3))
     width, e = 4, 2
     args = (model, rows.prefix, rows.agent, rows.step_valid, (emb, cache), ctx, width * e, 40, e)
     steppers = [CachedStepper(*args), KernelStepper(*args)]
@@ -367,11 +371,7 @@ def test_a_top1_run_equals_its_tokens_stepped_one_by_one(precision: str) -> None
     planner = Planner(loaded, native=True)
     model = planner._model(precision)
     cfg = model.config
-    from comat_core.planning.request import encode_rows
-
-    rows = encode_rows(loaded, [agent_states(cfg, 3, seed=6)], cfg.horizon)
-    emb, cache = model.prefix(rows.prefix, rows.agent, rows.step_valid, capacity=rows.prefix.shape[1])
-    ctx = planner._contexts(model, emb, rows.step_valid, 1)
+    rows, emb, cache, ctx = _encoded(planner, model, agent_states(cfg, 3, seed=6))
     width, e, pos, n = 32, 2, rows.prefix.shape[1], cfg.obs_dim
     g = torch.Generator().manual_seed(1)
     keep = torch.cat([torch.randperm(width * e, generator=g)[:width] + a * width * e for a in range(3)])
@@ -404,10 +404,7 @@ def test_a_top1_run_rejects_chunks_that_split_groups_unevenly() -> None:
     loaded = _loaded(2)
     planner = Planner(loaded, native=True)
     model = planner._model("fp32")
-    from comat_core.planning.request import encode_rows
-
-    rows = encode_rows(loaded, [agent_states(model.config, 3, seed=6)], model.config.horizon)
-    emb, cache = model.prefix(rows.prefix, rows.agent, rows.step_valid, capacity=rows.prefix.shape[1])
+    rows, emb, cache, _ = _encoded(planner, model, agent_states(model.config, 3, seed=6))
     s = KernelStepper(model, rows.prefix, rows.agent, rows.step_valid, (emb, cache), None, 8, 40, 1)
     s.expanding = False
     s._chunk_rows = lambda n: 3  # type: ignore[method-assign]  # neither a multiple nor a divisor of 8
