@@ -3,6 +3,10 @@
 bf16 pays only where the hardware multiplies it natively: a GPU, or a CPU with AMX (``amx_bf16``) or AVX-512
 BF16 (``avx512_bf16``). Elsewhere bf16 is emulated and runs several times slower than fp32, so ``"auto"``
 chooses fp32 there.
+
+Attention is the exception: torch's CPU flash attention takes its fast bf16 path (packed operands for AMX
+tiles) only where the CPU has AMX, so under bf16 autocast a CPU without AMX runs attention in fp32
+(:func:`bf16_attention`): on an AVX-512 BF16 CPU without AMX the bf16 backward took three times the fp32 one.
 """
 
 from __future__ import annotations
@@ -37,6 +41,15 @@ def cpu_info() -> tuple[str, frozenset[str]]:
 def cpu_bf16() -> list[str]:
     """The flags that make bf16 fast on this CPU (empty: none)."""
     return [f for f in BF16_FLAGS if f in cpu_info()[1]]
+
+
+def bf16_attention(device: torch.device | str = "cpu") -> bool:
+    """Whether attention should run in bf16 when the rest of the model does: on a GPU, or on a CPU with AMX
+    (``amx_bf16``), where torch's flash attention packs bf16 operands for AMX tiles; elsewhere its bf16 path is
+    slower than fp32 (measured: the backward of a training step 3x), so attention runs in fp32 there."""
+    if torch.device(device).type != "cpu":
+        return True
+    return "amx_bf16" in cpu_info()[1]
 
 
 @functools.lru_cache(maxsize=1)

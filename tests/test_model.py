@@ -374,3 +374,34 @@ def test_training_forward_decodes_only_the_loss_span_with_the_same_loss(context:
     torch.testing.assert_close(span, full[:, :, start:-1])
     torch.testing.assert_close(fast, loss)
     torch.testing.assert_close(loss, model.loss(full, tokens, weights))
+
+
+@pytest.mark.parametrize("amx", [False, True])
+def test_bf16_attention_runs_in_fp32_on_a_cpu_without_amx(monkeypatch: pytest.MonkeyPatch, amx: bool) -> None:
+    """Under bf16 autocast the attention's own products run in fp32 unless the CPU has AMX (torch's bf16 flash
+    attention is fast only there); everything around them stays bf16."""
+    import torch.nn.functional as F
+
+    from comat_core import hardware
+    from comat_core.model.transformer import CausalSelfAttention
+
+    flags = frozenset({"avx512f", "avx512_bf16"} | ({"amx_bf16"} if amx else set()))
+    monkeypatch.setattr(hardware, "cpu_info", lambda: ("test cpu", flags))
+    assert hardware.bf16_attention("cpu") is amx and hardware.bf16_attention("cuda")
+    cfg = tiny_config(n_embd=32, n_head=2)
+    torch.manual_seed(0)
+    attn = CausalSelfAttention(cfg).eval()
+    n, t, d = 3, 11, cfg.n_embd
+    x = torch.randn(n, t, d)
+    mask = torch.ones(t, t, dtype=torch.bool).tril()[None, None].expand(n, 1, t, t)
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        y = attn(x, mask)
+        q, k, v = attn._heads(x)
+        assert y.dtype == q.dtype == torch.bfloat16
+        expected = {}
+        for dtype in (torch.bfloat16, torch.float32):
+            with torch.autocast("cpu", enabled=False):
+                r = F.scaled_dot_product_attention(q.to(dtype), k.to(dtype), v.to(dtype), attn_mask=mask)
+            expected[dtype] = attn.proj(r.to(torch.bfloat16).transpose(1, 2).reshape(n, t, d))
+    assert not torch.equal(expected[torch.bfloat16], expected[torch.float32])  # the two ways can be told apart
+    assert torch.equal(y, expected[torch.bfloat16 if amx else torch.float32])

@@ -15,6 +15,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from comat_core.config import ModelConfig
+from comat_core.hardware import bf16_attention
 
 
 def attention_mask(key_ok: torch.Tensor, query_ok: torch.Tensor) -> torch.Tensor:
@@ -73,10 +74,17 @@ class CausalSelfAttention(nn.Module):
         return (z.view(shape).transpose(1, 2) for z in (q, k, v))  # type: ignore[return-value]  # (N, H, T, hd)
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        """Full-sequence attention; ``mask`` (N or 1, 1, T, T) bool."""
+        """Full-sequence attention; ``mask`` (N or 1, 1, T, T) bool. Under bf16 on a device where bf16 attention
+        is slow (:func:`~comat_core.hardware.bf16_attention`), the attention itself runs in fp32."""
         n, t, d = x.shape
         q, k, v = self._heads(x)
-        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=self.dropout if self.training else 0.0)
+        dropout = self.dropout if self.training else 0.0
+        if q.dtype == torch.bfloat16 and not bf16_attention(q.device):
+            with torch.autocast(q.device.type, enabled=False):  # autocast would cast the operands back to bf16
+                y = F.scaled_dot_product_attention(q.float(), k.float(), v.float(), attn_mask=mask,
+                                                   dropout_p=dropout).to(q.dtype)
+        else:
+            y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=dropout)
         y = y.transpose(1, 2).reshape(n, t, d)  # (N, T, D)
         return self.resid_drop(self.proj(y))
 
