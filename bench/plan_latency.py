@@ -14,8 +14,14 @@ does the same arithmetic outside torch), over each row's median, against a plain
 measured in the same run on one thread; "ceiling" is the plan's GFLOP/s as a share of that rate times the
 plan's threads (the goal is 60%).
 
+With ``--tt-dir`` (a checkout of jannerm/trajectory-transformer beside the project, never part of it) the
+Trajectory Transformer's own ``beam_plan`` is timed in the same run for ONE agent of each shape (its GPT at the
+same size, random weights, one thread; beam 64, n_expand 2, 4 planned steps, top-1 observations, cdf 0.6 for
+actions, the expectation of reward and value), and the joint plan's ratio printed against as many of its
+agents as the shape has: ``n_agents x beam_plan ms / joint plan ms``.
+
     python bench/plan_latency.py [--repeats 7] [--naive-repeats 1] [--skip-naive] [--naive-shapes ...]
-                                 [--shapes ...] [--levels all | v4 v3 base] [--out FILE]
+                                 [--shapes ...] [--levels all | v4 v3 base] [--tt-dir ../tt] [--out FILE]
 """
 
 from __future__ import annotations
@@ -28,6 +34,7 @@ import platform
 import statistics
 import time
 from pathlib import Path
+from typing import Any
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # numpy's BLAS threads would spin on the second core
@@ -109,6 +116,71 @@ def use_level(level: str) -> bool:
     return True
 
 
+def load_tt(tt_dir: Path) -> tuple[Any, Any]:
+    """The Trajectory Transformer's ``GPT`` and ``beam_plan`` from a checkout. Its ``trajectory.utils`` package
+    imports gym and mujoco_py for rendering; the search needs only its progress bars and array helpers, so that
+    package's ``__init__`` is stood in for by its ``progress`` module."""
+    import importlib.util
+    import sys
+    import types
+
+    sys.path.insert(0, str(tt_dir))
+    if "trajectory.utils" not in sys.modules:
+        spec = importlib.util.spec_from_file_location("trajectory.utils.progress",
+                                                      tt_dir / "trajectory" / "utils" / "progress.py")
+        assert spec is not None and spec.loader is not None
+        progress = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(progress)
+        utils = types.ModuleType("trajectory.utils")
+        utils.__path__ = [str(tt_dir / "trajectory" / "utils")]  # its light submodules (arrays) still load
+        utils.Progress, utils.Silent = progress.Progress, progress.Silent  # type: ignore[attr-defined]
+        sys.modules["trajectory.utils"] = utils
+    from trajectory.models.transformers import GPT  # type: ignore[import-not-found]
+    from trajectory.search.core import beam_plan  # type: ignore[import-not-found]
+
+    return GPT, beam_plan
+
+
+def time_tt_beam_plan(tt_dir: Path, shape: tuple[int, int, int], repeats: int) -> list[float]:
+    """ms of the Trajectory Transformer's ``beam_plan`` for one agent of ``shape``, at COMAT's model size and
+    search settings, on one thread (a warm-up plan first)."""
+    from types import SimpleNamespace
+
+    gpt_cls, beam_plan = load_tt(tt_dir)
+    _n_agents, obs_dim, act_dim = shape
+    spec = EnvSpec(name="bench", n_agents=shape[0], obs_dim=obs_dim, act_dim=act_dim)
+    cfg = ModelConfig.for_env(spec, dropout=0.0)
+    search = PlannerConfig()
+    torch.manual_seed(0)
+    gpt = gpt_cls(SimpleNamespace(
+        vocab_size=cfg.n_bins, transition_dim=cfg.transition_dim, block_size=cfg.block_size - 1,
+        observation_dim=obs_dim, action_dim=act_dim, n_embd=cfg.n_embd, n_head=cfg.n_head, n_layer=cfg.n_layer,
+        embd_pdrop=0.0, resid_pdrop=0.0, attn_pdrop=0.0, action_weight=5, reward_weight=1, value_weight=1,
+    )).eval()
+    centers = torch.linspace(-1.0, 1.0, cfg.n_bins)
+
+    def value_fn(probs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:  # its discretizer's expectation
+        return (probs[:, 0, :-1] * centers).sum(-1), (probs[:, 1, :-1] * centers).sum(-1)
+
+    # T_p history transitions and the current observation, as COMAT's plans see them
+    prefix = torch.randint(0, cfg.n_bins, (1, cfg.context_len * cfg.transition_dim + obs_dim))  # it offsets columns
+
+    def plan() -> None:
+        beam_plan(gpt, value_fn, prefix, search.horizon + 1, search.beam_width, search.n_expand, obs_dim, act_dim,
+                  discount=search.discount, max_context_transitions=None, k_obs=1, k_act=None,
+                  cdf_obs=None, cdf_act=search.cdf_act, verbose=False)
+
+    torch.set_num_threads(1)
+    with torch.no_grad():
+        plan()
+        out = []
+        for _ in range(repeats):
+            t = time.perf_counter()
+            plan()
+            out.append((time.perf_counter() - t) * 1e3)
+    return out
+
+
 def summary(ms: list[float]) -> dict[str, float]:
     return {"median_ms": statistics.median(ms), "p90_ms": float(np.percentile(ms, 90)), "runs": len(ms)}
 
@@ -124,6 +196,9 @@ def main() -> None:
     p.add_argument("--levels", nargs="+", default=None,
                    help="time the native rows at each of these CPU levels of the kernel library (v4 v3 base, or "
                         "'all': every level this CPU runs), in this run; default: the level it picks")
+    p.add_argument("--tt-dir", type=Path, default=None,
+                   help="a checkout of jannerm/trajectory-transformer: time its beam_plan for one agent too")
+    p.add_argument("--tt-repeats", type=int, default=2, help="timed beam_plan calls per shape (after a warm-up)")
     p.add_argument("--out", type=Path, default=Path("bench/results/plan_latency.json"))
     args = p.parse_args()
     levels = kernels.runnable() if args.levels == ["all"] else args.levels or [None]
@@ -175,6 +250,12 @@ def main() -> None:
                     # the ceiling: the same run's plain matmul rate, once per thread the plan uses
                     "ceiling_fraction": gflops / (mm[precision] * threads),
                 })
+        if args.tt_dir is not None:
+            tt = summary(time_tt_beam_plan(args.tt_dir, shape, args.tt_repeats))
+            ratios = {f"joint_speedup_native_{r['threads']}t_{r['precision']}": shape[0] * tt["median_ms"]
+                      / float(r["median_ms"]) for r in rows if r["shape"] == name and r["stepper"] == "native"}
+            record({"shape": name, "stepper": "tt-beam_plan, one agent", "threads": 1, "precision": "fp32", **tt,
+                    **ratios})
         if not args.skip_naive and name in args.naive_shapes:
             torch.set_num_threads(2)
             naive = summary(time_plans(torch_planner, agents, PlannerConfig(seed=0, mode="naive"), args.naive_repeats))
@@ -188,6 +269,13 @@ def main() -> None:
         print(f"{r['shape']:15} {r['stepper']:>7} {r.get('level') or '-':>5} {r['threads']:>3} {r['precision']:>5} "
               f"{r['median_ms']:>10.1f} {r['p90_ms']:>9.1f} {r.get('gflops', float('nan')):>8.1f} "
               f"{100 * r.get('ceiling_fraction', float('nan')):>7.0f}%")
+    for r in rows:
+        if str(r["stepper"]).startswith("tt-"):
+            shape_agents = SHAPES[str(r["shape"])][0]
+            print(f"{r['shape']}: the Trajectory Transformer's beam_plan takes {r['median_ms']:,.0f} ms for one agent; "
+                  f"the joint plan is faster than {shape_agents} of them by " + ", ".join(
+                      f"{v:.0f}x ({k.removeprefix('joint_speedup_')})" for k, v in r.items()
+                      if k.startswith("joint_speedup_")))
     print("plain matmul, 1 thread: " + ", ".join(
         f"{k} {v:.0f} GFLOP/s" for k, v in {"fp32": matmul_gflops(torch.float32),
                                             "bf16": matmul_gflops(torch.bfloat16)}.items()))
