@@ -6,11 +6,9 @@ import os
 # hundreds of times slower.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
-# Tests assert that a plan is bit for bit the same whatever shares its batch. MKL promises that a row of a
-# product rounds the same wherever it sits in the matrix only in its strict reproducibility mode: on an AMD
-# EPYC (Zen 4) its default mode rounded the rows of a (16 x 16) @ (16 x 11) product, the tiny test models'
-# decoder head, differently by their place in the batch (the 100-bin models' products did not). Read by MKL
-# at its first product, so before torch makes one (docs/evaluation.md).
+# Tests assert that a plan is bit for bit the same whatever shares its batch, which MKL promises only in its
+# strict reproducibility mode. comat_core asks for it when imported; it is set here as well so that it holds
+# whatever a test module computes before it imports comat_core (MKL reads it at a process's first product).
 os.environ.setdefault("MKL_CBWR", "AUTO,STRICT")
 
 import pytest

@@ -230,3 +230,30 @@ def test_a_stop_check_ends_the_search_between_tokens() -> None:
     assert len(asked) == 4
     assert planner.plan([make_agents(planner, 3)], PlannerConfig(beam_width=4, horizon=1, seed=0),
                         stop=lambda: False)[0].agents
+
+
+ROWS_BY_PLACE = """
+import os, sys
+import comat_core  # noqa: F401  (before any product, as a program that plans does)
+import torch
+torch.manual_seed(0)
+w, x = torch.randn(16, 11), torch.randn(16, 16)
+ref = x @ w
+moved = sum(int((torch.roll(torch.roll(x, s, 0) @ w, -s, 0) != ref).any(dim=1).sum()) for s in range(1, 16))
+print(os.environ.get("MKL_CBWR"), moved)
+"""
+
+
+@pytest.mark.parametrize("preset", [None, "COMPATIBLE"])
+def test_importing_the_library_asks_mkl_for_rows_that_round_alike_wherever_they_sit(preset: str | None) -> None:
+    """A plan must not depend on what shares its batch: importing comat_core asks MKL for its strict mode (a row
+    of a product rounds the same at any place in the matrix), unless the environment already chose a mode."""
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k != "MKL_CBWR"} | ({"MKL_CBWR": preset} if preset else {})
+    out = subprocess.run([sys.executable, "-c", ROWS_BY_PLACE], env=env, capture_output=True, text=True, check=True)
+    mode, moved = out.stdout.split()
+    assert mode == (preset or "AUTO,STRICT")
+    assert int(moved) == 0  # rows of a (16 x 16) @ (16 x 11) product, rolled through every place in the batch
