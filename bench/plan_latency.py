@@ -34,7 +34,6 @@ import platform
 import statistics
 import time
 from pathlib import Path
-from typing import Any
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # numpy's BLAS threads would spin on the second core
@@ -116,47 +115,17 @@ def use_level(level: str) -> bool:
     return True
 
 
-def load_tt(tt_dir: Path) -> tuple[Any, Any]:
-    """The Trajectory Transformer's ``GPT`` and ``beam_plan`` from a checkout. Its ``trajectory.utils`` package
-    imports gym and mujoco_py for rendering; the search needs only its progress bars and array helpers, so that
-    package's ``__init__`` is stood in for by its ``progress`` module."""
-    import importlib.util
-    import sys
-    import types
-
-    sys.path.insert(0, str(tt_dir))
-    if "trajectory.utils" not in sys.modules:
-        spec = importlib.util.spec_from_file_location("trajectory.utils.progress",
-                                                      tt_dir / "trajectory" / "utils" / "progress.py")
-        assert spec is not None and spec.loader is not None
-        progress = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(progress)
-        utils = types.ModuleType("trajectory.utils")
-        utils.__path__ = [str(tt_dir / "trajectory" / "utils")]  # its light submodules (arrays) still load
-        utils.Progress, utils.Silent = progress.Progress, progress.Silent  # type: ignore[attr-defined]
-        sys.modules["trajectory.utils"] = utils
-    from trajectory.models.transformers import GPT  # type: ignore[import-not-found]
-    from trajectory.search.core import beam_plan  # type: ignore[import-not-found]
-
-    return GPT, beam_plan
-
-
 def time_tt_beam_plan(tt_dir: Path, shape: tuple[int, int, int], repeats: int) -> list[float]:
     """ms of the Trajectory Transformer's ``beam_plan`` for one agent of ``shape``, at COMAT's model size and
     search settings, on one thread (a warm-up plan first)."""
-    from types import SimpleNamespace
+    import trajectory_transformer  # bench/, beside this script
 
-    gpt_cls, beam_plan = load_tt(tt_dir)
-    _n_agents, obs_dim, act_dim = shape
-    spec = EnvSpec(name="bench", n_agents=shape[0], obs_dim=obs_dim, act_dim=act_dim)
-    cfg = ModelConfig.for_env(spec, dropout=0.0)
+    n_agents, obs_dim, act_dim = shape
+    cfg = ModelConfig.for_env(EnvSpec(name="bench", n_agents=n_agents, obs_dim=obs_dim, act_dim=act_dim), dropout=0.0)
     search = PlannerConfig()
+    _, beam_plan = trajectory_transformer.load(tt_dir)
     torch.manual_seed(0)
-    gpt = gpt_cls(SimpleNamespace(
-        vocab_size=cfg.n_bins, transition_dim=cfg.transition_dim, block_size=cfg.block_size - 1,
-        observation_dim=obs_dim, action_dim=act_dim, n_embd=cfg.n_embd, n_head=cfg.n_head, n_layer=cfg.n_layer,
-        embd_pdrop=0.0, resid_pdrop=0.0, attn_pdrop=0.0, action_weight=5, reward_weight=1, value_weight=1,
-    )).eval()
+    gpt = trajectory_transformer.gpt(tt_dir, cfg, dropout=0.0).eval()
     centers = torch.linspace(-1.0, 1.0, cfg.n_bins)
 
     def value_fn(probs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:  # its discretizer's expectation

@@ -45,22 +45,14 @@ def bench_config(dropout: float = 0.1) -> ModelConfig:
 def time_tt_steps(tt_dir: Path, config: ModelConfig, threads: int, batch: int, warmup: int, steps: int,
                   seed: int = 0) -> list[float]:
     """Seconds of each timed training step of the Trajectory Transformer's GPT on the same windows."""
-    import sys
     from types import SimpleNamespace
 
-    sys.path.insert(0, str(tt_dir))
-    from trajectory.models.transformers import GPT  # type: ignore[import-not-found]
+    import trajectory_transformer  # bench/, beside this script
 
     torch.set_num_threads(threads)
     torch.manual_seed(seed)
     length = config.block_size - 1
-    tt_cfg = SimpleNamespace(
-        vocab_size=config.n_bins, transition_dim=config.transition_dim, block_size=length,
-        observation_dim=config.obs_dim, action_dim=config.act_dim, n_embd=config.n_embd, n_head=config.n_head,
-        n_layer=config.n_layer, embd_pdrop=0.1, resid_pdrop=0.1, attn_pdrop=0.1, action_weight=5,
-        reward_weight=1, value_weight=1,
-    )
-    model = GPT(tt_cfg).train()
+    model = trajectory_transformer.gpt(tt_dir, config, dropout=0.1).train()
     optimizer = model.configure_optimizers(SimpleNamespace(weight_decay=0.1, learning_rate=6e-4, betas=(0.9, 0.95)))
     rows = batch * config.n_agents
     seq = torch.randint(0, config.n_bins, (rows, config.block_size))

@@ -233,7 +233,7 @@ def test_a_stop_check_ends_the_search_between_tokens() -> None:
 
 
 ROWS_BY_PLACE = """
-import os, sys
+import os
 import comat_core  # noqa: F401  (before any product, as a program that plans does)
 import torch
 torch.manual_seed(0)
