@@ -108,3 +108,104 @@ def test_the_shipped_teams_fit_their_map_and_are_ordered_by_strength(map_name: s
     assert evaluation["team"]["win_rate"] > evaluation["poor"]["win_rate"]
     with pytest.raises(ComatError, match="train one"):
         load_team(map_name, "legendary")
+
+
+def _recurrent_team(obs_dim: int = 6, hidden: int = 5, n_actions: int = 4, seed: int = 0) -> TeamPolicy:
+    rng = np.random.default_rng(seed)
+    n = lambda *shape: 0.5 * rng.normal(size=shape)  # noqa: E731
+    return TeamPolicy([(n(8, obs_dim), n(8)), (n(7, hidden), n(7)), (n(n_actions, 7), n(n_actions))],
+                      {"note": "test"}, gru=(n(3 * hidden, 8), n(3 * hidden, hidden), n(3 * hidden), n(3 * hidden)))
+
+
+def test_a_recurrent_team_is_torch_grucell_between_its_layers_and_round_trips(tmp_path: Path) -> None:
+    import torch
+
+    team = _recurrent_team()
+    lin = [torch.nn.Linear(w.shape[1], w.shape[0]) for w, _ in team.layers]
+    cell = torch.nn.GRUCell(8, 5)
+    assert team.gru is not None
+    with torch.no_grad():
+        for layer, (w, b) in zip(lin, team.layers, strict=True):
+            layer.weight.copy_(torch.from_numpy(w))
+            layer.bias.copy_(torch.from_numpy(b))
+        for p, x in zip((cell.weight_ih, cell.weight_hh, cell.bias_ih, cell.bias_hh), team.gru, strict=True):
+            p.copy_(torch.from_numpy(x))
+    rng = np.random.default_rng(1)
+    obs = rng.normal(size=(4, 3, 6)).astype(np.float32)
+    legal = np.ones((3, 4), bool)
+    state, h = None, torch.zeros(3, 5)
+    for t in range(4):
+        logits, state = team.step(obs[t], legal, state)
+        with torch.no_grad():
+            h = cell(torch.relu(lin[0](torch.from_numpy(obs[t]))), h)
+            ref = lin[2](torch.relu(lin[1](h)))
+        np.testing.assert_allclose(logits, ref.numpy(), rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(state, h.numpy(), rtol=1e-5, atol=1e-5)
+    # memory matters: the same observation after another history gives other logits
+    assert not np.allclose(team.step(obs[3], legal, state)[0], team.step(obs[3], legal, None)[0])
+
+    team.save(tmp_path / "gru-team")
+    assert json.loads((tmp_path / "gru-team.json").read_text())["format"] == "comat.team_policy/2"
+    again = TeamPolicy.load(tmp_path / "gru-team")
+    assert again.recurrent and again.hidden_size == 5 and again.gru_after == 1
+    np.testing.assert_array_equal(again.step(obs[0], legal, state)[0], team.step(obs[0], legal, state)[0])
+    with pytest.raises(ComatError, match="hidden state"):
+        again.act(obs[0], legal, rng)  # a recurrent team cannot act as if it had no memory
+    with pytest.raises(ComatError, match="state must be"):
+        again.step(obs[0], legal, np.zeros((3, 4)))
+
+
+def test_a_recurrent_team_refuses_a_gru_that_does_not_fit() -> None:
+    team = _recurrent_team()
+    assert team.gru is not None
+    w_ih, w_hh, b_ih, b_hh = team.gru
+    with pytest.raises(ComatError, match="GRU"):
+        TeamPolicy(team.layers, gru=(w_ih[:, :7], w_hh, b_ih, b_hh))
+    with pytest.raises(ComatError, match="between layers"):
+        TeamPolicy(team.layers, gru=team.gru, gru_after=3)
+
+
+@pytest.mark.smax
+@pytest.mark.slow
+def test_a_recurrent_mappo_team_trains_exports_and_builds_the_same_logits_in_jax_and_numpy(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from comat_core.data import smax_batch
+    from comat_core.data.build import run_episode, team_actor
+    from comat_core.envs import make_env
+    from comat_lab.behaviour.train_smax import Args, Trainer, export
+
+    args = Args(map="5m_vs_6m", run_dir=str(tmp_path / "run"), n_envs=4, n_steps=16, checkpoint_every=2,
+                total_steps=2 * 64, actor="gru", hidden=16)
+    trainer = Trainer(args)
+    trainer.run()
+    run = trainer.restore(trainer.init(), tmp_path / "run")
+    team = trainer.actor_policy(run["params"], {})
+    assert team.recurrent and team.hidden_size == 16
+    jnp = trainer.jax.numpy
+    rng = np.random.default_rng(0)
+    legal = rng.random((5, team.n_actions)) < 0.7
+    legal[:, 4] = True
+    h, state = jnp.zeros((5, 16)), None
+    for t in range(3):  # the trainer's JAX actor and the shipped numpy forward, step by step
+        obs = rng.normal(size=(5, team.obs_dim)).astype(np.float32)
+        ref, h = trainer._actor_step(run["params"]["actor"], jnp.asarray(obs), jnp.asarray(legal), h,
+                                     jnp.asarray(t == 0))
+        logits, state = team.step(obs, legal, state)
+        np.testing.assert_allclose(np.where(legal, logits, -1e9), np.asarray(ref), rtol=1e-4, atol=1e-4)
+
+    report = export(args, episodes=2, export_dir=tmp_path / "ship")
+    assert report["team"]["episodes"] == 2
+    shipped = TeamPolicy.load(tmp_path / "ship" / "5m_vs_6m-team")
+    assert shipped.recurrent
+    with make_env("5m_vs_6m") as env:  # one-by-one build: legal actions, memory restarted at each battle
+        act = team_actor(shipped)
+        episodes = [run_episode(env, act, seed, np.random.default_rng(seed)) for seed in (1, 2)]
+    for ep in episodes:
+        assert all(legal_t[np.arange(5), a_t].all() for legal_t, a_t in zip(ep.legals, ep.actions, strict=True))
+
+    monkeypatch.setattr(smax_batch, "team_path", lambda map_name, level: tmp_path / "ship" / f"{map_name}-team")
+    ds = smax_batch.build_smax_batched("5m_vs_6m", "good", 2, seed=0, batch=2)  # the jitted GRU forward
+    assert ds.metadata["behaviour_policy"] == {"5m_vs_6m-team": 2}
+    assert ds.legals is not None
+    picked = np.take_along_axis(ds.legals, ds.actions[..., None].astype(np.int64), axis=-1)
+    assert picked.all()

@@ -24,23 +24,32 @@ from comat_core.envs.team_policy import TeamPolicy, team_path
 from comat_core.errors import ComatError
 
 
-def _actor(jax: Any, env: Any, quality: str, map_name: str) -> tuple[str, Callable[..., Any]]:
-    """(behaviour name, act(key, obs (A, D), legal (A, n), policy_state) -> (actions, policy_state))."""
+def _actor(jax: Any, env: Any, quality: str, map_name: str, n_agents: int) -> tuple[str, Callable[..., Any], Any]:
+    """(behaviour name, act(key, obs (A, D), legal (A, n), policy_state) -> (actions, policy_state), the
+    policy_state a battle starts from): a recurrent team's state is its agents' hidden states, the heuristic's
+    its own."""
     jnp = jax.numpy
     stem = team_path(map_name, SMAX_TEAM_LEVEL[quality])
     if stem.with_suffix(".json").exists():
         team = TeamPolicy.load(stem)
         layers = [(jnp.asarray(w.T), jnp.asarray(b)) for w, b in team.layers]
+        gru = None if team.gru is None else [jnp.asarray(x.T) if x.ndim == 2 else jnp.asarray(x) for x in team.gru]
 
         def act_team(key: Any, obs: Any, legal: Any, policy_state: Any) -> tuple[Any, Any]:
-            x = obs
+            x, h = obs, policy_state
             for i, (w, b) in enumerate(layers):
+                if gru is not None and i == team.gru_after:  # torch.nn.GRUCell, as TeamPolicy.step
+                    w_ih, w_hh, b_ih, b_hh = gru
+                    i_r, i_z, i_n = jnp.split(x @ w_ih + b_ih, 3, axis=-1)
+                    h_r, h_z, h_n = jnp.split(h @ w_hh + b_hh, 3, axis=-1)
+                    r, z = jax.nn.sigmoid(i_r + h_r), jax.nn.sigmoid(i_z + h_z)
+                    h = x = (1.0 - z) * jnp.tanh(i_n + r * h_n) + z * h
                 x = x @ w + b
                 if i < len(layers) - 1:
                     x = jax.nn.relu(x)
-            return jax.random.categorical(key, jnp.where(legal, x, -jnp.inf)), policy_state
+            return jax.random.categorical(key, jnp.where(legal, x, -jnp.inf)), h
 
-        return stem.name, act_team
+        return stem.name, act_team, jnp.asarray(team.initial_state(n_agents))
 
     from jaxmarl.environments.smax.heuristic_enemy import create_heuristic_policy
 
@@ -56,7 +65,10 @@ def _actor(jax: Any, env: Any, quality: str, map_name: str) -> tuple[str, Callab
         use_random = (jax.random.uniform(k_coin, (n,)) < prob) | ~ok
         return jnp.where(use_random, random, scripted), policy_state
 
-    return f"smax-heuristic(random_prob={prob})", act_heuristic
+    from jaxmarl.environments.smax.heuristic_enemy import get_heuristic_policy_initial_state
+
+    policy0 = jax.tree.map(lambda *xs: jnp.stack(xs), *([get_heuristic_policy_initial_state()] * n_agents))
+    return f"smax-heuristic(random_prob={prob})", act_heuristic, policy0
 
 
 def build_smax_batched(map_name: str, quality: str, episodes: int, seed: int = 0, batch: int = 64,
@@ -76,11 +88,8 @@ def build_smax_batched(map_name: str, quality: str, episodes: int, seed: int = 0
         assert isinstance(adapter, SMAXEnv)
         spec, limit = adapter.spec, adapter.episode_limit
         env = adapter.jax_env
-        name, act = _actor(jax, env, quality, map_name)
         n_agents = spec.n_agents
-        from jaxmarl.environments.smax.heuristic_enemy import get_heuristic_policy_initial_state
-
-        policy0 = jax.tree.map(lambda *xs: jnp.stack(xs), *([get_heuristic_policy_initial_state()] * n_agents))
+        name, act, policy0 = _actor(jax, env, quality, map_name, n_agents)
 
         def battle(key: Any) -> dict[str, Any]:
             k_reset, key = jax.random.split(key)

@@ -162,6 +162,12 @@ class SMAXEnv(MultiAgentEnv):
         return np.array(self._out["legal"], dtype=bool)
 
     @property
+    def battle_step(self) -> int:
+        """Steps played since the last reset: 0 at a battle's first decision (a recurrent team restarts its
+        memory there)."""
+        return self._steps
+
+    @property
     def jax_env(self) -> Any:
         """The JaxMARL environment underneath (``HeuristicEnemySMAX``), for code that jits its own loops."""
         return self._env

@@ -61,6 +61,9 @@ class Args:
     vf_coef: float = 0.5
     max_grad_norm: float = 0.25
     hidden: int = 128
+    actor: str = "mlp"
+    """'mlp': two hidden layers on the current observation; 'gru': a layer, a GRU cell carried through the
+    battle, and a layer (JaxMARL's recurrent SMAX actor), so an agent can act on what it saw earlier."""
     seed: int = 0
     checkpoint_every: int = 10
     """Updates between checkpoints, snapshots and learning-curve lines."""
@@ -91,6 +94,28 @@ def _mlp(jax: Any, layers: list[dict[str, Any]], x: Any) -> Any:
         if i < len(layers) - 1:
             x = jax.nn.relu(x)
     return x
+
+
+def _init_gru(jax: Any, key: Any, n_in: int, h: int) -> dict[str, Any]:
+    """A GRU cell in torch's layout (gates r, z, n stacked along the output axis), weights as (in, 3h)."""
+    jnp = jax.numpy
+    k_i, k_h = jax.random.split(key)
+    return {"w_ih": jax.nn.initializers.orthogonal(1.0)(k_i, (n_in, 3 * h), jnp.float32),
+            "w_hh": jax.nn.initializers.orthogonal(1.0)(k_h, (h, 3 * h), jnp.float32),
+            "b_ih": jnp.zeros((3 * h,), jnp.float32), "b_hh": jnp.zeros((3 * h,), jnp.float32)}
+
+
+def _gru(jax: Any, cell: dict[str, Any], x: Any, h: Any) -> Any:
+    """One GRU step: torch.nn.GRUCell's equations, so the shipped numpy forward is the same function."""
+    jnp = jax.numpy
+    gi = x @ cell["w_ih"] + cell["b_ih"]
+    gh = h @ cell["w_hh"] + cell["b_hh"]
+    i_r, i_z, i_n = jnp.split(gi, 3, axis=-1)
+    h_r, h_z, h_n = jnp.split(gh, 3, axis=-1)
+    r = jax.nn.sigmoid(i_r + h_r)
+    z = jax.nn.sigmoid(i_z + h_z)
+    n = jnp.tanh(i_n + r * h_n)
+    return (1.0 - z) * n + z * h
 
 
 class Trainer:
@@ -138,38 +163,61 @@ class Trainer:
         jax = self.jax
         k_actor, k_critic, k_env, k_run = jax.random.split(jax.random.PRNGKey(self.args.seed), 4)
         h = self.args.hidden
-        params = {"actor": _init_mlp(jax, k_actor, [self.obs_dim, h, h, self.n_actions], 0.01),
-                  "critic": _init_mlp(jax, k_critic, [self.state_dim, h, h, 1], 1.0)}
+        if self.args.actor == "gru":
+            k_in, k_cell, k_out = jax.random.split(k_actor, 3)
+            actor: Any = {"embed": _init_mlp(jax, k_in, [self.obs_dim, h], float(np.sqrt(2.0))),
+                          "gru": _init_gru(jax, k_cell, h, h),
+                          "head": _init_mlp(jax, k_out, [h, h, self.n_actions], 0.01)}
+        else:
+            actor = _init_mlp(jax, k_actor, [self.obs_dim, h, h, self.n_actions], 0.01)
+        params = {"actor": actor, "critic": _init_mlp(jax, k_critic, [self.state_dim, h, h, 1], 1.0)}
+        jnp = jax.numpy
         return {"params": params, "opt": self.tx.init(params), "key": k_run, "update": 0, "steps": 0,
                 "wall_s": 0.0, "env": self._reset(jax.random.split(k_env, self.args.n_envs)),
-                "ep_return": jax.numpy.zeros(self.args.n_envs)}
+                "ep_return": jnp.zeros(self.args.n_envs),
+                # the actor's hidden state per env and agent, and whether each env's next step starts a battle
+                "hidden": jnp.zeros((self.args.n_envs, self.n_agents, h if self.args.actor == "gru" else 1)),
+                "first": jnp.ones((self.args.n_envs,), bool)}
 
     # ------------------------------------------------------------------ one update
-    def _update_fn(self, params: Any, opt: Any, key: Any, env: Any, ep_return: Any) -> tuple[Any, ...]:
+    def _actor_step(self, p: Any, obs: Any, legal: Any, hidden: Any, first: Any) -> tuple[Any, Any]:
+        """Masked logits (..., A, n) and the next hidden state; ``first`` marks envs whose battle starts here
+        (their hidden state restarts from zeros)."""
+        jax, jnp = self.jax, self.jax.numpy
+        if self.args.actor == "gru":
+            hidden = jnp.where(first[..., None, None], 0.0, hidden)
+            x = jax.nn.relu(_mlp(jax, p["embed"], obs))
+            hidden = _gru(jax, p["gru"], x, hidden)
+            logits = _mlp(jax, p["head"], hidden)
+        else:
+            logits = _mlp(jax, p, obs)
+        return jnp.where(legal, logits, -1e9), hidden
+
+    def _update_fn(self, params: Any, opt: Any, key: Any, env: Any, ep_return: Any, hidden: Any,
+                   first: Any) -> tuple[Any, ...]:
         import optax
 
         jax, jnp, a = self.jax, self.jax.numpy, self.args
         step_envs = jax.vmap(self._env_step)
-
-        def policy(p: Any, obs: Any, legal: Any) -> Any:
-            logits = _mlp(jax, p["actor"], obs)
-            return jnp.where(legal, logits, -1e9)
+        hidden0 = hidden
 
         def collect(carry: Any, _: Any) -> tuple[Any, Any]:
-            key, env, ep_return = carry
+            key, env, ep_return, hidden, first = carry
             state, obs, ws, legal = env
             key, k_act, k_env = jax.random.split(key, 3)
-            logits = policy(params, obs, legal)
+            logits, hidden = self._actor_step(params["actor"], obs, legal, hidden, first)
             actions = jax.random.categorical(k_act, logits)
             logp = jnp.take_along_axis(jax.nn.log_softmax(logits), actions[..., None], -1)[..., 0]
             value = _mlp(jax, params["critic"], ws)[..., 0]
             nxt, n_obs, n_ws, n_legal, reward, done, won = step_envs(jax.random.split(k_env, a.n_envs), state, actions)
             ep_return = ep_return + reward
             out = {"obs": obs, "ws": ws, "legal": legal, "action": actions, "logp": logp, "value": value,
-                   "reward": reward, "done": done, "won": won, "finished_return": jnp.where(done, ep_return, 0.0)}
-            return (key, (nxt, n_obs, n_ws, n_legal), jnp.where(done, 0.0, ep_return)), out
+                   "first": first, "reward": reward, "done": done, "won": won,
+                   "finished_return": jnp.where(done, ep_return, 0.0)}
+            return (key, (nxt, n_obs, n_ws, n_legal), jnp.where(done, 0.0, ep_return), hidden, done), out
 
-        (key, env, ep_return), traj = jax.lax.scan(collect, (key, env, ep_return), None, length=a.n_steps)
+        (key, env, ep_return, hidden, first), traj = jax.lax.scan(
+            collect, (key, env, ep_return, hidden, first), None, length=a.n_steps)
         last_value = _mlp(jax, params["critic"], env[2])[..., 0]
 
         def gae(carry: Any, t: Any) -> tuple[Any, Any]:
@@ -182,12 +230,25 @@ class Trainer:
                                      {k: traj[k] for k in ("reward", "done", "value")}, reverse=True)
         returns = advantages + traj["value"]
 
+        def actor_logits(p: Any, batch: Any) -> Any:
+            if a.actor != "gru":
+                return self._actor_step(p, batch["obs"], batch["legal"], None, None)[0]
+
+            def run(h: Any, t: Any) -> tuple[Any, Any]:
+                logits, h = self._actor_step(p, t["obs"], t["legal"], h, t["first"])
+                return h, logits
+
+            # the minibatch holds whole rollouts of some envs, (T, envs, ...): replay the GRU from the
+            # hidden state each env had when the rollout began
+            _, logits = jax.lax.scan(run, batch["hidden0"], {k: batch[k] for k in ("obs", "legal", "first")})
+            return logits
+
         def loss_fn(p: Any, batch: Any) -> tuple[Any, Any]:
-            logits = policy(p, batch["obs"], batch["legal"])  # (B, A, n)
+            logits = actor_logits(p["actor"], batch)  # (..., A, n)
             logp_all = jax.nn.log_softmax(logits)
             logp = jnp.take_along_axis(logp_all, batch["action"][..., None], -1)[..., 0]
             ratio = jnp.exp(logp - batch["logp"])
-            adv = batch["adv"][:, None]
+            adv = batch["adv"][..., None]
             adv = (adv - adv.mean()) / (adv.std() + 1e-8)
             actor = -jnp.minimum(ratio * adv, jnp.clip(ratio, 1 - a.clip, 1 + a.clip) * adv).mean()
             probs = jnp.exp(logp_all)
@@ -198,15 +259,24 @@ class Trainer:
             return actor + a.vf_coef * critic - a.ent_coef * entropy, (actor, critic, entropy)
 
         data = {"obs": traj["obs"], "ws": traj["ws"], "legal": traj["legal"], "action": traj["action"],
-                "logp": traj["logp"], "value": traj["value"], "adv": advantages, "ret": returns}
-        n = a.n_steps * a.n_envs
-        data = jax.tree.map(lambda x: x.reshape((n, *x.shape[2:])), data)
+                "logp": traj["logp"], "value": traj["value"], "adv": advantages, "ret": returns,
+                "first": traj["first"]}
+        if a.actor == "gru":
+            # minibatches of whole env rollouts: time stays the leading axis, envs are shuffled
+            n = a.n_envs
+            data = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), data)  # (envs, T, ...)
+            data["hidden0"] = hidden0
+        else:
+            n = a.n_steps * a.n_envs
+            data = jax.tree.map(lambda x: x.reshape((n, *x.shape[2:])), data)
 
         def epoch(carry: Any, _: Any) -> tuple[Any, Any]:
             p, o, key = carry
             key, k_perm = jax.random.split(key)
             perm = jax.random.permutation(k_perm, n)
             shuffled = jax.tree.map(lambda x: x[perm].reshape((a.minibatches, -1, *x.shape[1:])), data)
+            if a.actor == "gru":  # back to (T, envs, ...) inside each minibatch
+                shuffled = {k: v if k == "hidden0" else jnp.swapaxes(v, 1, 2) for k, v in shuffled.items()}
 
             def minibatch(c: Any, batch: Any) -> tuple[Any, Any]:
                 p, o = c
@@ -221,7 +291,7 @@ class Trainer:
         episodes = traj["done"].sum()
         metrics = {"episodes": episodes, "wins": traj["won"].sum(), "return_sum": traj["finished_return"].sum(),
                    "actor_loss": aux[0].mean(), "critic_loss": aux[1].mean(), "entropy": aux[2].mean()}
-        return params, opt, key, env, ep_return, metrics
+        return params, opt, key, env, ep_return, hidden, first, metrics
 
     # ------------------------------------------------------------------ checkpoints
     def _leaves(self, tree: Any) -> list[np.ndarray]:
@@ -260,8 +330,16 @@ class Trainer:
         return run
 
     def actor_policy(self, params: Any, info: dict[str, Any]) -> TeamPolicy:
-        layers = [(np.asarray(layer["w"]).T, np.asarray(layer["b"])) for layer in params["actor"]]
-        return TeamPolicy(layers, info)
+        def linear(layers: list[dict[str, Any]]) -> list[tuple[np.ndarray, np.ndarray]]:
+            return [(np.asarray(layer["w"]).T, np.asarray(layer["b"])) for layer in layers]
+
+        actor = params["actor"]
+        if self.args.actor != "gru":
+            return TeamPolicy(linear(actor), info)
+        cell = actor["gru"]
+        gru = (np.asarray(cell["w_ih"]).T, np.asarray(cell["w_hh"]).T, np.asarray(cell["b_ih"]),
+               np.asarray(cell["b_hh"]))
+        return TeamPolicy(linear(actor["embed"]) + linear(actor["head"]), info, gru=gru, gru_after=1)
 
     # ------------------------------------------------------------------ the loop
     def run(self) -> Path:
@@ -276,9 +354,9 @@ class Trainer:
         steps_per_update = a.n_envs * a.n_steps
         bar = tqdm(total=self.n_updates, initial=run["update"], desc=f"MAPPO {a.map}", unit="update")
         while run["update"] < self.n_updates and time.monotonic() - start < a.minutes * 60:
-            params, opt, key, env, ep_return, m = self._update(run["params"], run["opt"], run["key"], run["env"],
-                                                              run["ep_return"])
-            run.update(params=params, opt=opt, key=key, env=env, ep_return=ep_return)
+            params, opt, key, env, ep_return, hidden, first, m = self._update(
+                run["params"], run["opt"], run["key"], run["env"], run["ep_return"], run["hidden"], run["first"])
+            run.update(params=params, opt=opt, key=key, env=env, ep_return=ep_return, hidden=hidden, first=first)
             run["update"] += 1
             run["steps"] += steps_per_update
             for k in window:
@@ -311,11 +389,12 @@ def evaluate_team(map_name: str, policy: TeamPolicy, episodes: int, seed: int = 
     wins, returns = 0, []
     with make_env(map_name) as env:
         for e in range(episodes):
-            obs, total = env.reset(seed=seed + e), 0.0
+            obs, total, memory = env.reset(seed=seed + e), 0.0, None
             while True:
                 legal = env.legal_actions()
                 assert legal is not None  # SMAX always has masks
-                step = env.step(policy.act(obs, legal, rng, greedy))
+                actions, memory = policy.act_step(obs, legal, rng, memory, greedy)
+                step = env.step(actions)
                 total += step.reward
                 obs = step.observations
                 if step.terminated or step.truncated:
@@ -396,7 +475,9 @@ _HELP = {
     "clip": "PPO ratio clip (and the value clip)",
     "ent_coef": "entropy bonus",
     "max_grad_norm": "gradient norm clip",
-    "hidden": "width of the actor's and the critic's two hidden layers",
+    "hidden": "width of the actor's and the critic's two hidden layers (and of the GRU's state)",
+    "actor": "mlp (two layers on the current observation) or gru (a layer, a GRU cell carried through the "
+             "battle, a layer: JaxMARL's recurrent SMAX actor)",
     "checkpoint_every": "updates between checkpoints, snapshots and learning-curve lines",
 }
 
