@@ -158,6 +158,12 @@ class Trainer:
         obs = jax.tree.map(lambda a, b: jnp.where(done, a, b), obs0, obs)
         return (nxt, *team_arrays(self.env, obs, nxt), rewards[self.agents[0]], done, won)
 
+    def _fresh_envs(self, key: Any) -> Any:
+        """``n_envs`` reset environments, their arrays strongly typed as the update returns them: SMAX's reset
+        leaves a weakly typed counter that would make the jitted update compile a second time."""
+        envs = self._reset(self.jax.random.split(key, self.args.n_envs))
+        return self.jax.tree.map(lambda x: x.astype(x.dtype), envs)
+
     # ------------------------------------------------------------------ parameters
     def init(self) -> dict[str, Any]:
         jax = self.jax
@@ -173,7 +179,7 @@ class Trainer:
         params = {"actor": actor, "critic": _init_mlp(jax, k_critic, [self.state_dim, h, h, 1], 1.0)}
         jnp = jax.numpy
         return {"params": params, "opt": self.tx.init(params), "key": k_run, "update": 0, "steps": 0,
-                "wall_s": 0.0, "env": self._reset(jax.random.split(k_env, self.args.n_envs)),
+                "wall_s": 0.0, "env": self._fresh_envs(k_env),
                 "ep_return": jnp.zeros(self.args.n_envs),
                 # the actor's hidden state per env and agent, and whether each env's next step starts a battle
                 "hidden": jnp.zeros((self.args.n_envs, self.n_agents, h if self.args.actor == "gru" else 1)),
