@@ -178,6 +178,8 @@ def test_a_recurrent_mappo_team_trains_exports_and_builds_the_same_logits_in_jax
                 total_steps=2 * 64, actor="gru", hidden=16)
     trainer = Trainer(args)
     trainer.run()
+    with pytest.raises(ValueError, match="holds a run"):  # a feed-forward run cannot resume a recurrent one
+        Trainer(Args(**{**args.__dict__, "actor": "mlp"})).run()
     run = trainer.restore(trainer.init(), tmp_path / "run")
     team = trainer.actor_policy(run["params"], {})
     assert team.recurrent and team.hidden_size == 16

@@ -37,6 +37,7 @@ from comat_core.envs.team_policy import TeamPolicy, team_path
 from comat_lab.behaviour.flags import add_fields, settings_of
 
 CHECKPOINT = "checkpoint"
+ACTORS = ("mlp", "gru")
 
 
 @dataclass
@@ -124,6 +125,8 @@ class Trainer:
     def __init__(self, args: Args) -> None:
         import optax
 
+        if args.actor not in ACTORS:
+            raise ValueError(f"actor must be one of {ACTORS}, got {args.actor!r}")
         jax = self.jax = _jax()
         from jaxmarl.environments import smax
 
@@ -323,12 +326,23 @@ class Trainer:
         if not meta_path.exists():
             return run
         meta = json.loads(meta_path.read_text())
+        saved = {k: meta["args"].get(k, getattr(Args, k)) for k in ("map", "actor", "hidden")}
+        asked = {k: getattr(self.args, k) for k in saved}
+        if saved != asked:
+            raise ValueError(f"{run_dir} holds a run with {saved}, not {asked}: resume it with those settings "
+                             "or start another --run-dir")
         tensors = load_file(str(run_dir / f"{CHECKPOINT}.safetensors"))
         jnp = self.jax.numpy
 
         def fill(tree: Any, prefix: str) -> Any:
             leaves, treedef = self.jax.tree.flatten(tree)
-            loaded = [jnp.asarray(tensors[f"{prefix}.{i:03d}"]) for i in range(len(leaves))]
+            loaded = []
+            for i, want in enumerate(leaves):
+                got = tensors[f"{prefix}.{i:03d}"]
+                if got.size != want.size:
+                    raise ValueError(f"{run_dir}: checkpoint tensor {prefix}.{i:03d} has shape {got.shape}, "
+                                     f"this run needs {want.shape}")
+                loaded.append(jnp.asarray(got.reshape(want.shape)))  # scalars were written as (1,)
             return self.jax.tree.unflatten(treedef, loaded)
 
         run = dict(run, params=fill(run["params"], "params"), opt=fill(run["opt"], "opt"),
@@ -498,6 +512,8 @@ def main(argv: list[str] | None = None) -> None:
                         help="where --export writes the teams (default: the package's assets/policies)")
     ns = parser.parse_args(argv)
     args: Args = settings_of(Args, ns)
+    if args.actor not in ACTORS:
+        parser.error(f"--actor: choose from {', '.join(ACTORS)} (got {args.actor!r})")
     if ns.export:
         export(args, ns.eval_episodes, ns.export_dir)
     else:
