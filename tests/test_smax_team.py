@@ -181,6 +181,17 @@ def test_a_recurrent_mappo_team_trains_exports_and_builds_the_same_logits_in_jax
     with pytest.raises(ValueError, match="holds a run"):  # a feed-forward run cannot resume a recurrent one
         Trainer(Args(**{**args.__dict__, "actor": "mlp"})).run()
     run = trainer.restore(trainer.init(), tmp_path / "run")
+    # with a learning rate of 0 the update must replay exactly the policy that played the rollout (each env
+    # from the hidden state it had, restarted at each battle): no divergence at all
+    still = Trainer(Args(**{**args.__dict__, "lr": 0.0, "n_steps": 64}))
+    sharp = trainer.jax.tree.map(lambda x: x, run["params"])
+    sharp["actor"]["head"][-1]["w"] = 300.0 * sharp["actor"]["head"][-1]["w"]  # a peaked policy: memory shows
+    out = still._update(sharp, still.tx.init(sharp), run["key"], run["env"], run["ep_return"], run["hidden"],
+                        run["first"])
+    metrics = out[-1]
+    assert int(metrics["episodes"]) >= 2  # battles restarted inside the rollout
+    assert float(metrics["entropy"]) < 1.5  # far from uniform over the legal actions
+    assert abs(float(metrics["approx_kl"])) < 1e-6 and float(metrics["clip_frac"]) == 0.0
     team = trainer.actor_policy(run["params"], {})
     assert team.recurrent and team.hidden_size == 16
     jnp = trainer.jax.numpy

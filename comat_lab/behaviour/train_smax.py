@@ -265,7 +265,11 @@ class Trainer:
             value = _mlp(jax, p["critic"], batch["ws"])[..., 0]
             clipped = batch["value"] + jnp.clip(value - batch["value"], -a.clip, a.clip)
             critic = 0.5 * jnp.maximum((value - batch["ret"]) ** 2, (clipped - batch["ret"]) ** 2).mean()
-            return actor + a.vf_coef * critic - a.ent_coef * entropy, (actor, critic, entropy)
+            # how far the policy has moved from the one that played the rollout: 0 before its first step, so
+            # also a check that the update replays what was played
+            approx_kl = ((ratio - 1.0) - (logp - batch["logp"])).mean()
+            clip_frac = (jnp.abs(ratio - 1.0) > a.clip).mean()
+            return actor + a.vf_coef * critic - a.ent_coef * entropy, (actor, critic, entropy, approx_kl, clip_frac)
 
         data = {"obs": traj["obs"], "ws": traj["ws"], "legal": traj["legal"], "action": traj["action"],
                 "logp": traj["logp"], "value": traj["value"], "adv": advantages, "ret": returns,
@@ -299,7 +303,8 @@ class Trainer:
         (params, opt, key), aux = jax.lax.scan(epoch, (params, opt, key), None, length=a.epochs)
         episodes = traj["done"].sum()
         metrics = {"episodes": episodes, "wins": traj["won"].sum(), "return_sum": traj["finished_return"].sum(),
-                   "actor_loss": aux[0].mean(), "critic_loss": aux[1].mean(), "entropy": aux[2].mean()}
+                   "actor_loss": aux[0].mean(), "critic_loss": aux[1].mean(), "entropy": aux[2].mean(),
+                   "approx_kl": aux[3].mean(), "clip_frac": aux[4].mean()}
         return params, opt, key, env, ep_return, hidden, first, metrics
 
     # ------------------------------------------------------------------ checkpoints
@@ -387,7 +392,8 @@ class Trainer:
                 eps = max(window["episodes"], 1)
                 line = {"update": run["update"], "env_steps": run["steps"], "wall_s": round(run["wall_s"], 1),
                         "episodes": int(window["episodes"]), "win_rate": window["wins"] / eps,
-                        "mean_return": window["return_sum"] / eps, "entropy": float(m["entropy"])}
+                        "mean_return": window["return_sum"] / eps, "entropy": float(m["entropy"]),
+                        "approx_kl": float(m["approx_kl"]), "clip_frac": float(m["clip_frac"])}
                 bar.set_postfix(win=f"{line['win_rate']:.2f}", ret=f"{line['mean_return']:.2f}")
                 with open(run_dir / "curve.jsonl", "a") as f:
                     f.write(json.dumps(line) + "\n")
