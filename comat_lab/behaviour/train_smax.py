@@ -483,7 +483,8 @@ def export(args: Args, episodes: int, export_dir: Path | None = None) -> dict[st
         report[level] = {"snapshot": snap.name, **stats}
         print(f"{level:>6}: {snap.stem}  win rate {stats['win_rate']:.2f}  return {stats['mean_return']:.2f}")
     report["curve"] = curve
-    plot_curve(curve, run_dir / "curve.png", f"MAPPO on SMAX {args.map}")
+    actor = "recurrent (GRU) actor" if args.actor == "gru" else "feed-forward actor"
+    plot_curve(curve, run_dir / "curve.png", f"MAPPO on SMAX {args.map}, {actor}")
     (run_dir / "export.json").write_text(json.dumps(report, indent=2) + "\n")
     return report
 
