@@ -20,7 +20,7 @@ from comat_core.data.build import SMAX_RANDOM_PROB, SMAX_TEAM_LEVEL, Episode, as
 from comat_core.data.dataset import MultiAgentDataset
 from comat_core.envs.registry import make_env, task_info
 from comat_core.envs.smax import SMAXEnv, import_jaxmarl, team_arrays
-from comat_core.envs.team_policy import TeamPolicy, team_path
+from comat_core.envs.team_policy import TeamPolicy, gru_cell, team_path
 from comat_core.errors import ComatError
 
 
@@ -33,17 +33,13 @@ def _actor(jax: Any, env: Any, quality: str, map_name: str, n_agents: int) -> tu
     if stem.with_suffix(".json").exists():
         team = TeamPolicy.load(stem)
         layers = [(jnp.asarray(w.T), jnp.asarray(b)) for w, b in team.layers]
-        gru = None if team.gru is None else [jnp.asarray(x.T) if x.ndim == 2 else jnp.asarray(x) for x in team.gru]
+        gru = None if team.gru is None else [jnp.asarray(x) for x in team.gru]
 
         def act_team(key: Any, obs: Any, legal: Any, policy_state: Any) -> tuple[Any, Any]:
             x, h = obs, policy_state
             for i, (w, b) in enumerate(layers):
-                if gru is not None and i == team.gru_after:  # torch.nn.GRUCell, as TeamPolicy.step
-                    w_ih, w_hh, b_ih, b_hh = gru
-                    i_r, i_z, i_n = jnp.split(x @ w_ih + b_ih, 3, axis=-1)
-                    h_r, h_z, h_n = jnp.split(h @ w_hh + b_hh, 3, axis=-1)
-                    r, z = jax.nn.sigmoid(i_r + h_r), jax.nn.sigmoid(i_z + h_z)
-                    h = x = (1.0 - z) * jnp.tanh(i_n + r * h_n) + z * h
+                if gru is not None and i == team.gru_after:
+                    h = x = gru_cell(jnp, x, h, *gru)
                 x = x @ w + b
                 if i < len(layers) - 1:
                     x = jax.nn.relu(x)

@@ -26,8 +26,15 @@ RECURRENT_FORMAT = "comat.team_policy/2"
 GRU_TENSORS = ("w_ih", "w_hh", "b_ih", "b_hh")
 
 
-def _sigmoid(x: np.ndarray) -> np.ndarray:
-    return 0.5 * (1.0 + np.tanh(0.5 * x))
+def gru_cell(xp: Any, x: Any, h: Any, w_ih: Any, w_hh: Any, b_ih: Any, b_hh: Any) -> Any:
+    """One step of torch.nn.GRUCell (weights (3h, in) and (3h, h), gates r, z, n) in the array module ``xp``:
+    numpy for the shipped forward, jax.numpy for training and the jitted dataset build, so all three compute
+    the same function."""
+    i_r, i_z, i_n = xp.split(x @ w_ih.T + b_ih, 3, axis=-1)
+    h_r, h_z, h_n = xp.split(h @ w_hh.T + b_hh, 3, axis=-1)
+    r = 0.5 * (1.0 + xp.tanh(0.5 * (i_r + h_r)))  # sigmoid
+    z = 0.5 * (1.0 + xp.tanh(0.5 * (i_z + h_z)))
+    return (1.0 - z) * xp.tanh(i_n + r * h_n) + z * h
 
 
 @dataclass
@@ -110,12 +117,7 @@ class TeamPolicy:
             raise ComatError(f"team policy: state must be ({len(x)}, {self.hidden_size}), got {h.shape}")
         for i, (w, b) in enumerate(self.layers):
             if self.gru is not None and i == self.gru_after:
-                w_ih, w_hh, b_ih, b_hh = self.gru
-                i_r, i_z, i_n = np.split(x @ w_ih.T + b_ih, 3, axis=1)
-                h_r, h_z, h_n = np.split(h @ w_hh.T + b_hh, 3, axis=1)
-                r, z = _sigmoid(i_r + h_r), _sigmoid(i_z + h_z)
-                h = (1.0 - z) * np.tanh(i_n + r * h_n) + z * h
-                x = h
+                h = x = gru_cell(np, x, h, *self.gru)
             x = x @ w.T + b
             if i < len(self.layers) - 1:
                 x = np.maximum(x, 0.0)

@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from comat_core.envs.smax import team_arrays
-from comat_core.envs.team_policy import TeamPolicy, team_path
+from comat_core.envs.team_policy import TeamPolicy, gru_cell, team_path
 from comat_lab.behaviour.flags import add_fields, settings_of
 
 CHECKPOINT = "checkpoint"
@@ -107,16 +107,8 @@ def _init_gru(jax: Any, key: Any, n_in: int, h: int) -> dict[str, Any]:
 
 
 def _gru(jax: Any, cell: dict[str, Any], x: Any, h: Any) -> Any:
-    """One GRU step: torch.nn.GRUCell's equations, so the shipped numpy forward is the same function."""
-    jnp = jax.numpy
-    gi = x @ cell["w_ih"] + cell["b_ih"]
-    gh = h @ cell["w_hh"] + cell["b_hh"]
-    i_r, i_z, i_n = jnp.split(gi, 3, axis=-1)
-    h_r, h_z, h_n = jnp.split(gh, 3, axis=-1)
-    r = jax.nn.sigmoid(i_r + h_r)
-    z = jax.nn.sigmoid(i_z + h_z)
-    n = jnp.tanh(i_n + r * h_n)
-    return (1.0 - z) * n + z * h
+    """One GRU step, the function the shipped numpy forward computes (weights kept as (in, 3h) here)."""
+    return gru_cell(jax.numpy, x, h, cell["w_ih"].T, cell["w_hh"].T, cell["b_ih"], cell["b_hh"])
 
 
 class Trainer:
