@@ -210,11 +210,16 @@ def test_a_recurrent_mappo_team_trains_exports_and_builds_the_same_logits_in_jax
     assert report["team"]["episodes"] == 2
     shipped = TeamPolicy.load(tmp_path / "ship" / "5m_vs_6m-team")
     assert shipped.recurrent
+    w, b = shipped.layers[-1]  # peaked, so that what the team remembers shows in what it does
+    peaked = TeamPolicy([*shipped.layers[:-1], (300.0 * w, b)], gru=shipped.gru, gru_after=shipped.gru_after)
     with make_env("5m_vs_6m") as env:  # one-by-one build: legal actions, memory restarted at each battle
-        act = team_actor(shipped)
+        act = team_actor(peaked)
         episodes = [run_episode(env, act, seed, np.random.default_rng(seed)) for seed in (1, 2)]
+        fresh = run_episode(env, team_actor(peaked), 2, np.random.default_rng(2))
     for ep in episodes:
         assert all(legal_t[np.arange(5), a_t].all() for legal_t, a_t in zip(ep.legals, ep.actions, strict=True))
+    # the second battle forgot the first: it plays as a fresh actor plays it
+    np.testing.assert_array_equal(np.stack(episodes[1].actions), np.stack(fresh.actions))
 
     monkeypatch.setattr(smax_batch, "team_path", lambda map_name, level: tmp_path / "ship" / f"{map_name}-team")
     ds = smax_batch.build_smax_batched("5m_vs_6m", "good", 2, seed=0, batch=2)  # the jitted GRU forward
