@@ -35,8 +35,7 @@ from comat_core.envs.policies import MLPPolicy, load_shipped_policy, policies_di
 from comat_core.envs.registry import make_env, task_info
 from comat_core.envs.scores import has_references, normalized_score
 from comat_core.envs.smax import SMAXEnv
-from comat_core.envs.team_policy import FORMAT as TEAM_FORMAT
-from comat_core.envs.team_policy import RECURRENT_FORMAT as RECURRENT_TEAM_FORMAT
+from comat_core.envs.team_policy import FORMATS as TEAM_FORMATS
 from comat_core.envs.team_policy import TeamPolicy, team_path
 from comat_core.errors import ComatError
 
@@ -126,18 +125,17 @@ def smax_actor(random_prob: float) -> ActFn:
     return act
 
 
-def team_actor(team: TeamPolicy) -> ActFn:
-    """Sample each agent's action from a trained SMAX team over its legal actions (a recurrent team carries its
-    agents' hidden states from step to step and restarts them at each battle's first step)."""
+def team_actor(team: TeamPolicy, greedy: bool = False) -> ActFn:
+    """Sample each agent's action from a trained SMAX team over its legal actions (its argmax when ``greedy``); a
+    recurrent team carries its agents' hidden states from step to step and restarts them at each battle's first
+    step."""
     memory: dict[str, np.ndarray | None] = {"state": None}
 
     def act(env: MultiAgentEnv, rng: np.random.Generator) -> np.ndarray:
         if not isinstance(env, SMAXEnv):
             raise ComatError(f"a SMAX team cannot drive {env.spec.name}")
-        if not team.recurrent:
-            return team.act(env.observations(), env.legal_actions(), rng)
         state = None if env.battle_step == 0 else memory["state"]
-        actions, memory["state"] = team.act_step(env.observations(), env.legal_actions(), rng, state)
+        actions, memory["state"] = team.act_step(env.observations(), env.legal_actions(), rng, state, greedy)
         return actions
 
     return act
@@ -225,7 +223,7 @@ def policy_details(behaviours: dict[str, int]) -> dict[str, Any]:
             continue
         meta = json.loads(meta_path.read_text())  # both formats keep how they were made under "info"
         info = meta.get("info", {})
-        keys = _TEAM_DETAILS if meta.get("format") in (TEAM_FORMAT, RECURRENT_TEAM_FORMAT) else _POLICY_DETAILS
+        keys = _TEAM_DETAILS if meta.get("format") in TEAM_FORMATS else _POLICY_DETAILS
         out[name] = {k: info[k] for k in keys if k in info}
     return out
 

@@ -19,7 +19,7 @@ import numpy as np
 from comat_core.data.build import SMAX_RANDOM_PROB, SMAX_TEAM_LEVEL, Episode, assemble
 from comat_core.data.dataset import MultiAgentDataset
 from comat_core.envs.registry import make_env, task_info
-from comat_core.envs.smax import SMAXEnv, import_jaxmarl, team_arrays
+from comat_core.envs.smax import SMAXEnv, heuristic_policy, import_jaxmarl, team_arrays
 from comat_core.envs.team_policy import TeamPolicy, gru_cell, team_path
 from comat_core.errors import ComatError
 
@@ -47,10 +47,8 @@ def _actor(jax: Any, env: Any, quality: str, map_name: str, n_agents: int) -> tu
 
         return stem.name, act_team, jnp.asarray(team.initial_state(n_agents))
 
-    from jaxmarl.environments.smax.heuristic_enemy import create_heuristic_policy
-
     prob = SMAX_RANDOM_PROB[quality]
-    policy = create_heuristic_policy(env._env, 0, shoot=True, attack_mode="closest")
+    policy, policy0 = heuristic_policy(env)
 
     def act_heuristic(key: Any, obs: Any, legal: Any, policy_state: Any) -> tuple[Any, Any]:
         k_pol, k_coin, k_rand = jax.random.split(key, 3)
@@ -61,9 +59,6 @@ def _actor(jax: Any, env: Any, quality: str, map_name: str, n_agents: int) -> tu
         use_random = (jax.random.uniform(k_coin, (n,)) < prob) | ~ok
         return jnp.where(use_random, random, scripted), policy_state
 
-    from jaxmarl.environments.smax.heuristic_enemy import get_heuristic_policy_initial_state
-
-    policy0 = jax.tree.map(lambda *xs: jnp.stack(xs), *([get_heuristic_policy_initial_state()] * n_agents))
     return f"smax-heuristic(random_prob={prob})", act_heuristic, policy0
 
 

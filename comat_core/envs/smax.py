@@ -57,6 +57,20 @@ def _quiet_stdout() -> Iterator[None]:
         setattr(sys, "__stdout__", saved[2])  # noqa: B010
 
 
+def heuristic_policy(env: Any) -> tuple[Any, Any]:
+    """SMAX's scripted policy for our team (shooting the closest enemy) on ``HeuristicEnemySMAX`` ``env``, and
+    its initial state for every one of our units, stacked: what the adapter and the batched build both run."""
+    jax, _ = import_jaxmarl()
+    from jaxmarl.environments.smax.heuristic_enemy import (
+        create_heuristic_policy,
+        get_heuristic_policy_initial_state,
+    )
+
+    policy = create_heuristic_policy(env._env, 0, shoot=True, attack_mode="closest")
+    state = jax.tree.map(lambda *xs: jax.numpy.stack(xs), *([get_heuristic_policy_initial_state()] * len(env.agents)))
+    return policy, state
+
+
 def team_arrays(env: Any, obs: dict[str, Any], state: Any) -> tuple[Any, Any, Any]:
     """JaxMARL's per-agent dicts as our team's arrays, inside jitted code: observations (n_agents, obs_dim) and
     legal-action masks (n_agents, n_actions) in ``env.agents`` order, and the world state."""
@@ -79,11 +93,6 @@ class SMAXEnv(MultiAgentEnv):
 
     def __init__(self, map_name: str) -> None:
         jax, smax = import_jaxmarl()
-        from jaxmarl.environments.smax.heuristic_enemy import (
-            create_heuristic_policy,
-            get_heuristic_policy_initial_state,
-        )
-
         self._jax = jax
         self._env = smax.HeuristicEnemySMAX(scenario=smax.map_name_to_scenario(map_name))
         self.agents: list[str] = list(self._env.agents)
@@ -91,10 +100,7 @@ class SMAXEnv(MultiAgentEnv):
         n_actions = int(self._env.action_spaces[self.agents[0]].n)
         obs_dim = int(self._env.observation_spaces[self.agents[0]].shape[0])
         self.spec = EnvSpec(map_name, len(self.agents), obs_dim, 1, "discrete", n_actions)
-        policy = create_heuristic_policy(self._env._env, 0, shoot=True, attack_mode="closest")
-        self._initial_policy_state = jax.tree.map(
-            lambda *xs: jax.numpy.stack(xs), *([get_heuristic_policy_initial_state()] * len(self.agents))
-        )
+        policy, self._initial_policy_state = heuristic_policy(self._env)
         if map_name not in _COMPILED:  # jitted once per map and process: compiling takes seconds
             _COMPILED[map_name] = (
                 jax.jit(self._reset_arrays),

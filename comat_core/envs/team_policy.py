@@ -23,6 +23,7 @@ from comat_core.errors import ComatError
 FORMAT = "comat.team_policy/1"
 RECURRENT_FORMAT = "comat.team_policy/2"
 """Written for a recurrent team, so that a reader that only knows MLP teams refuses it instead of misreading it."""
+FORMATS = (FORMAT, RECURRENT_FORMAT)
 GRU_TENSORS = ("w_ih", "w_hh", "b_ih", "b_hh")
 
 
@@ -187,9 +188,8 @@ class TeamPolicy:
         if not meta_path.exists() or not weights_path.exists():
             raise ComatError(f"no team policy at {base} (needs {meta_path.name} and {weights_path.name})")
         meta = json.loads(meta_path.read_text())
-        if meta.get("format") not in (FORMAT, RECURRENT_FORMAT):
-            raise ComatError(f"{meta_path}: format {meta.get('format')!r}, expected {FORMAT!r} or "
-                             f"{RECURRENT_FORMAT!r}")
+        if meta.get("format") not in FORMATS:
+            raise ComatError(f"{meta_path}: format {meta.get('format')!r}, expected one of {FORMATS}")
         tensors = load_file(str(weights_path))
         n = int(meta["n_layers"])
         recurrent = meta["format"] == RECURRENT_FORMAT

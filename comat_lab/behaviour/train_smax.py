@@ -401,24 +401,15 @@ def evaluate_team(map_name: str, policy: TeamPolicy, episodes: int, seed: int = 
                   greedy: bool = False) -> dict[str, float]:
     """Win rate and mean return of ``policy`` over ``episodes`` SMAX battles, through SMAXEnv and the numpy
     forward (what datasets are built with)."""
+    from comat_core.data.build import run_episode, team_actor
     from comat_core.envs import make_env
 
     rng = np.random.default_rng(seed)
-    wins, returns = 0, []
+    act = team_actor(policy, greedy)
     with make_env(map_name) as env:
-        for e in range(episodes):
-            obs, total, memory = env.reset(seed=seed + e), 0.0, None
-            while True:
-                legal = env.legal_actions()
-                assert legal is not None  # SMAX always has masks
-                actions, memory = policy.act_step(obs, legal, rng, memory, greedy)
-                step = env.step(actions)
-                total += step.reward
-                obs = step.observations
-                if step.terminated or step.truncated:
-                    wins += bool(step.info["won"])
-                    break
-            returns.append(total)
+        played = [run_episode(env, act, seed + e, rng) for e in range(episodes)]
+    wins = sum(ep.won for ep in played)
+    returns = [sum(ep.rewards, 0.0) for ep in played]
     return {"episodes": episodes, "win_rate": wins / episodes, "mean_return": float(np.mean(returns)),
             "std_return": float(np.std(returns))}
 
