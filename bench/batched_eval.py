@@ -73,11 +73,11 @@ def native_seconds() -> Iterator[list[float]]:
             setattr(KernelStepper, name, method)
 
 
-def play(model: str, planner: dict[str, Any], env: str, seeds: list[int], steps: int, batch: int,
+def play(model: str, planner: dict[str, Any], env: str, seeds: list[int], steps: int, batch: int, workers: int = 1,
          ) -> tuple[float, float, list[float]]:
     """Wall seconds, seconds in the native stepper and per-episode returns of the episodes, ``batch`` at a time
-    in lockstep."""
-    with LocalTransport(model, planner) as transport, native_seconds() as native:
+    in lockstep, the agents of each step searched by ``workers`` threads."""
+    with LocalTransport(model, planner, workers=workers) as transport, native_seconds() as native:
         start = time.perf_counter()
         result = evaluate(transport, env, seeds, max_steps=steps, progress=False, batch=batch)
         wall = time.perf_counter() - start
@@ -92,6 +92,8 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=200, help="steps per episode (1000 = full 2-halfcheetah)")
     parser.add_argument("--settings", nargs="+", choices=sorted(SETTINGS), default=list(SETTINGS))
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
+    parser.add_argument("--workers", type=int, default=1,
+                        help="search threads (comat-eval --workers), the same both ways")
     parser.add_argument("--repeats", type=int, default=3, help="alternating runs of each way; medians are reported")
     parser.add_argument("--out", type=Path, default=Path("bench/results/batched_eval.json"))
     args = parser.parse_args()
@@ -104,8 +106,9 @@ def main() -> None:
         play(args.model, planner, args.env, seeds[:1], 5, 1)  # warm-up: load, first-call allocations
         seq_times, bat_times, seq_native, bat_native, identical = [], [], [], [], True
         for _ in range(args.repeats):  # alternating, so that both see the same load
-            seq_s, seq_n, seq_returns = play(args.model, planner, args.env, seeds, args.steps, 1)
-            bat_s, bat_n, bat_returns = play(args.model, planner, args.env, seeds, args.steps, len(seeds))
+            seq_s, seq_n, seq_returns = play(args.model, planner, args.env, seeds, args.steps, 1, args.workers)
+            bat_s, bat_n, bat_returns = play(args.model, planner, args.env, seeds, args.steps, len(seeds),
+                                              args.workers)
             seq_times.append(seq_s)
             bat_times.append(bat_s)
             seq_native.append(seq_n)
@@ -129,7 +132,7 @@ def main() -> None:
               f"(medians of {args.repeats})  returns identical: {identical}", flush=True)
     report = {
         "benchmark": "batched_eval", "model": args.model, "env": args.env, "episodes": args.episodes,
-        "steps": args.steps, "threads": args.threads, "repeats": args.repeats, "results": rows,
+        "steps": args.steps, "threads": args.threads, "workers": args.workers, "repeats": args.repeats, "results": rows,
         "machine": {"cpu": describe(), "cores": os.cpu_count(), "platform": platform.platform(),
                     "torch": torch.__version__},
     }

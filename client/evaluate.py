@@ -313,6 +313,9 @@ def build_parser() -> argparse.ArgumentParser:
     out.add_argument("--frame-every", type=int, default=1, help="with --frames: keep every k-th step")
     out.add_argument("--no-progress", action="store_true", help="no progress bars")
     out.add_argument("--threads", type=int, default=1, help="torch threads for --local")
+    out.add_argument("--workers", type=int, default=1, help="--local: threads that search a step's agents in "
+                     "parallel, each with --threads torch threads (agents are independent; the returns do not "
+                     "change). With episodes in lockstep, 2 workers use 2 cores better than 2 torch threads")
     out.add_argument("--batch", type=int, default=None, help="--local: episodes played in lockstep, one planner "
                      "call per step for all of them (default: every episode at once); the returns do not change")
     out.add_argument("--device", default="cpu", help="where --local plans: cpu, cuda or cuda:N")
@@ -346,6 +349,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     """Evaluate as the parsed command line asks; returns the result JSON (also written to --out)."""
     if args.frames is not None:
         os.environ.setdefault("MUJOCO_GL", "egl")  # before MuJoCo first renders; EGL needs no display
+    if args.workers < 1:
+        raise ComatError(f"--workers: must be at least 1, got {args.workers}")
     if args.transport == "local":
         import torch
 
@@ -355,7 +360,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         args.url = "http://127.0.0.1:8000"
     seeds = list(args.seeds) if args.seeds else list(range(args.episodes))
     with open_transport(args.transport, args.model, planner_overrides(args), url=args.url or "", target=args.target,
-                        timeout=args.timeout, device=args.device) as transport:
+                        timeout=args.timeout, device=args.device, workers=args.workers) as transport:
         result = evaluate(transport, args.env, seeds, planner_seed=args.seed, max_steps=args.max_steps,
                           progress=not args.no_progress, frames_dir=args.frames, frame_every=args.frame_every,
                           batch=args.batch)

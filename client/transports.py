@@ -102,12 +102,13 @@ class Transport(ABC):
 
 class LocalTransport(Transport):
     """The model loaded from the local registry and planned in this process (``comat-eval --local``); ``model``
-    may also be the directory of a trained BC-MLP baseline (``comat train --method bc-mlp``)."""
+    may also be the directory of a trained BC-MLP baseline (``comat train --method bc-mlp``). ``workers`` > 1
+    searches a step's agents in that many threads (``Planner(workers=...)``); the plans do not change."""
 
     name = "local"
 
     def __init__(self, model: str, planner: Mapping[str, Any] | None = None, registry: Any = None,
-                 device: str = "cpu") -> None:
+                 device: str = "cpu", workers: int = 1) -> None:
         super().__init__(model, planner)
         from comat_core.bundled import BUNDLED_NAME, publish_bundled
         from comat_core.model.bc_mlp import BCPolicy, is_bc_mlp
@@ -129,7 +130,7 @@ class LocalTransport(Transport):
         version = registry.resolve(model)
         loaded = registry.load(version.ref, device=device)
         self.config = planner_config(self.planner, loaded)  # the same resolution of overrides as the server's
-        self.planner_impl = Planner(loaded, device=device)
+        self.planner_impl = Planner(loaded, device=device, workers=workers)
         cfg = loaded.config
         self.info = ModelInfo(version.name, version.version, cfg.n_agents, cfg.context_len, cfg.horizon,
                               loaded.env_spec.discrete)
@@ -430,14 +431,15 @@ class DecentralTransport(Transport):
 
 
 def open_transport(kind: str, model: str, planner: Mapping[str, Any] | None = None, *, url: str = "",
-                   target: str = "", timeout: float = 60.0, device: str = "cpu") -> Transport:
+                   target: str = "", timeout: float = 60.0, device: str = "cpu", workers: int = 1) -> Transport:
     """Build the transport ``kind`` (one of :data:`TRANSPORTS`) for ``model``.
 
     ``url`` is the REST base URL (needed by ``rest`` and ``grpc-unary``; optional for ``grpc``, where it only
-    adds the model's shape to the results), ``target`` the gRPC ``host:port``, ``device`` where ``local`` plans.
+    adds the model's shape to the results), ``target`` the gRPC ``host:port``, ``device`` where ``local`` plans
+    and ``workers`` its search threads.
     """
     if kind == "local":
-        return LocalTransport(model, planner, device=device)
+        return LocalTransport(model, planner, device=device, workers=workers)
     if kind == "rest":
         if not url:
             raise InvalidRequest("--url: the REST transport needs the server's base URL", "url")

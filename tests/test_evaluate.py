@@ -113,8 +113,10 @@ def test_lockstep_episodes_play_as_they_do_one_after_the_other(model: str, plann
         alone = evaluate(transport, "2-halfcheetah", seeds, max_steps=6, progress=False, batch=1)
         together = evaluate(transport, "2-halfcheetah", seeds, max_steps=6, progress=False)
         pairs = evaluate(transport, "2-halfcheetah", seeds, max_steps=6, progress=False, batch=2)
+    with LocalTransport(model, planner, workers=2) as transport:  # the agents searched in two threads
+        threaded = evaluate(transport, "2-halfcheetah", seeds, max_steps=6, progress=False)
     assert (alone["lockstep"], together["lockstep"], pairs["lockstep"]) == (1, 3, 2)
-    assert together["episodes"] == alone["episodes"] == pairs["episodes"]
+    assert together["episodes"] == alone["episodes"] == pairs["episodes"] == threaded["episodes"]
     assert len({e["return"] for e in alone["episodes"]}) == 3
 
 
@@ -162,6 +164,7 @@ def test_clear_errors(model: str) -> None:
     with LocalTransport(model) as transport, pytest.raises(ComatError, match="2 agents"):
         evaluate(transport, "4-ant", [0], max_steps=2, progress=False)
     assert main(["--local", "--model", "no-such-model", "--episodes", "1", "--no-progress"]) == 2
+    assert main(["--local", "--model", model, "--episodes", "1", "--no-progress", "--workers", "0"]) == 2
 
 
 def test_remote_references_resolve_like_the_registry() -> None:
