@@ -147,6 +147,29 @@ def test_search_workers_give_the_same_plans() -> None:
         Planner(planner.loaded, workers=0)
 
 
+@pytest.mark.parametrize("native", [False, None], ids=["torch-stepper", "default-stepper"])
+def test_the_bundled_model_plans_an_agent_alike_alone_in_a_thread_or_jointly(native: bool | None) -> None:
+    """Exactly, with the shipped model (it has the context aggregator): the gRPC streams plan each agent alone,
+    ``Planner(workers=2)`` searches each in a thread of its own, the joint plan searches them together."""
+    from comat_core.artifact import load_artifact
+    from comat_core.bundled import bundled_model_dir
+
+    with bundled_model_dir() as path:
+        assert path is not None
+        loaded = load_artifact(path)
+    cfg = loaded.model.config
+    teams = [agent_states(cfg, cfg.context_len, seed=s) for s in (4, 5)]
+    plan_cfg = PlannerConfig(beam_width=16, horizon=2, seed=11)
+    one = Planner(loaded, native=native)
+    joint = plan_results(one.plan(teams, plan_cfg))
+    threaded = plan_results(Planner(loaded, native=native, workers=2).plan(teams, plan_cfg))
+    alone = plan_results([p for team in teams for i in range(cfg.n_agents)
+                          for p in one.plan([team], plan_cfg, only=[[i]])])
+    for other in (threaded, alone):
+        np.testing.assert_array_equal(other[0], joint[0])
+        np.testing.assert_array_equal(other[1], joint[1])
+
+
 def test_plan_agents_out_of_range_is_refused() -> None:
     planner = make_planner(2)
     with pytest.raises(InvalidRequest) as err:

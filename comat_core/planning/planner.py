@@ -381,7 +381,10 @@ class Planner:
             msg.view(n_requests * reps, cfg.n_agents, *msg.shape[1:]), ok.view(n_requests * reps, cfg.n_agents, -1)
         )
         assert ctx is not None  # the model has an aggregator
-        return ContextKV(ctx.k[:n], ctx.v[:n], ctx.ok[:n])
+        # Contiguous, as a part's own rows are once selected (``ContextKV.select``): the aggregator's products
+        # over a transposed view round differently, and an agent planned alone or in a search thread of its own
+        # would then act differently from the same agent in the joint plan.
+        return ContextKV(ctx.k[:n].contiguous(), ctx.v[:n].contiguous(), ctx.ok[:n])
 
     def _message_rows(self, messages: Sequence[Message], shape: torch.Size, dtype: torch.dtype,
                       ) -> tuple[torch.Tensor, torch.Tensor]:
