@@ -58,6 +58,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     run = p.add_argument_group("how to run")
     run.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N (training and in-process planning)")
     run.add_argument("--threads", type=int, default=1, help="torch CPU threads (0: torch's default)")
+    run.add_argument("--workers", type=int, default=1, help="in-process evaluation: threads that search a step's "
+                     "agents in parallel (comat-eval --workers; the returns do not change)")
     run.add_argument("--transport", choices=("local", "rest", "grpc", "grpc-unary"), default="local",
                      help="evaluate in-process (default) or through a running comat-serve")
     run.add_argument("--url", default="", help="REST base URL of the server")
@@ -97,8 +99,11 @@ def run_experiment(args: argparse.Namespace) -> int:
     import torch
     from rich.console import Console
 
+    from comat_core.errors import ComatError
     from comat_lab.experiment import Experiment, Options, grid
 
+    if args.workers < 1:
+        raise ComatError(f"--workers: must be at least 1, got {args.workers}")
     console = Console(stderr=True)
     scale = build_scale(args)
     cells = grid(scale)
@@ -111,7 +116,7 @@ def run_experiment(args: argparse.Namespace) -> int:
     if args.port_file is not None:
         ports = json.loads(args.port_file.read_text())
         url, target = f"http://127.0.0.1:{ports['http_port']}", f"127.0.0.1:{ports['grpc_port']}"
-    options = Options(transport=args.transport, url=url, target=target, device=args.device,
+    options = Options(transport=args.transport, url=url, target=target, device=args.device, workers=args.workers,
                       progress=not args.no_progress, log=lambda msg: console.print(f"[bold cyan]experiment[/] {msg}"))
     out = args.out or Path("runs") / f"experiment-{scale.name}"
     doc = Experiment(out, scale, options).run()

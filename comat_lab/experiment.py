@@ -175,6 +175,8 @@ class Options:
     url: str = ""
     target: str = ""
     device: str = "cpu"
+    workers: int = 1
+    """In-process evaluation: search threads of the planner (``comat-eval --workers``)."""
     progress: bool = True
     log: Callable[[str], None] = print
 
@@ -272,7 +274,8 @@ class Experiment:
         planner = {**self.scale.planner, "mode": VARIANTS[cell.variant].mode}
         seeds = [EVAL_SEED_BASE + k for k in range(self.scale.eval_episodes)]
         o = self.options
-        with open_transport(o.transport, ref, planner, url=o.url, target=o.target, device=o.device) as transport:
+        with open_transport(o.transport, ref, planner, url=o.url, target=o.target, device=o.device,
+                            workers=o.workers) as transport:
             return evaluate(transport, cell.env, seeds, max_steps=self.scale.eval_max_steps, progress=o.progress)
 
     def trained_bc_mlp(self, cell: Cell, dataset: Any) -> tuple[Path, dict[str, Any]]:

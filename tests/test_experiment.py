@@ -117,6 +117,8 @@ def test_cli_dry_run_and_help(capsys: pytest.CaptureFixture[str]) -> None:
     with pytest.raises(SystemExit):
         comat_main(["experiment", "--help"])
     assert "COMAT-BC" in capsys.readouterr().out
+    assert comat_main(["experiment", "--dry-run", "--workers", "0"]) == 2
+    assert "--workers: must be at least 1" in capsys.readouterr().err
 
 
 @pytest.mark.smax
