@@ -144,6 +144,12 @@ class LocalTransport(Transport):
     def act(self, t: int, agents: list[AgentState]) -> Decision:
         return self.act_many(t, [self.session_seed], [agents])[0]
 
+    def close(self) -> None:
+        """Stop the planner's search threads (``workers`` > 1)."""
+        close = getattr(self.planner_impl, "close", None)  # a BC-MLP policy has no threads to stop
+        if close is not None:
+            close()
+
 
 # ------------------------------------------------------------------------------------------ remote
 

@@ -6,6 +6,7 @@ import json
 import os
 import subprocess
 import sys
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -113,8 +114,11 @@ def test_lockstep_episodes_play_as_they_do_one_after_the_other(model: str, plann
         alone = evaluate(transport, "2-halfcheetah", seeds, max_steps=6, progress=False, batch=1)
         together = evaluate(transport, "2-halfcheetah", seeds, max_steps=6, progress=False)
         pairs = evaluate(transport, "2-halfcheetah", seeds, max_steps=6, progress=False, batch=2)
+    before = set(threading.enumerate())
     with LocalTransport(model, planner, workers=2) as transport:  # the agents searched in two threads
         threaded = evaluate(transport, "2-halfcheetah", seeds, max_steps=6, progress=False)
+        assert any(t.name.startswith("comat-search") for t in set(threading.enumerate()) - before)
+    assert not any(t.name.startswith("comat-search") for t in set(threading.enumerate()) - before)  # stopped
     assert (alone["lockstep"], together["lockstep"], pairs["lockstep"]) == (1, 3, 2)
     assert together["episodes"] == alone["episodes"] == pairs["episodes"] == threaded["episodes"]
     assert len({e["return"] for e in alone["episodes"]}) == 3

@@ -237,6 +237,12 @@ class Planner:
         inner = loaded.tokenizer.edges[:, :, 1:-1]  # a value's token is how many inner edges it reaches
         self.inner_edges = torch.as_tensor(inner, dtype=torch.float32, device=self.device)  # (A, C, n_bins - 1)
 
+    def close(self) -> None:
+        """Stop the search threads of ``workers`` > 1 (idempotent); later plans search in the calling thread."""
+        pool, self._pool = self._pool, None
+        if pool is not None:
+            pool.shutdown(wait=True)
+
     @property
     def history_len(self) -> int:
         """T_p: how many of an agent's last steps a plan reads."""
