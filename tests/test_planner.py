@@ -212,6 +212,10 @@ def test_auto_precision_plans_as_the_precision_the_machine_picks(monkeypatch: py
     [
         (lambda a: setattr(a[0], "observation", np.zeros(4)), "agents[0].observation"),
         (lambda a: a[1].observation.__setitem__(0, np.nan), "agents[1].observation"),
+        # float32 arrays of the right shape, as in-process callers pass them (the quick path)
+        (lambda a: setattr(a[1], "observation", np.asarray(a[1].observation, np.float32) * np.float32(np.inf)),
+         "agents[1].observation"),
+        (lambda a: setattr(a[0], "history_rewards", np.full(2, np.inf, np.float32)), "agents[0].history.rewards"),
         (lambda a: setattr(a[0], "history_observations", np.zeros((4, 3))), "agents[0].history"),
         (lambda a: setattr(a[0], "history_rewards", np.zeros(1)), "agents[0].history.rewards"),
         (lambda a: a.pop(), "agents"),

@@ -42,6 +42,12 @@ class CheckedAgents(tuple[AgentState, ...]):
 
 
 def _array(value: object, field: str, shape: tuple[int, ...], dtype: type = np.float32) -> np.ndarray:
+    if isinstance(value, np.ndarray) and value.dtype == dtype and value.shape == shape:
+        # already what the planner takes (in-process callers, every step): only finiteness is left to check,
+        # and a finite float32 lies within float32's range
+        if value.dtype.kind == "f" and not np.isfinite(value).all():
+            raise InvalidRequest(f"{field}: values must be finite (got NaN or infinity)", field)
+        return value
     wide = np.float64 if dtype is np.float32 else dtype  # read JSON's doubles whole, then check the range
     try:
         arr: np.ndarray = np.asarray(value, dtype=wide)
