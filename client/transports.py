@@ -9,6 +9,7 @@ server derives the same per-step seeds, so every transport plans the same action
 
 from __future__ import annotations
 
+import os
 import queue
 import threading
 import time
@@ -100,15 +101,27 @@ class Transport(ABC):
 # ------------------------------------------------------------------------------------------ in-process
 
 
+def default_workers(mode: str) -> int:
+    """Search threads of in-process planning when none are asked for: one for greedy plans (a prefix pass and a
+    few tokens, which threads only hand back and forth: slower both ways in ``bench/batched_eval.py``), else as
+    many as ``comat-serve``'s default, 2, on a machine with 2 cores or more (8 lockstep episodes of beam search:
+    18.0 s against 28.9 s with one worker, ``docs/evaluation.md``)."""
+    if mode == "greedy":
+        return 1
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return min(2, cores)
+
+
 class LocalTransport(Transport):
     """The model loaded from the local registry and planned in this process (``comat-eval --local``); ``model``
     may also be the directory of a trained BC-MLP baseline (``comat train --method bc-mlp``). ``workers`` > 1
-    searches a step's agents in that many threads (``Planner(workers=...)``); the plans do not change."""
+    searches a step's agents in that many threads (``Planner(workers=...)``); the plans do not change. None
+    (the default): :func:`default_workers` of the resolved planner mode."""
 
     name = "local"
 
     def __init__(self, model: str, planner: Mapping[str, Any] | None = None, registry: Any = None,
-                 device: str = "cpu", workers: int = 1) -> None:
+                 device: str = "cpu", workers: int | None = None) -> None:
         super().__init__(model, planner)
         from comat_core.bundled import BUNDLED_NAME, publish_bundled
         from comat_core.model.bc_mlp import BCPolicy, is_bc_mlp
@@ -130,7 +143,8 @@ class LocalTransport(Transport):
         version = registry.resolve(model)
         loaded = registry.load(version.ref, device=device)
         self.config = planner_config(self.planner, loaded)  # the same resolution of overrides as the server's
-        self.planner_impl = Planner(loaded, device=device, workers=workers)
+        self.planner_impl = Planner(loaded, device=device,
+                                    workers=default_workers(self.config.mode) if workers is None else workers)
         cfg = loaded.config
         self.info = ModelInfo(version.name, version.version, cfg.n_agents, cfg.context_len, cfg.horizon,
                               loaded.env_spec.discrete)
@@ -437,7 +451,8 @@ class DecentralTransport(Transport):
 
 
 def open_transport(kind: str, model: str, planner: Mapping[str, Any] | None = None, *, url: str = "",
-                   target: str = "", timeout: float = 60.0, device: str = "cpu", workers: int = 1) -> Transport:
+                   target: str = "", timeout: float = 60.0, device: str = "cpu", workers: int | None = None,
+                   ) -> Transport:
     """Build the transport ``kind`` (one of :data:`TRANSPORTS`) for ``model``.
 
     ``url`` is the REST base URL (needed by ``rest`` and ``grpc-unary``; optional for ``grpc``, where it only

@@ -58,8 +58,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     run = p.add_argument_group("how to run")
     run.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N (training and in-process planning)")
     run.add_argument("--threads", type=int, default=1, help="torch CPU threads (0: torch's default)")
-    run.add_argument("--workers", type=int, default=1, help="in-process evaluation: threads that search a step's "
-                     "agents in parallel (comat-eval --workers; the returns do not change)")
+    run.add_argument("--workers", type=int, default=None, help="in-process evaluation: threads that search a "
+                     "step's agents in parallel (comat-eval --workers, the same default; the returns do not change)")
     run.add_argument("--transport", choices=("local", "rest", "grpc", "grpc-unary"), default="local",
                      help="evaluate in-process (default) or through a running comat-serve")
     run.add_argument("--url", default="", help="REST base URL of the server")
@@ -102,7 +102,7 @@ def run_experiment(args: argparse.Namespace) -> int:
     from comat_core.errors import ComatError
     from comat_lab.experiment import Experiment, Options, grid
 
-    if args.workers < 1:
+    if args.workers is not None and args.workers < 1:
         raise ComatError(f"--workers: must be at least 1, got {args.workers}")
     console = Console(stderr=True)
     scale = build_scale(args)

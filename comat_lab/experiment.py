@@ -175,8 +175,8 @@ class Options:
     url: str = ""
     target: str = ""
     device: str = "cpu"
-    workers: int = 1
-    """In-process evaluation: search threads of the planner (``comat-eval --workers``)."""
+    workers: int | None = None
+    """In-process evaluation: search threads of the planner (``comat-eval --workers``; None: its default)."""
     progress: bool = True
     log: Callable[[str], None] = print
 

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from client.evaluate import evaluate, latency_summary, main, summary_line
-from client.transports import LocalTransport, open_transport, resolve_remote
+from client.transports import LocalTransport, default_workers, open_transport, resolve_remote
 from comat_core.config import ModelConfig, TrainConfig
 from comat_core.errors import ComatError, InvalidRequest, ModelNotFound
 from comat_core.planning.planner import Planner, PlannerConfig
@@ -122,6 +122,17 @@ def test_lockstep_episodes_play_as_they_do_one_after_the_other(model: str, plann
     assert (alone["lockstep"], together["lockstep"], pairs["lockstep"]) == (1, 3, 2)
     assert together["episodes"] == alone["episodes"] == pairs["episodes"] == threaded["episodes"]
     assert len({e["return"] for e in alone["episodes"]}) == 3
+
+
+def test_local_planning_picks_its_search_threads_by_mode(model: str) -> None:
+    """Greedy plans search in the calling thread, beam searches in 2 threads where there are 2 cores."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    assert default_workers("greedy") == 1 and default_workers("beam") == min(2, cores)
+    for planner, want in (({"mode": "greedy"}, 1), (PLANNER, min(2, cores)), ({**PLANNER, "mode": "greedy"}, 1)):
+        with LocalTransport(model, planner) as transport:
+            assert transport.planner_impl.workers == want
+    with LocalTransport(model, {"mode": "greedy"}, workers=3) as transport:
+        assert transport.planner_impl.workers == 3
 
 
 def test_step_t_is_planned_with_step_seed_of_the_episode(model: str) -> None:
