@@ -67,11 +67,12 @@ class Args:
     hidden: int = 128
     actor: str = "mlp"
     """'mlp': two hidden layers on the current observation; 'gru': a layer, a GRU cell carried through the
-    battle, and a layer (JaxMARL's recurrent SMAX actor), so an agent can act on what it saw earlier."""
+    battle, a hidden layer and the output (JaxMARL's recurrent SMAX actor), so an agent can act on what it saw
+    earlier."""
     critic: str = "mlp"
     """'mlp': two hidden layers on the world state, one value for the team; 'gru': JaxMARL's MAPPO critic, a
-    layer, a GRU cell carried through the battle and a layer on the world state with each agent's one-hot id,
-    a value per agent."""
+    layer, a GRU cell carried through the battle, a hidden layer and the output, on the world state with each
+    agent's one-hot id, a value per agent."""
     optimizers: str = "shared"
     """'shared': one Adam and one gradient-norm clip over the actor's and the critic's gradients together;
     'separate': each network its own Adam and its own clip, as JaxMARL's MAPPO trains them."""
@@ -550,10 +551,11 @@ _HELP = {
     "ent_coef": "entropy bonus",
     "max_grad_norm": "gradient norm clip",
     "hidden": "width of the actor's and the critic's two hidden layers (and of the GRU's state)",
-    "actor": "mlp (two layers on the current observation) or gru (a layer, a GRU cell carried through the "
-             "battle, a layer: JaxMARL's recurrent SMAX actor)",
-    "critic": "mlp (two layers on the world state, one value for the team) or gru (JaxMARL's MAPPO critic: the "
-              "world state with each agent's one-hot id through a layer, a GRU cell and a layer, a value per agent)",
+    "actor": "mlp (two hidden layers on the current observation) or gru (a layer, a GRU cell carried through "
+             "the battle, a hidden layer and the output: JaxMARL's recurrent SMAX actor)",
+    "critic": "mlp (two hidden layers on the world state, one value for the team) or gru (JaxMARL's MAPPO "
+              "critic: the world state with each agent's one-hot id through a layer, a GRU cell, a hidden layer "
+              "and the output, a value per agent)",
     "optimizers": "shared (one Adam and one gradient-norm clip for actor and critic together) or separate (one "
                   "each, as JaxMARL's MAPPO)",
     "checkpoint_every": "updates between checkpoints, snapshots and learning-curve lines",
