@@ -222,8 +222,14 @@ class TrainConfig(_DictMixin):
     """'auto': bf16 autocast on a GPU or a CPU with bf16 hardware (AMX, AVX-512 BF16), fp32 elsewhere."""
     device: str = "cpu"
     num_workers: int = 0
+    value_target: Literal["sum", "discounted"] = "sum"
+    """What the value column (the last token of a step) holds. 'sum': the paper's reward-to-go, every remaining
+    reward from r_t on, R_t = sum_{k>=0} discount^k r_{t+k}; 'discounted': the Trajectory Transformer's value,
+    V_t = sum_{k>=1} discount^(k-1) r_{t+k}, r_t excluded (``comat train --value discounted`` takes discount 0.99
+    unless ``--rtg-discount`` is given). With the plain sum on a task whose observations hold no clock, the time
+    left explains nearly all of the column and its bins are many steps' reward wide (``docs/training.md``)."""
     rtg_discount: float = 1.0
-    """Discount of the reward-to-go column; the paper uses the plain sum (1.0)."""
+    """Discount of the value column; the paper's plain sum is 1.0, the Trajectory Transformer's value 0.99."""
     action_weight: float = 1.0
     reward_weight: float = 1.0
     value_weight: float = 1.0
@@ -262,6 +268,8 @@ class TrainConfig(_DictMixin):
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if not 0.0 < self.rtg_discount <= 1.0:
             raise ValueError(f"rtg_discount must be in (0, 1], got {self.rtg_discount}")
+        if self.value_target not in ("sum", "discounted"):
+            raise ValueError(f"value_target must be 'sum' or 'discounted', got {self.value_target!r}")
 
 
 def _check_fraction(name: str, value: float, closed: bool = True) -> None:

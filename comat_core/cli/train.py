@@ -8,7 +8,7 @@ import json
 import os
 import sys
 from pathlib import Path
-from typing import Any, get_args
+from typing import Any, Literal, get_args, get_origin, get_type_hints
 
 from comat_core.config import ModelConfig, TrainConfig
 from comat_core.training.recipes import RECIPES
@@ -31,14 +31,21 @@ TRAIN_HELP: dict[str, str] = {
     "val_fraction": "fraction of episodes held out for validation",
     "precision": "auto (bf16 where the GPU or CPU has bf16 hardware, else fp32), fp32 or bf16 (autocast)",
     "device": "cpu, cuda or cuda:N",
-    "rtg_discount": "discount of the reward-to-go column (1.0 = the paper's plain sum)",
+    "rtg_discount": "discount of the value column (1.0 = the paper's plain sum; --value discounted: 0.99 unless "
+    "given)",
+    "value_target": "the value column: sum (the paper's reward-to-go, r_t included) or discounted (the Trajectory "
+    "Transformer's value, r_t excluded, discount 0.99): a value the beam search can rank actions with",
 }
+FLAG_ALIASES: dict[str, str] = {"value_target": "--value"}
+DISCOUNTED_VALUE_DISCOUNT = 0.99
+"""--value discounted's discount where --rtg-discount is not given (the Trajectory Transformer's)."""
 
 
 def _add_dataclass_flags(
     group: argparse._ArgumentGroup, cls: type[Any], helps: dict[str, str], only: list[str] | None
 ) -> None:
     defaults = cls(n_agents=1, obs_dim=1, act_dim=1) if cls is ModelConfig else cls()
+    hints = get_type_hints(cls)
     for f in dataclasses.fields(cls):
         if only is not None and f.name not in only:
             continue
@@ -46,9 +53,10 @@ def _add_dataclass_flags(
             continue
         default = getattr(defaults, f.name)
         kind = type(default)
-        choices = get_args(f.type) if "Literal" in str(f.type) else None
+        choices = get_args(hints[f.name]) if get_origin(hints[f.name]) is Literal else None
+        names = [f"--{f.name.replace('_', '-')}"] + ([FLAG_ALIASES[f.name]] if f.name in FLAG_ALIASES else [])
         group.add_argument(
-            f"--{f.name.replace('_', '-')}",
+            *names,
             type=kind,
             default=argparse.SUPPRESS,  # unset flags take the preset's value, else the config's default
             choices=choices or None,
@@ -105,7 +113,10 @@ def run(args: argparse.Namespace) -> int:
     model_cfg = ModelConfig.for_env(dataset.env_spec(), **{
         **recipe.model, **{k: getattr(args, k) for k in MODEL_FLAGS if hasattr(args, k)}})
     train_fields = {f.name for f in dataclasses.fields(TrainConfig)} - {"betas"}
-    train_cfg = TrainConfig(**{**recipe.train, **{k: getattr(args, k) for k in train_fields if hasattr(args, k)}})
+    given = {**recipe.train, **{k: getattr(args, k) for k in train_fields if hasattr(args, k)}}
+    if given.get("value_target") == "discounted" and "rtg_discount" not in given:
+        given["rtg_discount"] = DISCOUNTED_VALUE_DISCOUNT
+    train_cfg = TrainConfig(**given)
     result = train(dataset, model_cfg, train_cfg, args.out, progress=not args.no_progress, resume=not args.no_resume)
     if int(os.environ.get("RANK", "0")) != 0:
         return 0

@@ -175,6 +175,21 @@ class MultiAgentDataset:
         csum = np.concatenate([[0.0], np.cumsum(self.rewards, dtype=np.float64)])
         return csum[ends] - csum[starts]
 
+    def values(self, target: str = "sum", discount: float = 1.0) -> np.ndarray:
+        """The value column a model is trained on, float32 (N,): ``target`` 'sum' is :meth:`reward_to_go`
+        (r_t included); 'discounted' the Trajectory Transformer's V_t = sum_{k>=1} discount^(k-1) r_{t+k}, the
+        same sum from the next step on (0 at an episode's last step)."""
+        rtg = self.reward_to_go(discount)
+        if target == "sum":
+            return rtg
+        if target != "discounted":
+            raise ValueError(f"value target must be 'sum' or 'discounted', got {target!r}")
+        out = np.zeros_like(rtg)
+        out[:-1] = rtg[1:]
+        _, ends = self.episode_bounds()
+        out[ends - 1] = 0.0  # nothing follows an episode's last step
+        return out
+
     def reward_to_go(self, discount: float = 1.0) -> np.ndarray:
         """R_t = sum_{t' >= t} discount^(t'-t) r_t' within each episode, float32 (N,)."""
         rtg = np.zeros(self.n_steps, dtype=np.float64)

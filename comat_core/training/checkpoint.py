@@ -14,7 +14,7 @@ from comat_core.artifact import write_atomic
 from comat_core.config import ModelConfig, TrainConfig
 from comat_core.errors import ArtifactError
 
-_RESUMABLE_KEYS = ("batch_size", "seed", "rtg_discount", "val_fraction", "ema_decay")
+_RESUMABLE_KEYS = ("batch_size", "seed", "rtg_discount", "value_target", "val_fraction", "ema_decay")
 
 
 def save_checkpoint(

@@ -54,7 +54,7 @@ def split_episodes(n_episodes: int, val_fraction: float, seed: int) -> tuple[np.
 
 def prepare(dataset: MultiAgentDataset, config: ModelConfig, train: TrainConfig) -> Prepared:
     """Fit the tokenizer on the training episodes, tokenize everything and index the windows of both splits."""
-    rtg = dataset.reward_to_go(train.rtg_discount)
+    rtg = dataset.values(train.value_target, train.rtg_discount)
     columns = dataset_columns(dataset.observations, dataset.actions, dataset.rewards, rtg)
     starts, ends = dataset.episode_bounds()
     train_ep, val_ep = split_episodes(len(starts), train.val_fraction, train.seed)
