@@ -42,6 +42,7 @@ from client.transports import TRANSPORTS, Transport, open_transport
 from comat_core.envs.base import MultiAgentEnv
 from comat_core.episode import AgentState, Decision, EpisodeResult, StepHook, play_episodes, step_seed
 from comat_core.errors import ComatError
+from comat_core.planning.settings import add_planner_flags, planner_flags
 
 
 class FrameRecorder:
@@ -295,15 +296,7 @@ def build_parser() -> argparse.ArgumentParser:
     net.add_argument("--host", default="127.0.0.1", help="host for --port-file")
     net.add_argument("--timeout", type=float, default=60.0, help="seconds per plan call, and to wait for --port-file")
     plan = p.add_argument_group("planner overrides (unset: the planner's defaults)")
-    plan.add_argument("--beam-width", type=int, help="beams kept per agent")
-    plan.add_argument("--horizon", type=int, help="T_h: future steps searched (at most the model's)")
-    plan.add_argument("--n-expand", type=int, help="samples per beam and step")
-    plan.add_argument("--cdf-act", type=float, help="probability mass kept when sampling actions")
-    plan.add_argument("--mode", choices=("beam", "greedy", "naive"), help="greedy = COMAT-BC (no search)")
-    plan.add_argument("--precision", choices=("auto", "fp32", "bf16"),
-                      help="fp32 (default); auto: bf16 where the CPU has AMX or AVX-512 BF16 (or on a GPU), else fp32")
-    plan.add_argument("--decoding", choices=("expectation", "bin"),
-                      help="continuous actions: the expectation over their bins (default) or a bin centre")
+    add_planner_flags(plan)
     plan.add_argument("--seed", type=int, default=0, help="planner seed: episode seed s plans step t with "
                       "step_seed(step_seed(SEED, s), t)")
     out = p.add_argument_group("output")
@@ -325,8 +318,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def planner_overrides(args: argparse.Namespace) -> dict[str, Any]:
     """The planner overrides given on the command line (unset ones are left to the planner)."""
-    keys = ("beam_width", "horizon", "n_expand", "cdf_act", "mode", "precision", "decoding")
-    return {k: getattr(args, k) for k in keys if getattr(args, k) is not None}
+    return planner_flags(args)
 
 
 def resolve_endpoints(args: argparse.Namespace) -> None:

@@ -532,18 +532,30 @@ def test_generated_code_is_reproducible(tmp_path: Path) -> None:
         assert (tmp_path / name).read_bytes() == (REPO / "comat_wire" / "grpc" / "_gen" / name).read_bytes(), name
 
 
-def test_every_planner_override_is_named_alike_everywhere() -> None:
-    """PlannerConfig's fields are the overrides of REST's PlannerIn, the proto's PlannerOverrides, the wire
-    package's list and the planning service's type table: a field added in one place and not the others fails."""
+def test_every_planner_setting_is_the_table_s_everywhere() -> None:
+    """The settings table is PlannerConfig's fields (and defaults), REST's PlannerIn, the proto's
+    PlannerOverrides (type and the allowed values its comment states) and the wire package's list: a setting added
+    or a bound changed in one place and not the others fails."""
     import dataclasses
+    import re
 
-    from comat_core.planning.planner import PlannerConfig
-    from comat_core.planning.service import _FIELD_TYPES
+    from comat_core.planning.settings import SETTINGS, PlannerConfig
     from comat_wire.grpc.messages import PLANNER_FIELDS
     from service.rest.schemas import PlannerIn
 
-    names = {f.name for f in dataclasses.fields(PlannerConfig)}
-    assert set(PLANNER_FIELDS) == names
-    assert set(PlannerIn.model_fields) == names
-    assert {f.name for f in pb.PlannerOverrides.DESCRIPTOR.fields} == names
-    assert set(_FIELD_TYPES) == names
+    names = [s.name for s in SETTINGS]
+    assert [f.name for f in dataclasses.fields(PlannerConfig)] == names
+    assert [f.default for f in dataclasses.fields(PlannerConfig)] == [s.default for s in SETTINGS]
+    assert set(PLANNER_FIELDS) == set(names)
+    assert list(PlannerIn.model_fields) == names
+    proto = (REPO / "proto" / "comat" / "v1" / "planner.proto").read_text()
+    body = proto[proto.index("message PlannerOverrides {"):]
+    body = body[: body.index("\n}")]
+    wire_types = {"int32": int, "int64": int, "double": float, "string": str, "bool": bool}
+    found = re.findall(r"((?:\s*//[^\n]*\n)+)\s*optional (\w+) (\w+) = \d+;", body)
+    assert sorted(name for _, _, name in found) == sorted(names)
+    by_name = {s.name: s for s in SETTINGS}
+    for comment, kind, name in found:
+        text = " ".join(line.strip().lstrip("/").strip() for line in comment.strip().splitlines())
+        assert text.endswith(f"Allowed: {by_name[name].describe()}"), (name, text)
+        assert wire_types[kind] is by_name[name].type, name

@@ -44,7 +44,7 @@ def test_beam_of_one_with_top1_is_greedy(discrete: bool) -> None:
     planner = make_planner(3, discrete)
     requests = [make_agents(planner, 2, seed=3)]
     greedy = plan_results(planner.plan(requests, PlannerConfig(mode="greedy", decoding="bin")))[0]
-    narrow = PlannerConfig(beam_width=1, n_expand=1, cdf_act=1e-6, horizon=2, seed=0, decoding="bin")
+    narrow = PlannerConfig(beam_width=1, n_expand=1, cdf_act=0.999999, horizon=2, seed=0, decoding="bin")
     np.testing.assert_array_equal(plan_results(planner.plan(requests, narrow))[0], greedy)
 
 

@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from comat_core.artifact import LoadedModel
-from comat_core.config import ModelConfig, _DictMixin
+from comat_core.config import ModelConfig
 from comat_core.episode import AgentState
 from comat_core.errors import InvalidRequest
 from comat_core.hardware import resolve_precision
@@ -32,6 +32,7 @@ from comat_core.model import COMAT, ContextKV, KVCache
 from comat_core.planning import kernels
 from comat_core.planning.request import encode_rows
 from comat_core.planning.sampling import expectation, sample
+from comat_core.planning.settings import PlannerConfig, ValueSpec
 from comat_core.planning.steppers import (
     MIN_ROWS,
     CachedStepper,
@@ -45,8 +46,6 @@ from comat_wire.agents import Message, message_shape
 log = logging.getLogger(__name__)
 _warned_fallback = threading.Event()
 
-Mode = Literal["beam", "greedy", "naive"]
-Decoding = Literal["expectation", "bin"]
 
 def next_history(state: AgentState, action: Any, context_len: int) -> AgentState:
     """``state``'s history one step on: its last ``context_len`` steps with this step (observation, ``action``,
@@ -96,48 +95,6 @@ def _planned_rows(n_requests: int, n_agents: int, only: Sequence[Sequence[int] |
     return out
 
 
-@dataclass(frozen=True)
-class PlannerConfig(_DictMixin):
-    """Every knob of the search. Defaults are COMAT's (beam 64, horizon 3, n_expand 2, cdf 0.6)."""
-
-    beam_width: int = 64
-    horizon: int = 3
-    """T_h: future steps searched after the current one (at most the model's horizon)."""
-    n_expand: int = 2
-    cdf_act: float = 0.6
-    discount: float = 1.0
-    mode: Mode = "beam"
-    """'beam' (cached search), 'greedy' (COMAT-BC: no search) or 'naive' (full recomputation, reference)."""
-    precision: Literal["auto", "fp32", "bf16"] = "fp32"
-    """'auto': bf16 on a GPU or a CPU with AMX / AVX-512 BF16, fp32 elsewhere (:mod:`comat_core.hardware`).
-    The default stays fp32: on an AMX CPU, bf16 plans of the CPU recipe's 2-halfcheetah model flipped the cheetah
-    in 1 of 4 full episodes (greedy and beam) where fp32 kept all four upright (``docs/planner.md``)."""
-    decoding: Decoding = "expectation"
-    """How a continuous action token becomes the value the agent acts with. 'expectation': each action
-    dimension is the expected value of its predicted distribution over the bins (given the earlier dimensions
-    of the chosen plan), and greedy mode conditions each next dimension on the bin of that value; 'bin': the
-    chosen token's bin centre (greedy: the argmax token). Discrete actions are always the chosen token."""
-    seed: int | None = None
-    """Fixed seed: reproducible plans; None: plans vary."""
-    return_trajectory: bool = False
-
-    def __post_init__(self) -> None:
-        if self.beam_width < 1 or self.n_expand < 1:
-            raise ValueError(f"beam_width and n_expand must be >= 1, got {self.beam_width}, {self.n_expand}")
-        if self.horizon < 0:
-            raise ValueError(f"horizon must be >= 0, got {self.horizon}")
-        if not 0.0 < self.cdf_act <= 1.0:
-            raise ValueError(f"cdf_act must be in (0, 1], got {self.cdf_act}")
-        if not 0.0 < self.discount <= 1.0:
-            raise ValueError(f"discount must be in (0, 1], got {self.discount}")
-        if self.mode not in ("beam", "greedy", "naive"):
-            raise ValueError(f"mode must be 'beam', 'greedy' or 'naive', got {self.mode!r}")
-        if self.precision not in ("auto", "fp32", "bf16"):
-            raise ValueError(f"precision must be 'auto', 'fp32' or 'bf16', got {self.precision!r}")
-        if self.decoding not in ("expectation", "bin"):
-            raise ValueError(f"decoding must be 'expectation' or 'bin', got {self.decoding!r}")
-
-
 @dataclass
 class AgentPlan:
     """One agent's answer: the action (continuous vector or discrete index) and its predicted return."""
@@ -168,7 +125,7 @@ def plan_bytes(model: ModelConfig, config: PlannerConfig, n_agents: int, n_plann
     t0 = model.context_len * c + model.obs_dim  # the prefix: T_p history steps and the current observation
     greedy = config.mode == "greedy"
     width, expand = (1, 1) if greedy else (config.beam_width, config.n_expand)
-    n_steps = 1 if greedy else config.horizon + 1
+    n_steps = 1 if greedy else (model.horizon if config.horizon is None else config.horizon) + 1
     max_new = n_steps * c - model.obs_dim
     cap_p, cap_b = -(-t0 // tile) * tile, -(-max_new // tile) * tile
     # The prefix pass over every agent: its cache, then one layer's scores and activations at a time.
@@ -214,6 +171,8 @@ class Planner:
             if workers > 1 else None
         )
         self.loaded = loaded
+        self.value = ValueSpec.of(loaded.manifest)
+        """What the model's value column holds: the search scores its beams by it."""
         self.device = torch.device(device) if device is not None else next(loaded.model.parameters()).device
         self.model = loaded.model.to(self.device).eval().requires_grad_(False)  # serving never needs gradients
         self._bf16: COMAT | None = None
@@ -285,9 +244,9 @@ class Planner:
         ignored. Each planned agent samples from its own generator derived from (seed, agent), so its plan does
         not depend on what else shares the batch: planning agent i alone gives the joint plan's action for i.
         """
-        config = config or PlannerConfig()
+        config = (config or PlannerConfig()).for_model(self.model.config, self.value)
         t0 = time.perf_counter()
-        rows = encode_rows(self.loaded, requests, 0 if config.mode == "greedy" else config.horizon)
+        rows = encode_rows(self.loaded, requests, config.steps - 1)
         planned = _planned_rows(len(requests), rows.n_agents, only)
         model = self._model(config.precision)
         prefix = rows.prefix.to(self.device)
@@ -298,7 +257,7 @@ class Planner:
         legal = rows.legal.to(self.device) if rows.legal is not None else None
         part = _Part(
             model, (self.centers, self.inner_edges), prefix, agent, step_valid, emb, cache, ctx, legal, config, None,
-            self._workspace if self.native else None,
+            self._workspace if self.native else None, value=self.value,
         )
         if len(planned) < prefix.shape[0]:
             part = part.select(torch.as_tensor(planned, device=self.device))
@@ -307,7 +266,7 @@ class Planner:
         t1 = time.perf_counter()
         actions, values, returns, traj = self._search(part)
         t2 = time.perf_counter()
-        plans = self._package(actions, values if config.decoding == "expectation" else None, returns, traj,
+        plans = self._package(actions, values, returns, traj,
                               part.agent, [p // rows.n_agents for p in planned], len(requests))
         timings = {"prepare_s": t1 - t0, "search_s": t2 - t1, "total_s": time.perf_counter() - t0}
         return [JointPlan(agents=p, timings=timings) for p in plans]
@@ -350,7 +309,7 @@ class Planner:
             raise ValueError(f"seeds: one per request ({len(requests)}), got {len(seeds)}")
         asked = [config.seed if seeds is None else seeds[r] for r in range(len(requests))]
         per_request = [s if s is not None else int(torch.randint(0, 2**62, (1,)).item()) for s in asked]
-        n_draws = (config.horizon + 1) * self.model.config.act_dim
+        n_draws = config.steps * self.model.config.act_dim
         rows = config.beam_width * config.n_expand
         draws = []
         for row in planned:
@@ -463,27 +422,23 @@ class Planner:
     def _package(
         self,
         actions: torch.Tensor,
-        values: torch.Tensor | None,
+        values: torch.Tensor,
         returns: torch.Tensor,
         traj: torch.Tensor | None,
         agent: torch.Tensor,
         request_of: list[int],
         n_requests: int,
     ) -> list[list[AgentPlan]]:
-        cfg = self.model.config
         tok = self.loaded.tokenizer
         act_tokens = actions.cpu().numpy()
-        act_values = values.cpu().numpy() if values is not None else None
+        act_values = values.cpu().numpy()
         out: list[list[AgentPlan]] = [[] for _ in range(n_requests)]
         for g in range(act_tokens.shape[0]):
             a = int(agent[g])
             if tok.discrete:
                 action: Any = int(act_tokens[g, 0])
-            elif act_values is not None:
-                action = act_values[g].astype(np.float32)
             else:
-                cols = np.arange(cfg.obs_dim, cfg.obs_dim + cfg.act_dim)
-                action = tok.centers[a, cols, act_tokens[g]].astype(np.float32)
+                action = act_values[g].astype(np.float32)
             trajectory = self._decode_trajectory(a, traj[g]) if traj is not None else None
             out[request_of[g]].append(AgentPlan(a, action, float(returns[g]), trajectory))
         return out
@@ -502,6 +457,9 @@ class Planner:
             "values": values[:, a + 1].tolist(),
         }
 
+
+PLAIN_SUM = ValueSpec()
+"""The paper's value column: the plain sum of every remaining reward, r_t included."""
 
 _Found = tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]
 """A search's answer per group: first action tokens (G, act_dim), their decoded values (G, act_dim) float,
@@ -528,6 +486,8 @@ class _Part:
     """Where the native stepper takes its buffers (called in the searching thread); None: the torch stepper."""
     stop: Callable[[], bool] | None = None
     """Asked before every token: True ends the search (:class:`SearchStopped`)."""
+    value: ValueSpec = PLAIN_SUM
+    """What the model's value column holds (how the search scores a beam)."""
 
     def select(self, index: torch.Tensor) -> _Part:
         """The part of groups ``index``."""
@@ -539,7 +499,7 @@ class _Part:
             self.model, self.centers, self.prefix[index], self.agent[index], self.step_valid[index],
             self.emb[index], self.cache.select(index), self.ctx.select(index) if self.ctx is not None else None,
             self.legal[index] if self.legal is not None else None, self.config, uniforms, self.workspace,
-            self.stop,
+            self.stop, self.value,
         )
 
     def run(self, index: torch.Tensor | None) -> _Found:
@@ -551,7 +511,7 @@ class _Part:
         part = self if index is None else self.select(index)
         search = _Search(part.model, part.centers, part.prefix, part.agent, part.step_valid, (part.emb, part.cache),
                          part.ctx, part.legal, part.config, part.uniforms,
-                         part.workspace() if part.workspace is not None else None)
+                         part.workspace() if part.workspace is not None else None, part.value)
         search.stop = part.stop
         found = search.run()
         if not pad:
@@ -576,10 +536,14 @@ class _Search:
         config: PlannerConfig,
         uniforms: torch.Tensor | None,
         workspace: Workspace | None = None,
+        value: ValueSpec = PLAIN_SUM,
     ) -> None:
         self.model, self.agent, self.ctx, self.legal = model, agent, ctx, legal
         self.centers, self.inner_edges = centers
         self.config, self.uniforms, self.n_draws = config, uniforms, 0
+        self.value = value
+        assert config.discount is not None, "the planner resolves the discount (PlannerConfig.for_model)"
+        self.discount = config.discount
         self.cfg = model.config
         self.groups, self.t0 = prefix.shape
         greedy = config.mode == "greedy"
@@ -588,7 +552,7 @@ class _Search:
         # what shares its batch.
         self.width = 1 if greedy else config.beam_width
         self.expand_by = 1 if greedy else config.n_expand
-        self.n_steps = 1 if greedy else config.horizon + 1
+        self.n_steps = config.steps
         max_new = self.n_steps * self.cfg.transition_dim - self.cfg.obs_dim
         args = (model, prefix, agent, step_valid, encoded, ctx, self.width * self.expand_by, max_new, self.expand_by)
         self.stepper: CachedStepper | KernelStepper | NaiveStepper
@@ -637,55 +601,89 @@ class _Search:
         return u
 
     def _actions(
-        self, logits: torch.Tensor, rows: int, ctx: ContextKV | None
+        self, logits: torch.Tensor, rows: int, ctx: ContextKV | None, first: bool
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Sample (or argmax) the action tokens; returns (tokens (N, act_dim), their values (N, act_dim), logits
-        after the last one). A value is the expectation over the bins of its dimension's distribution given the
-        earlier tokens (for a discrete action: the token itself)."""
+        """Pick the action tokens; returns (tokens (N, act_dim), the values they are acted at (N, act_dim),
+        logits after the last one).
+
+        Greedy rows take each dimension's expectation over its bins given the earlier tokens and condition the next
+        dimension on that value's bin (``decoding='bin'``: the argmax token, acted at its centre). Sampled rows draw
+        each token (cdf-filtered) and are acted at their bins' centres, what the search scores; with
+        ``act='expectation'`` a sampled row is acted at each dimension's expectation given its earlier tokens
+        instead. In the first step of a beam search with ``act='scored'`` each group's first row is greedy: the
+        search scores the greedy action beside the sampled ones. A discrete action is its token."""
         picked, values = [], []
         continuous = not self.cfg.n_actions
+        greedy_mode = self.config.mode == "greedy"
+        greedy_rows = None  # beam search: the rows decoded greedily among the sampled ones
+        if first and not greedy_mode and self.config.act == "scored":
+            greedy_rows = torch.arange(self.groups * rows, device=logits.device) % rows == 0
         for k in range(self.cfg.act_dim):
             if self.legal is not None:
                 logits = logits.masked_fill(~self.legal.repeat_interleave(rows, dim=0), float("-inf"))
             col = self.cfg.obs_dim + k
-            value = expectation(logits, self._centers(col, rows)) if continuous else None
-            if self.config.mode == "greedy":
-                if value is not None and self.config.decoding == "expectation":
-                    edges = self.inner_edges[self.agent, col].repeat_interleave(rows, dim=0)  # (N, n_bins - 1)
-                    token = (value[:, None] >= edges).sum(dim=-1)  # the bin the acted value falls in
-                else:
-                    token = logits.argmax(dim=-1)
+            centers = self._centers(col, rows) if continuous else None
+            value = expectation(logits, centers) if centers is not None else None
+            if greedy_mode or greedy_rows is not None:
+                best = self._greedy_token(logits, value, col, rows)
+            if greedy_mode:
+                token = best
             else:
                 assert self.uniforms is not None  # drawn for every mode but greedy
                 token = sample(logits, self._draw(rows), self.config.cdf_act)
+                if greedy_rows is not None:
+                    token = torch.where(greedy_rows, best, token)
+            if centers is None or value is None:
+                acted = token.float()
+            elif greedy_mode:
+                acted = value if self.config.decoding == "expectation" else centers.gather(1, token[:, None])[:, 0]
+            elif self.config.act == "expectation" and self.config.decoding == "expectation":
+                acted = value
+            else:
+                acted = centers.gather(1, token[:, None])[:, 0]
+                if greedy_rows is not None and self.config.decoding == "expectation":
+                    acted = torch.where(greedy_rows, value, acted)
             picked.append(token)
-            values.append(value if value is not None else token.float())
+            values.append(acted)
             logits = self._append(token, ctx)
         return torch.stack(picked, dim=1), torch.stack(values, dim=1), logits
+
+    def _greedy_token(self, logits: torch.Tensor, value: torch.Tensor | None, col: int, rows: int) -> torch.Tensor:
+        """COMAT-BC's token: the bin the expected value falls in (``decoding='expectation'``), else the argmax."""
+        if value is not None and self.config.decoding == "expectation":
+            edges = self.inner_edges[self.agent, col].repeat_interleave(rows, dim=0)  # (N, n_bins - 1)
+            return (value[:, None] >= edges).sum(dim=-1)  # the bin the acted value falls in
+        return logits.argmax(dim=-1)
+
+    def _scores(self, rewards: torch.Tensor, value: torch.Tensor, t: int) -> torch.Tensor:
+        """Each row's predicted return after step ``t``: the discounted expected rewards r_0..r_t, then the
+        discounted value at step t, each reward counted once. A 'discounted' value V_t starts at r_{t+1}, so it
+        follows r_t at discount^(t+1); a 'sum' value R_t already holds r_t, so it replaces it, at discount^t."""
+        discounts = self.discount ** torch.arange(t + 2, device=rewards.device, dtype=torch.float32)
+        if self.value.target == "discounted":
+            return (rewards[:, : t + 1] * discounts[: t + 1]).sum(dim=-1) + value * discounts[t + 1]
+        return (rewards[:, :t] * discounts[:t]).sum(dim=-1) + value * discounts[t]
 
     def run(self) -> _Found:
         cfg, w, e = self.cfg, self.width, self.expand_by
         rew_col, val_col = cfg.transition_dim - 2, cfg.transition_dim - 1
-        discounts = self.config.discount ** torch.arange(
-            self.n_steps + 1, device=self.agent.device, dtype=torch.float32
-        )
         logits = self.stepper.first_logits(w * e)  # (G*W*E, V)
-        rewards = torch.zeros(self.groups * w * e, self.n_steps + 1, device=logits.device)
+        rewards = torch.zeros(self.groups * w * e, self.n_steps, device=logits.device)
         history: list[torch.Tensor] = []  # generated tokens per row, reordered with the beams
         ctx = self.ctx  # one per group: the aggregator shares it among the group's consecutive rows
         for t in range(self.n_steps):
-            acts, act_values, logits = self._actions(logits, w * e, ctx)
+            acts, act_values, logits = self._actions(logits, w * e, ctx, first=t == 0)
             if t == 0:
                 first_actions, first_values = acts, act_values
             rewards[:, t] = expectation(logits, self._centers(rew_col, w * e))
             r_token = logits.argmax(dim=-1)
             logits = self._append(r_token, ctx)
-            rewards[:, t + 1] = expectation(logits, self._centers(val_col, w * e))
+            value = expectation(logits, self._centers(val_col, w * e))
             last = t == self.n_steps - 1
-            if not last:  # the reward-to-go placeholder only matters for the next step's observation
+            if not last:  # the value placeholder only matters for the next step's observation
                 logits = self._append(torch.zeros_like(r_token), ctx)
             history.append(torch.cat([acts, r_token[:, None], torch.zeros_like(r_token)[:, None]], dim=1))
-            values = (rewards * discounts).sum(dim=-1).view(self.groups, w * e)
+            values = self._scores(rewards, value, t).view(self.groups, w * e)
             scores, keep = values.topk(w, dim=-1)  # (G, W), best first
             flat = (keep + torch.arange(self.groups, device=keep.device)[:, None] * (w * e)).flatten()
             first_actions, first_values, history = first_actions[flat], first_values[flat], [h[flat] for h in history]

@@ -6,13 +6,22 @@ import torch
 
 
 def filter_cdf(logits: torch.Tensor, threshold: float) -> torch.Tensor:
-    """Drop the least likely tokens whose total probability is below ``1 - threshold`` (the Trajectory
-    Transformer's cdf filtering); the kept tokens cover at least ``threshold`` of the mass. (N, V) -> (N, V)."""
+    """The Trajectory Transformer's cdf filtering: drop the least likely tokens whose probabilities add up to
+    less than ``threshold`` (0.6 keeps the likely tokens that hold the top 40% of the mass or a little more; 0
+    keeps every token); the most likely token is always kept. (N, V) -> (N, V)."""
     probs = logits.float().softmax(dim=-1)
     sorted_probs, order = probs.sort(dim=-1)  # ascending
-    drop_sorted = sorted_probs.cumsum(dim=-1) < (1.0 - threshold)
+    drop_sorted = _dropped(sorted_probs, threshold)
     drop = torch.zeros_like(drop_sorted).scatter(-1, order, drop_sorted)
     return logits.masked_fill(drop, float("-inf"))
+
+
+def _dropped(sorted_probs: torch.Tensor, threshold: float) -> torch.Tensor:
+    """Which of the ascending probabilities (N, V) :func:`filter_cdf` drops: those whose running sum is below
+    ``threshold``, never the last (most likely) one."""
+    drop = sorted_probs.cumsum(dim=-1) < threshold
+    drop[:, -1] = False
+    return drop
 
 
 def sample(logits: torch.Tensor, uniform: torch.Tensor, cdf: float | None = None) -> torch.Tensor:
@@ -27,7 +36,7 @@ def sample(logits: torch.Tensor, uniform: torch.Tensor, cdf: float | None = None
     order = None
     if cdf is not None:
         probs, order = probs.sort(dim=-1)  # ascending
-        probs = probs.masked_fill(probs.cumsum(dim=-1) < (1.0 - cdf), 0.0)
+        probs = probs.masked_fill(_dropped(probs, cdf), 0.0)
     cum = probs.cumsum(dim=-1)
     target = uniform.to(cum.dtype)[:, None] * cum[:, -1:]  # (N, 1)
     # The first token whose cumulative mass exceeds the target; a zero-probability token never is that first one.

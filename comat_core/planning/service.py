@@ -15,26 +15,25 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures
-import dataclasses
 import logging
-import math
 import random
 import threading
 import time
 from collections import deque
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, cast
+from typing import Any
 
 import numpy as np
 
 from comat_core.artifact import LoadedModel
 from comat_core.episode import AgentState
 from comat_core.errors import DeadlineExceeded, InvalidRequest, QueueFull, ServiceClosed
-from comat_core.planning.planner import AgentPlan, Planner, PlannerConfig, SearchStopped, next_history, plan_bytes
+from comat_core.planning.planner import AgentPlan, Planner, SearchStopped, next_history, plan_bytes
 from comat_core.planning.request import CheckedAgents, validate_agents
+from comat_core.planning.settings import SETTING, PlannerConfig, SettingError, ValueSpec, unknown_settings
 from comat_core.registry import ModelVersion, Registry
-from comat_wire.agents import SEED_LIMIT, Message, message_shape
+from comat_wire.agents import Message, message_shape
 
 log = logging.getLogger(__name__)
 
@@ -108,74 +107,35 @@ class BatchReport:
     ok: bool
 
 
-_FIELD_TYPES: dict[str, tuple[type, ...]] = {
-    "beam_width": (int,),
-    "horizon": (int,),
-    "n_expand": (int,),
-    "cdf_act": (int, float),
-    "discount": (int, float),
-    "mode": (str,),
-    "precision": (str,),
-    "decoding": (str,),
-    "seed": (int,),
-    "return_trajectory": (bool,),
-}
-
-
-def _check_override(key: str, value: Any) -> Any:
-    """One override's type and range, alone (the other fields at their defaults); returns it normalised."""
-    types = _FIELD_TYPES[key]
-    if key == "seed" and value is None:
-        return None
-    if (isinstance(value, bool) and bool not in types) or not isinstance(value, types):
-        kinds = " or ".join(t.__name__ for t in types)
-        raise InvalidRequest(f"planner.{key}: expected {kinds}, got {value!r}", f"planner.{key}")
-    if float in types:
-        number = float(cast(float, value))
-        if not math.isfinite(number):
-            raise InvalidRequest(f"planner.{key}: must be finite, got {value!r}", f"planner.{key}")
-        value = number
-    if key == "seed" and not 0 <= value < SEED_LIMIT:
-        raise InvalidRequest(f"planner.seed: must be in [0, 2**62), got {value}", "planner.seed")
-    try:
-        PlannerConfig(**{key: value})
-    except ValueError as exc:
-        raise InvalidRequest(f"planner.{key}: {exc}", f"planner.{key}") from exc
-    return value
-
-
 def planner_config(
     overrides: Mapping[str, Any] | None, loaded: LoadedModel, config: ServiceConfig = ServiceConfig()
 ) -> PlannerConfig:
-    """The :class:`PlannerConfig` a request's overrides ask for, checked against the model and the service.
+    """The :class:`PlannerConfig` a request's overrides ask for, checked against the model and the service, with
+    the model's horizon and discount where none is given.
 
-    Unknown keys and bad values raise :class:`InvalidRequest` with field ``planner.<key>``. Without a
-    ``horizon`` override the default horizon is capped at the model's.
+    Unknown keys and bad values raise :class:`InvalidRequest` with field ``planner.<key>``; each value is checked
+    by its row of the settings table (:mod:`comat_core.planning.settings`) when the config is made.
     """
-    overrides = dict(overrides or {})
-    known = {f.name for f in dataclasses.fields(PlannerConfig)}
-    kwargs: dict[str, Any] = {}
-    for key, value in overrides.items():
-        if key not in known:
-            raise InvalidRequest(
-                f"planner.{key}: unknown planner setting (known: {', '.join(sorted(known))})", f"planner.{key}"
-            )
-        kwargs[key] = _check_override(key, value)
+    kwargs = dict(overrides or {})
+    unknown = unknown_settings(kwargs)
+    if unknown:
+        raise InvalidRequest(f"planner.{unknown[0]}: unknown planner setting (known: {', '.join(sorted(SETTING))})",
+                             f"planner.{unknown[0]}")
+    try:
+        cfg = PlannerConfig(**kwargs)
+    except SettingError as exc:
+        raise InvalidRequest(f"planner.{exc}", f"planner.{exc.setting}") from exc
     model_horizon = loaded.config.horizon
-    if "horizon" not in kwargs:
-        kwargs["horizon"] = min(PlannerConfig.horizon, model_horizon)
-    elif kwargs["horizon"] > model_horizon:
-        raise InvalidRequest(
-            f"planner.horizon: at most the model's horizon {model_horizon}, got {kwargs['horizon']}",
-            "planner.horizon",
-        )
+    if cfg.horizon is not None and cfg.horizon > model_horizon:
+        raise InvalidRequest(f"planner.horizon: at most the model's horizon {model_horizon}, got {cfg.horizon}",
+                             "planner.horizon")
     for key, limit in (("beam_width", config.max_beam_width), ("n_expand", config.max_n_expand)):
-        if kwargs.get(key, 0) > limit:
+        if getattr(cfg, key) > limit and key in kwargs:
             raise InvalidRequest(f"planner.{key}: at most {limit} on this server, got {kwargs[key]}", f"planner.{key}")
-    if kwargs.get("mode") == "naive" and not config.allow_naive:
+    if cfg.mode == "naive" and not config.allow_naive:
         raise InvalidRequest("planner.mode: 'naive' (the full-recomputation reference) is off on this server "
                              "(comat-serve --allow-naive turns it on)", "planner.mode")
-    return PlannerConfig(**kwargs)
+    return cfg.for_model(loaded.config, ValueSpec.of(loaded.manifest))
 
 
 def check_search_size(cfg: PlannerConfig, loaded: LoadedModel, n_agents: int, n_planned: int,

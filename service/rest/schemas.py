@@ -6,10 +6,11 @@ shapes depend on the model and are checked by the planning service (``agents[0].
 
 from __future__ import annotations
 
-from typing import Annotated, Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, FiniteFloat
+from pydantic import AllowInfNan, BaseModel, ConfigDict, Field, FiniteFloat, Strict, create_model
 
+from comat_core.planning.settings import SETTINGS, Setting
 from comat_core.registry.refs import MAX_VERSION, NAME_PATTERN, REF_PATTERN
 
 MAX_VALUES = 4096
@@ -46,28 +47,32 @@ class AgentIn(_Strict):
                                      description="(n_actions,) legal actions (discrete only)")
 
 
-class PlannerIn(_Strict):
-    """Planner overrides; anything left out takes the server's default (the horizon is capped at the model's)."""
-
-    beam_width: int | None = Field(default=None, ge=1, le=1024,
-                                   description="beams kept per agent (the server's --max-beam-width may be lower)")
-    horizon: int | None = Field(default=None, ge=0, le=64, description="future steps searched (at most the model's)")
-    n_expand: int | None = Field(default=None, ge=1, le=64,
-                                 description="samples per beam and step (the server's --max-n-expand may be lower)")
-    cdf_act: FiniteFloat | None = Field(default=None, gt=0, le=1)
-    discount: FiniteFloat | None = Field(default=None, gt=0, le=1)
-    mode: Literal["beam", "greedy", "naive"] | None = None
-    precision: Literal["auto", "fp32", "bf16"] | None = None
-    decoding: Literal["expectation", "bin"] | None = Field(
-        default=None, description="continuous actions as the expectation over their bins (default) or a bin centre"
-    )
-    seed: int | None = Field(default=None, ge=0, lt=2**62,
-                             description="fixed seed: reproducible plans; null: plans vary")
-    return_trajectory: bool | None = None
+class _PlannerOverrides(_Strict):
+    """Planner overrides; anything left out takes the planner's default (the model's own horizon and discount)."""
 
     def overrides(self) -> dict[str, Any]:
         """The fields the request set (null ones left out)."""
         return self.model_dump(exclude_none=True)
+
+
+def _planner_field(s: Setting) -> tuple[Any, Any]:
+    """A planner setting as a strictly typed, optional pydantic field with its bounds and help."""
+    kind: Any = Literal[s.choices] if s.choices else Annotated[s.type, Strict()]
+    if s.type is float:
+        kind = Annotated[float, Strict(), AllowInfNan(False)]
+    bounds: dict[str, Any] = {}
+    if s.low is not None:
+        bounds["gt" if s.low_open else "ge"] = s.low
+    if s.high is not None:
+        bounds["lt" if s.high_open else "le"] = s.high
+    return kind | None, Field(default=None, description=f"{s.help}; {s.describe()}", **bounds)
+
+
+if TYPE_CHECKING:
+    PlannerIn = _PlannerOverrides
+else:  # one field per row of the planner's settings table
+    PlannerIn = create_model("PlannerIn", __base__=_PlannerOverrides, __doc__=_PlannerOverrides.__doc__,
+                             **{s.name: _planner_field(s) for s in SETTINGS})
 
 
 class PlanRequest(_Strict):

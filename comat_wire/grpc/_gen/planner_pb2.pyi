@@ -81,7 +81,7 @@ class History(_message.Message):
     def __init__(self, observations: _Optional[_Iterable[float]] = ..., actions: _Optional[_Iterable[float]] = ..., discrete_actions: _Optional[_Iterable[int]] = ..., rewards: _Optional[_Iterable[float]] = ...) -> None: ...
 
 class PlannerOverrides(_message.Message):
-    __slots__ = ("beam_width", "horizon", "n_expand", "cdf_act", "discount", "mode", "precision", "seed", "return_trajectory", "decoding")
+    __slots__ = ("beam_width", "horizon", "n_expand", "cdf_act", "discount", "mode", "precision", "seed", "return_trajectory", "decoding", "act")
     BEAM_WIDTH_FIELD_NUMBER: _ClassVar[int]
     HORIZON_FIELD_NUMBER: _ClassVar[int]
     N_EXPAND_FIELD_NUMBER: _ClassVar[int]
@@ -92,6 +92,7 @@ class PlannerOverrides(_message.Message):
     SEED_FIELD_NUMBER: _ClassVar[int]
     RETURN_TRAJECTORY_FIELD_NUMBER: _ClassVar[int]
     DECODING_FIELD_NUMBER: _ClassVar[int]
+    ACT_FIELD_NUMBER: _ClassVar[int]
     beam_width: int
     horizon: int
     n_expand: int
@@ -102,7 +103,8 @@ class PlannerOverrides(_message.Message):
     seed: int
     return_trajectory: bool
     decoding: str
-    def __init__(self, beam_width: _Optional[int] = ..., horizon: _Optional[int] = ..., n_expand: _Optional[int] = ..., cdf_act: _Optional[float] = ..., discount: _Optional[float] = ..., mode: _Optional[str] = ..., precision: _Optional[str] = ..., seed: _Optional[int] = ..., return_trajectory: _Optional[bool] = ..., decoding: _Optional[str] = ...) -> None: ...
+    act: str
+    def __init__(self, beam_width: _Optional[int] = ..., horizon: _Optional[int] = ..., n_expand: _Optional[int] = ..., cdf_act: _Optional[float] = ..., discount: _Optional[float] = ..., mode: _Optional[str] = ..., precision: _Optional[str] = ..., seed: _Optional[int] = ..., return_trajectory: _Optional[bool] = ..., decoding: _Optional[str] = ..., act: _Optional[str] = ...) -> None: ...
 
 class PlanResponse(_message.Message):
     __slots__ = ("model", "agents", "timings")
