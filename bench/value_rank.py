@@ -1,0 +1,274 @@
+"""Can the model's value rank what the search compares? Two checks, printed, plotted and written as JSON.
+
+1. **Held-out windows.** Teacher-forced on the validation episodes the model was not trained on (its manifest's
+   split), the expected value token at a window's current step against the true value: the target the model
+   was trained on, and the Trajectory Transformer's V_t (discount 0.99, r_t excluded). Spearman's rank
+   correlation over all windows, and among windows at 100 <= t < 900 only, where the time left cannot stand in
+   for the value; and how much of the trained target's variance the time left alone explains.
+2. **Candidate first actions at real states.** At states of real 2-halfcheetah episodes played greedily by the
+   model, several candidate joint actions (the model's greedy action and perturbations of it) are each scored
+   as the search scores a first step (each agent's predicted reward plus discounted value, summed over the
+   agents; teacher-forced, ``horizon 0``), and each is played from a copy of the MuJoCo state, continued by the
+   behaviour policy's mean actions for ``--rollout`` steps (discounted by the model's discount). Spearman's
+   correlation between scores and those returns, per state; its mean and spread over states.
+
+    python bench/value_rank.py --model runs/hc --dataset data/hc-medium-1000.h5 --plot value_rank.png
+
+A model whose value ranks candidates scores near 1 in both; near 0 the search cannot tell actions apart.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import numpy as np
+import torch
+from scipy.stats import spearmanr
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from comat_core.artifact import LoadedModel, load_artifact  # noqa: E402
+from comat_core.data.build import policy_actor  # noqa: E402
+from comat_core.data.dataset import MultiAgentDataset  # noqa: E402
+from comat_core.envs import make_env  # noqa: E402
+from comat_core.envs.policies import load_shipped_policy  # noqa: E402
+from comat_core.episode import AgentState  # noqa: E402
+from comat_core.hardware import describe  # noqa: E402
+from comat_core.planning.planner import Planner, PlannerConfig  # noqa: E402
+from comat_core.planning.sampling import expectation  # noqa: E402
+from comat_core.planning.settings import ValueSpec  # noqa: E402
+from comat_core.tokenizer import dataset_columns  # noqa: E402
+from comat_core.training.train import split_episodes  # noqa: E402
+
+
+def expected_columns(loaded: LoadedModel, tokens: torch.Tensor, valid: torch.Tensor, t_col: int) -> torch.Tensor:
+    """Teacher-forced expectation of column ``t_col`` at each window's current step, (B, A)."""
+    cfg = loaded.config
+    logits, _ = loaded.model(tokens, valid)
+    pos = cfg.context_len * cfg.transition_dim + t_col  # the token's position; logits at pos - 1 predict it
+    centers = np.zeros((cfg.n_agents, cfg.vocab_size))
+    centers[:, : loaded.tokenizer.n_bins] = loaded.tokenizer.centers[:, t_col]
+    c = torch.as_tensor(centers, dtype=torch.float32)
+    b = tokens.shape[0]
+    out = [expectation(logits[:, i, pos - 1], c[i].expand(b, -1)) for i in range(cfg.n_agents)]
+    return torch.stack(out, dim=1)
+
+
+def windows(loaded: LoadedModel, columns: np.ndarray, ends_at: np.ndarray, t_index: np.ndarray, start_of: np.ndarray
+            ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Tokenized windows (B, A, L) with their step validity (B, S), current step at ``t_index``; the future steps
+    repeat the current one (causality: nothing before the current step's value token reads them)."""
+    cfg = loaded.config
+    offsets = np.arange(-cfg.context_len, cfg.horizon + 1)
+    steps = t_index[:, None] + offsets
+    valid = (steps >= start_of[:, None]) & (steps < ends_at[:, None])
+    steps = np.clip(steps, start_of[:, None], t_index[:, None])
+    tok = loaded.tokenizer.encode(columns[steps])  # (B, S, A, C)
+    tok = np.where(valid[:, :, None, None], tok, 0)
+    b, s, a, c = tok.shape
+    tokens = torch.as_tensor(tok.transpose(0, 2, 1, 3).reshape(b, a, s * c), dtype=torch.long)
+    valid[:, cfg.context_len:] = True
+    return tokens, torch.as_tensor(valid)
+
+
+@torch.inference_mode()
+def held_out(loaded: LoadedModel, data: MultiAgentDataset, n: int, seed: int) -> dict[str, Any]:
+    value = ValueSpec.of(loaded.manifest)
+    train = loaded.manifest.get("train_config") or {}
+    starts, ends = data.episode_bounds()
+    _, val_ep = split_episodes(len(starts), float(train.get("val_fraction", 0.1)), int(train.get("seed", 0)))
+    if len(val_ep) == 0:
+        val_ep = np.arange(len(starts))[-max(1, len(starts) // 10):]
+    own = data.values(value.target, value.discount)
+    tt = data.values("discounted", 0.99)
+    columns = dataset_columns(data.observations, data.actions, data.rewards, own)
+    rng = np.random.default_rng(seed)
+    ep = rng.choice(val_ep, n)
+    t_index = starts[ep] + (rng.random(n) * (ends[ep] - starts[ep])).astype(np.int64)
+    preds = []
+    for chunk in np.array_split(np.arange(n), max(1, n // 256)):
+        tokens, valid = windows(loaded, columns, ends[ep[chunk]], t_index[chunk], starts[ep[chunk]])
+        preds.append(expected_columns(loaded, tokens, valid, loaded.config.transition_dim - 1).mean(dim=1).numpy())
+    pred = np.concatenate(preds)
+    t_in = t_index - starts[ep]
+    mid = (t_in >= 100) & (t_in < 900)
+    left = (ends[ep] - t_index).astype(np.float64)
+    fit = np.polyfit(left, own[t_index], 1)
+    resid = own[t_index] - np.polyval(fit, left)
+    return {
+        "windows": int(n), "value_target": value.target, "discount": value.discount,
+        "spearman_trained_target": float(spearmanr(pred, own[t_index]).statistic),
+        "spearman_trained_target_t100_900": float(spearmanr(pred[mid], own[t_index][mid]).statistic),
+        "spearman_tt_value": float(spearmanr(pred, tt[t_index]).statistic),
+        "spearman_tt_value_t100_900": float(spearmanr(pred[mid], tt[t_index][mid]).statistic),
+        "time_left_explains": float(1.0 - resid.var() / max(own[t_index].var(), 1e-12)),
+        "predicted": pred.tolist()[:2000], "true": own[t_index].tolist()[:2000],
+    }
+
+
+def history_tokens(loaded: LoadedModel, states: list[AgentState], actions: np.ndarray) -> tuple[torch.Tensor,
+                                                                                                  torch.Tensor]:
+    """One window per candidate: each agent's history, its current observation and the candidate's action
+    (reward and value columns 0: only their predictions are read), (K, A, L) and (K, S)."""
+    cfg = loaded.config
+    k = actions.shape[0]
+    a, c, tp = cfg.n_agents, cfg.transition_dim, cfg.context_len
+    cols = np.zeros((k, cfg.window_steps, a, c))
+    valid = np.ones((k, cfg.window_steps), bool)
+    for i, st in enumerate(states):
+        h = len(st.history_rewards)
+        hist = np.concatenate([np.asarray(st.history_observations).reshape(h, -1),
+                               np.asarray(st.history_actions).reshape(h, -1),
+                               np.asarray(st.history_rewards).reshape(h, 1), np.zeros((h, 1))], axis=1)
+        cols[:, tp - h: tp, i] = hist
+        valid[:, : tp - h] = False
+        cols[:, tp:, i, : cfg.obs_dim] = st.observation
+        cols[:, tp:, i, cfg.obs_dim: cfg.obs_dim + cfg.act_dim] = actions[:, None, i]
+    tok = loaded.tokenizer.encode(cols)
+    tok = np.where(valid[:, :, None, None], tok, 0)
+    tokens = torch.as_tensor(tok.transpose(0, 2, 1, 3).reshape(k, a, -1), dtype=torch.long)
+    return tokens, torch.as_tensor(valid)
+
+
+@torch.inference_mode()
+def first_step_scores(loaded: LoadedModel, states: list[AgentState], actions: np.ndarray) -> np.ndarray:
+    """The search's first-step score of each candidate joint action (K,): per agent, the expected reward after the
+    action, then the expected value after the argmax reward token, combined as the planner does; summed."""
+    cfg = loaded.config
+    value = ValueSpec.of(loaded.manifest)
+    tokens, valid = history_tokens(loaded, states, actions)
+    rew_col, val_col = cfg.transition_dim - 2, cfg.transition_dim - 1
+    logits, _ = loaded.model(tokens, valid)
+    pos_r = cfg.context_len * cfg.transition_dim + rew_col
+    tokens[:, :, pos_r] = logits[:, :, pos_r - 1].argmax(dim=-1)  # the search's reward token
+    reward = expected_columns(loaded, tokens, valid, rew_col)
+    v = expected_columns(loaded, tokens, valid, val_col)
+    score = reward + value.discount * v if value.target == "discounted" else v
+    return score.sum(dim=1).numpy()
+
+
+def candidates_at_states(loaded: LoadedModel, seeds: list[int], n_states: int, n_candidates: int, rollout: int,
+                         noise: float, policy_name: str) -> dict[str, Any]:
+    planner = Planner(loaded)
+    value = ValueSpec.of(loaded.manifest)
+    discount = value.discount
+    actor = policy_actor(load_shipped_policy(policy_name), stochastic=False)
+    env, probe = make_env("2-halfcheetah"), make_env("2-halfcheetah")
+    limit = env.episode_limit  # type: ignore[attr-defined]
+    at = np.linspace(20, limit - rollout - 20, max(1, n_states // len(seeds))).astype(int)
+    rng = np.random.default_rng(0)
+    per_state, spread = [], []
+    cfg = PlannerConfig(mode="greedy")
+    spec = env.spec
+    for seed in seeds:
+        obs = env.reset(seed=seed)
+        hist: list[list[tuple[np.ndarray, np.ndarray, float]]] = [[] for _ in range(spec.n_agents)]
+        for t in range(int(at[-1]) + 1):
+            states = [AgentState(obs[i], np.array([h[0] for h in hist[i]], np.float32).reshape(-1, spec.obs_dim),
+                                 np.array([h[1] for h in hist[i]], np.float32).reshape(-1, spec.act_dim),
+                                 np.array([h[2] for h in hist[i]], np.float32), None)
+                      for i in range(spec.n_agents)]
+            greedy = np.array([a.action for a in planner.plan([states], cfg)[0].agents], np.float32)
+            if t in at:
+                cands = np.concatenate([greedy[None], np.clip(
+                    greedy[None] + noise * rng.standard_normal((n_candidates - 1, *greedy.shape)), -1, 1)])
+                scores = first_step_scores(loaded, states, cands.astype(np.float32))
+                raw = env._raw.single_agent_env.unwrapped  # type: ignore[attr-defined]
+                qpos, qvel = raw.data.qpos.copy(), raw.data.qvel.copy()
+                returns = []
+                for cand in cands:
+                    probe.reset(seed=seed)
+                    probe._raw.single_agent_env.unwrapped.set_state(qpos, qvel)  # type: ignore[attr-defined]
+                    total, out = 0.0, probe.step(cand.astype(np.float32))
+                    total += out.reward
+                    for k in range(1, rollout):
+                        out = probe.step(actor(probe, rng))
+                        total += discount**k * out.reward
+                    returns.append(total)
+                per_state.append(float(spearmanr(scores, returns).statistic))
+                spread.append({"t": int(t), "seed": seed, "scores": scores.tolist(), "returns": returns})
+            out = env.step(greedy)
+            for i in range(spec.n_agents):
+                hist[i] = (hist[i] + [(obs[i], greedy[i], out.reward)])[-planner.history_len:]
+            obs = out.observations
+    env.close()
+    probe.close()
+    valid = [r for r in per_state if np.isfinite(r)]
+    return {"states": len(per_state), "candidates": n_candidates, "rollout": rollout, "noise": noise,
+            "spearman_mean": float(np.mean(valid)) if valid else float("nan"),
+            "spearman_std": float(np.std(valid)) if valid else float("nan"), "per_state": spread}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--model", required=True, type=Path, help="artifact directory")
+    p.add_argument("--dataset", type=Path, help="the dataset the model was trained on (check 1; skipped without)")
+    p.add_argument("--windows", type=int, default=4000, help="held-out windows for check 1")
+    p.add_argument("--seeds", type=int, nargs="+", default=[10_000, 10_001], help="episodes for check 2")
+    p.add_argument("--states", type=int, default=16, help="states for check 2, spread over the episodes")
+    p.add_argument("--candidates", type=int, default=8, help="candidate joint actions per state")
+    p.add_argument("--noise", type=float, default=0.2, help="std of the perturbations of the greedy action")
+    p.add_argument("--rollout", type=int, default=100, help="steps each candidate is played for")
+    p.add_argument("--policy", default="2-halfcheetah-medium", help="the behaviour policy that continues a rollout")
+    p.add_argument("--out", type=Path, default=Path("bench/results/value_rank.json"))
+    p.add_argument("--plot", type=Path, help="write a PNG: predicted against true value, and scores against returns")
+    args = p.parse_args(argv)
+    torch.set_num_threads(1)
+    loaded = load_artifact(args.model)
+    result: dict[str, Any] = {"cpu": describe(), "model": str(args.model)}
+    if args.dataset is not None:
+        result["held_out"] = held_out(loaded, MultiAgentDataset.load(args.dataset), args.windows, seed=0)
+        h = result["held_out"]
+        print(f"held-out windows ({h['windows']}, value '{h['value_target']}', discount {h['discount']}): "
+              f"Spearman {h['spearman_trained_target']:.3f} against the trained target "
+              f"({h['spearman_trained_target_t100_900']:.3f} at 100 <= t < 900), {h['spearman_tt_value']:.3f} "
+              f"against TT's V ({h['spearman_tt_value_t100_900']:.3f}); the time left explains "
+              f"{100 * h['time_left_explains']:.1f}% of the trained target")
+    if args.states > 0:
+        c = candidates_at_states(loaded, args.seeds, args.states, args.candidates, args.rollout, args.noise,
+                                 args.policy)
+        result["candidates"] = c
+        print(f"candidate first actions ({c['states']} states x {c['candidates']}, noise {c['noise']}, rollout "
+              f"{c['rollout']}): Spearman of the search's scores with the returns they lead to "
+              f"{c['spearman_mean']:.3f} ± {c['spearman_std']:.3f}")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=1))
+    if args.plot is not None:
+        plot(result, args.plot)
+    return 0
+
+
+def plot(result: dict[str, Any], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.5))
+    if "held_out" in result:
+        h = result["held_out"]
+        axes[0].scatter(h["true"], h["predicted"], s=3, alpha=0.4)
+        axes[0].set(xlabel="true value (trained target)", ylabel="predicted value",
+                    title=f"held-out windows: Spearman {h['spearman_trained_target']:.2f}")
+    if "candidates" in result:
+        for s in result["candidates"]["per_state"]:
+            r, sc = np.asarray(s["returns"]), np.asarray(s["scores"])
+            axes[1].plot((r - r.mean()) / (r.std() + 1e-9), (sc - sc.mean()) / (sc.std() + 1e-9), ".", alpha=0.6)
+        axes[1].set(xlabel="return the candidate leads to (standardized per state)",
+                    ylabel="search score (standardized per state)",
+                    title=f"candidates: mean Spearman {result['candidates']['spearman_mean']:.2f}")
+    fig.suptitle(result["model"])
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
