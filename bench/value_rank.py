@@ -34,18 +34,18 @@ from scipy.stats import spearmanr
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from comat_core.artifact import LoadedModel, load_artifact  # noqa: E402
-from comat_core.data.build import policy_actor  # noqa: E402
-from comat_core.data.dataset import MultiAgentDataset  # noqa: E402
-from comat_core.envs import make_env  # noqa: E402
-from comat_core.envs.policies import load_shipped_policy  # noqa: E402
-from comat_core.episode import AgentState  # noqa: E402
-from comat_core.hardware import describe  # noqa: E402
-from comat_core.planning.planner import Planner, PlannerConfig  # noqa: E402
-from comat_core.planning.sampling import expectation  # noqa: E402
-from comat_core.planning.settings import ValueSpec  # noqa: E402
-from comat_core.tokenizer import dataset_columns  # noqa: E402
-from comat_core.training.train import split_episodes  # noqa: E402
+from comat_core.artifact import LoadedModel, load_artifact
+from comat_core.data.build import policy_actor
+from comat_core.data.dataset import MultiAgentDataset
+from comat_core.envs import make_env
+from comat_core.envs.policies import load_shipped_policy
+from comat_core.episode import AgentState
+from comat_core.hardware import describe
+from comat_core.planning.planner import Planner, PlannerConfig
+from comat_core.planning.sampling import expectation
+from comat_core.planning.settings import ValueSpec
+from comat_core.tokenizer import dataset_columns
+from comat_core.training.train import split_episodes
 
 
 def expected_columns(loaded: LoadedModel, tokens: torch.Tensor, valid: torch.Tensor, t_col: int) -> torch.Tensor:

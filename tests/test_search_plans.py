@@ -4,8 +4,6 @@ action) cannot; and it acts the action it scored."""
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 
