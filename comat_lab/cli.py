@@ -7,6 +7,8 @@ import json
 from pathlib import Path
 from typing import Any
 
+from comat_lab.experiment import VARIANTS
+
 DESCRIPTION = """\
 Reproduce the paper's Tables I-III on a grid of environments x datasets x variants x training seeds.
 
@@ -46,7 +48,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     grid = p.add_argument_group("grid (default: the scale's)")
     grid.add_argument("--envs", nargs="+", help="2-halfcheetah, 4-ant, 5m_vs_6m, 3s5z_vs_3s6z")
     grid.add_argument("--qualities", nargs="+", help="expert, medium, medium-replay, medium-expert; good, ...")
-    grid.add_argument("--variants", nargs="+", help="COMAT, COMAT-MLP, COMAT-BC, MAT")
+    grid.add_argument("--variants", nargs="+", choices=tuple(VARIANTS), metavar="VARIANT",
+                      help="any of " + ", ".join(VARIANTS))
     grid.add_argument("--seeds", nargs="+", type=int, help="training seeds")
     size = p.add_argument_group("sizes (default: the scale's)")
     size.add_argument("--dataset-episodes", type=int, help="behaviour episodes per dataset")

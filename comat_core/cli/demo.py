@@ -22,7 +22,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--eval-steps", type=int, default=100, help="environment steps of the planned episode")
     p.add_argument("--beam-width", type=int, default=16, help="beam width of the planner")
     p.add_argument("--name", default="halfcheetah-demo", help="registry name to publish under")
-    p.add_argument("--workdir", type=Path, default=None, help="where to keep the dataset and run (default: temp)")
+    p.add_argument("--workdir", type=Path, default=argparse.SUPPRESS,
+                   help="where to keep the dataset and run (default: a new temporary directory)")
     p.set_defaults(func=run)
 
 
@@ -35,7 +36,7 @@ def run(args: argparse.Namespace) -> int:
     from comat_core.registry import open_registry
     from comat_core.training.train import train
 
-    work = args.workdir or Path(tempfile.mkdtemp(prefix="comat-demo-"))
+    work = getattr(args, "workdir", None) or Path(tempfile.mkdtemp(prefix="comat-demo-"))
     t0 = time.perf_counter()
     dataset = build_dataset("2-halfcheetah", "medium", episodes=args.episodes, seed=0)
     print(f"dataset: {dataset.n_steps} transitions, return {dataset.episode_returns().mean():.1f} per episode")

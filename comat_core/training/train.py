@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import copy
 import functools
+import hashlib
 import json
 import math
 import os
@@ -23,7 +24,7 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
-from comat_core.artifact import save_artifact
+from comat_core.artifact import save_artifact, weights_bytes
 from comat_core.config import ModelConfig, TrainConfig
 from comat_core.data.dataset import MultiAgentDataset
 from comat_core.hardware import resolve_precision
@@ -172,6 +173,16 @@ class Distributed:
         if self.world > 1:
             dist.barrier()
 
+    def same_weights(self, model: torch.nn.Module) -> bool:
+        """Whether every rank holds these weights bit for bit (DistributedDataParallel keeps them in step; a rank
+        that drifted would ship a model no other rank trained). Every rank must call it."""
+        digest = hashlib.sha256(weights_bytes(model)).hexdigest()
+        if self.world == 1:
+            return True
+        digests: list[str | None] = [None] * self.world
+        dist.all_gather_object(digests, digest)
+        return len(set(digests)) == 1
+
     def close(self) -> None:
         if self.world > 1 and dist.is_initialized():
             dist.destroy_process_group()
@@ -227,6 +238,9 @@ def train(
     loop = _Loop(model, wrapped, optimizer, data, train_config, env, out, steps, history, on_log, snapshot, ema)
     try:
         final = loop.run(start, progress and env.main)
+        if env.world > 1:
+            final["ranks"] = float(env.world)
+            final["ranks_same_weights"] = float(env.same_weights(shipped))
         result = TrainResult(out, final, steps)
         if env.main:
             save_artifact(
