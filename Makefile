@@ -2,13 +2,16 @@
 PY ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
+# torch 2.13.0's CPU build ("+cpu") where the machine has no NVIDIA GPU, its CUDA build where it has one;
+# `make setup TORCH=torch==2.13.0` forces the CUDA build, `TORCH=torch==2.13.0+cpu` the CPU one.
+TORCH ?= $(if $(shell command -v nvidia-smi 2>/dev/null),torch==2.13.0,torch==2.13.0+cpu)
 export OMP_WAIT_POLICY ?= PASSIVE
 
 .PHONY: setup demo test lint typecheck unit bench clean
 
 $(VENV)/.installed: pyproject.toml setup.py requirements/smax-no-deps.txt
 	$(PY) -m venv $(VENV)
-	$(BIN)/pip install -q torch==2.13.0
+	$(BIN)/pip install -q "$(TORCH)"
 	$(BIN)/pip install -q -e ".[dev,smax]"
 	$(BIN)/pip install -q --no-deps -r requirements/smax-no-deps.txt
 	touch $@
