@@ -3,9 +3,10 @@
 Each agent searches only its own window, conditioned on the context its neighbours sent before the search (no
 exchange during the search), so every agent of every request is searched together in one batch. Per step of
 the ``horizon + 1`` planned steps: expand each beam ``n_expand`` times, sample the action tokens (cdf
-filtering), take the expected reward and reward-to-go, score each beam by its predicted rewards plus the
-reward-to-go of its last step, keep the best ``beam_width``, then take the next observation top-1. The agent
-acts with the first action of its best beam. ``mode="greedy"`` is COMAT-BC (argmax actions, no search).
+filtering; in the first step one candidate per agent is the greedy action), take the expected reward and value,
+score each beam by its predicted return (rewards and the value at its end, discounted, each reward once), keep
+the best ``beam_width``, then take the next observation top-1. The agent acts the first action of its best beam.
+``mode="greedy"`` is COMAT-BC (no search). The settings are :mod:`comat_core.planning.settings`'s.
 No printing, no I/O.
 """
 
