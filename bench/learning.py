@@ -33,6 +33,7 @@ import numpy as np
 import torch
 
 from comat_core.artifact import load_artifact
+from comat_core.config import BCConfig
 from comat_core.data.build import mean_action_return
 from comat_core.data.dataset import MultiAgentDataset
 from comat_core.envs import make_env
@@ -40,8 +41,9 @@ from comat_core.envs.base import MultiAgentEnv
 from comat_core.envs.mamujoco import MaMuJoCoEnv
 from comat_core.envs.policies import MLPPolicy, load_shipped_policy
 from comat_core.episode import AgentState, run_planned_episodes
-from comat_core.model.bc_mlp import BCConfig, BCPolicy, train_bc_mlp
+from comat_core.planning.bc_policy import BCPolicy
 from comat_core.planning.planner import Planner, PlannerConfig
+from comat_core.training.bc_mlp import train_bc_mlp
 from comat_core.training.train import split_episodes
 
 BUCKETS = ((0, 5), (5, 25), (25, 75), (75, 10**9))

@@ -124,7 +124,7 @@ class LocalTransport(Transport):
                  device: str = "cpu", workers: int | None = None) -> None:
         super().__init__(model, planner)
         from comat_core.bundled import BUNDLED_NAME, publish_bundled
-        from comat_core.model.bc_mlp import BCPolicy, is_bc_mlp
+        from comat_core.planning.bc_policy import BCPolicy, is_bc_mlp
         from comat_core.planning.planner import Planner, PlannerConfig
         from comat_core.planning.service import planner_config
         from comat_core.registry import open_registry, parse_ref

@@ -272,6 +272,36 @@ class TrainConfig(_DictMixin):
             raise ValueError(f"value_target must be 'sum' or 'discounted', got {self.value_target!r}")
 
 
+@dataclass(frozen=True)
+class BCConfig(_DictMixin):
+    """BC-MLP's sizes and training; the defaults train in a few minutes on 2 CPU cores."""
+
+    hidden: int = 256
+    layers: int = 2
+    """Hidden layers (ReLU)."""
+    batch_size: int = 256
+    learning_rate: float = 1e-3
+    weight_decay: float = 0.0
+    max_steps: int = 20_000
+    val_fraction: float = 0.1
+    """The same meaning (and, at the same value and seed, the same split) as TrainConfig.val_fraction."""
+    eval_every: int = 1000
+    seed: int = 0
+    shared: bool = False
+    """One MLP for all agents, fed the agent's observation and a one-hot of its index (parameter sharing). For
+    teams of like units (SMAX: five marines see the same kind of features); MuJoCo sub-bodies observe different
+    joints, so there each agent keeps its own MLP."""
+
+    def __post_init__(self) -> None:
+        for name in ("hidden", "layers", "batch_size", "max_steps", "eval_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.learning_rate <= 0:
+            raise ValueError(f"learning_rate must be > 0, got {self.learning_rate}")
+        if not 0.0 <= self.val_fraction < 1.0:
+            raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
+
+
 def _check_fraction(name: str, value: float, closed: bool = True) -> None:
     if not (0.0 <= value <= 1.0 if closed else 0.0 <= value < 1.0):
         raise ValueError(f"{name} must be in [0, {'1]' if closed else '1)'}, got {value}")
@@ -284,6 +314,7 @@ def config_fields(cls: type[Any]) -> list[dataclasses.Field[Any]]:
 
 __all__ = [
     "ActionKind",
+    "BCConfig",
     "ContextKind",
     "EnvSpec",
     "ModelConfig",

@@ -143,7 +143,7 @@ def as_action(value: Any) -> np.ndarray | int:
 def run_planned_episodes(envs: Sequence[MultiAgentEnv], planner: Any, config: PlannerConfig, seeds: Sequence[int],
                          max_steps: int | None = None, on_step: StepHook | None = None) -> list[EpisodeResult]:
     """Episodes ``seeds[k]`` on ``envs[k]`` planned in-process by ``planner`` (a :class:`Planner` or a
-    :class:`~comat_core.model.bc_mlp.BCPolicy`) in lockstep, seeded with planner seed ``config.seed`` (0 when
+    :class:`~comat_core.planning.bc_policy.BCPolicy`) in lockstep, seeded with planner seed ``config.seed`` (0 when
     unset) as ``comat-eval`` seeds them."""
     return play_episodes(envs, seeds, planner_act(planner, config), history_len=planner.history_len,
                          planner_seed=config.seed or 0, max_steps=max_steps, on_step=on_step)

@@ -9,7 +9,7 @@ context and a planner mode (the paper's Section IV-D):
 * ``COMAT-BC``: the COMAT model of the same seed planned greedily (no search); it reuses that trained model, so
   it is never trained twice.
 * ``BC-MLP``: the sanity baseline, a per-agent MLP from the current local observation to the action
-  (:mod:`comat_core.model.bc_mlp`), trained on the same split and evaluated in-process through the same episode
+  (:mod:`comat_core.training.bc_mlp`), trained on the same split and evaluated in-process through the same episode
   loop; it is not published to the registry.
 
 For each cell the runner builds (or reuses) the dataset, trains (or reuses a finished run, resuming an
@@ -280,7 +280,9 @@ class Experiment:
 
     def trained_bc_mlp(self, cell: Cell, dataset: Any) -> tuple[Path, dict[str, Any]]:
         """The BC-MLP baseline of the cell's seed, on the same split as the sequence models (reused when done)."""
-        from comat_core.model.bc_mlp import BCConfig, is_bc_mlp, train_bc_mlp
+        from comat_core.config import BCConfig
+        from comat_core.planning.bc_policy import is_bc_mlp
+        from comat_core.training.bc_mlp import train_bc_mlp
 
         key = f"{cell.env}/{cell.quality}/bc-mlp/s{cell.seed}"
         run_dir = self.out / "runs" / f"{cell.env}-{cell.quality}-bc-mlp-s{cell.seed}"

@@ -125,7 +125,7 @@ def test_cli_dry_run_and_help(capsys: pytest.CaptureFixture[str]) -> None:
 def test_a_smax_grid_builds_its_data_in_batches_and_trains_the_shared_bc_mlp(tmp_path: Path) -> None:
     from comat_core.data.dataset import MultiAgentDataset
     from comat_core.data.smax_batch import build_smax_batched
-    from comat_core.model.bc_mlp import BCPolicy
+    from comat_core.planning.bc_policy import BCPolicy
 
     smax = PRESETS["smax-cpu"]
     assert smax.dataset_batch > 0 and smax.bc_mlp["shared"] is True

@@ -9,14 +9,15 @@ import numpy as np
 import pytest
 
 from comat_core.artifact import load_artifact
-from comat_core.config import ModelConfig, TrainConfig
+from comat_core.config import BCConfig, ModelConfig, TrainConfig
 from comat_core.data.build import build_dataset
 from comat_core.data.dataset import MultiAgentDataset
 from comat_core.envs import make_env
 from comat_core.episode import run_planned_episode
 from comat_core.errors import ArtifactError
-from comat_core.model.bc_mlp import BCConfig, BCPolicy, train_bc_mlp
+from comat_core.planning.bc_policy import BCPolicy
 from comat_core.planning.planner import Planner, PlannerConfig
+from comat_core.training.bc_mlp import train_bc_mlp
 
 SEEDS = (10_000, 10_001)
 STEPS = 100

@@ -130,7 +130,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run_bc_mlp(args: argparse.Namespace, dataset: Any) -> int:
-    from comat_core.model.bc_mlp import BCConfig, train_bc_mlp
+    from comat_core.config import BCConfig
+    from comat_core.training.bc_mlp import train_bc_mlp
 
     if args.publish:
         print("comat train: --publish takes COMAT artifacts; evaluate a BC-MLP with comat-eval --local --model DIR",

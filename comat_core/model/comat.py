@@ -25,8 +25,8 @@ from comat_core.model.context import (
     Routing,
     route_context,
 )
+from comat_core.model.objective import column_weights, loss_mask
 from comat_core.model.transformer import Block, KVCache, attention_mask
-from comat_core.training.windows import column_weights, loss_mask
 
 
 class COMAT(nn.Module):
