@@ -11,7 +11,7 @@ result is written as JSON in ``comat-eval``'s shape (``return_mean``, ``episodes
 
 d3rlpy is a lab dependency, never a server one: it pins gymnasium 1.0.0 and imports the old gym, so it is
 installed without its own pins, as JaxMARL is (``pip install --no-deps -r requirements/offline-rl-no-deps.txt``
-after ``pip install -e ".[lab]"``)::
+after ``pip install -e ".[offline-rl]"``)::
 
     python -m comat_lab.offline_rl --algo iql --dataset data/hc-medium-1000.h5 --env 2-halfcheetah \\
         --steps 100000 --seeds 10000 10001 --out runs/iql-s0.json
