@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 import os
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -20,13 +20,21 @@ import torch
 from comat_core.config import EnvSpec, ModelConfig
 from comat_core.data.dataset import library_versions
 from comat_core.errors import ArtifactError
-from comat_core.manifest import FORMAT, MANIFEST_FILE, WEIGHTS_FILE, read_manifest, validate_manifest
+from comat_core.manifest import (
+    FORMAT,
+    MANIFEST_FILE,
+    MAX_PARAMETERS,
+    WEIGHTS_FILE,
+    read_manifest,
+    validate_manifest,
+)
 from comat_core.model import COMAT
 from comat_core.tokenizer import Tokenizer
 
 __all__ = [
     "FORMAT",
     "MANIFEST_FILE",
+    "MAX_PARAMETERS",
     "WEIGHTS_FILE",
     "LoadedModel",
     "load_artifact",
@@ -110,17 +118,26 @@ def save_artifact(
     return out
 
 
-MAX_PARAMETERS = 100_000_000
-"""Largest model an artifact may hold (400 MB of fp32 weights): bounds what a load may allocate."""
+def check_finite(tensors: Iterable[tuple[str, torch.Tensor]]) -> None:
+    """Raise :class:`ArtifactError` naming the first tensor that holds a NaN or an infinity."""
+    for name, tensor in tensors:
+        finite = torch.isfinite(tensor)
+        if not bool(finite.all()):
+            n_nan = int(torch.isnan(tensor).sum())
+            raise ArtifactError(
+                f"the weights are not finite: tensor {name!r} holds {n_nan:,} NaN and "
+                f"{int((~finite).sum()) - n_nan:,} infinite value(s) of {tensor.numel():,}"
+            )
 
 
 def check_artifact(manifest: dict[str, Any], weights_path: str | os.PathLike[str]) -> None:
-    """Check, without loading the weights, that an artifact can load: raise :class:`ArtifactError` naming why.
+    """Check that an artifact can load: raise :class:`ArtifactError` naming why.
 
-    The manifest is valid and its env spec agrees with its model config; the model is at most
-    :data:`MAX_PARAMETERS`; the weights parse as safetensors (header only) and hold exactly the tensors, shapes
-    and a float dtype that the config implies; the tokenizer covers every agent and column. The expected shapes
-    come from the model built on torch's ``meta`` device, which allocates nothing.
+    The manifest is valid (:func:`~comat_core.manifest.validate_manifest`: finite, and a model of at most
+    :data:`MAX_PARAMETERS`, counted before anything is built) and its env spec agrees with its model config;
+    the weights parse as safetensors and hold exactly the tensors, shapes and a float dtype that the config
+    implies, every value finite (each tensor read once, one at a time); the tokenizer covers every agent and
+    column. The expected shapes come from the model built on torch's ``meta`` device, which allocates nothing.
     """
     validate_manifest(manifest)
     config = ModelConfig.from_dict(manifest["model_config"])
@@ -132,11 +149,8 @@ def check_artifact(manifest: dict[str, Any], weights_path: str | os.PathLike[str
     ) if mine != theirs]
     if wrong:
         raise ArtifactError(f"the env spec disagrees with the model: {'; '.join(wrong)}")
-    with torch.device("meta"):
+    with torch.device("meta"):  # validate_manifest bounded the parameter count: this shape-only build is cheap
         expected = {k: tuple(v.shape) for k, v in COMAT(config).state_dict().items()}
-    n_params = sum(math.prod(shape) for shape in expected.values())
-    if n_params > MAX_PARAMETERS:
-        raise ArtifactError(f"the model_config asks for {n_params:,} parameters, at most {MAX_PARAMETERS:,}")
     try:
         with safetensors.safe_open(str(weights_path), framework="pt") as f:
             got = {k: (tuple(f.get_slice(k).get_shape()), f.get_slice(k).get_dtype()) for k in f.keys()}  # noqa: SIM118
@@ -157,6 +171,13 @@ def check_artifact(manifest: dict[str, Any], weights_path: str | os.PathLike[str
     if tok.edges.shape[:2] != (config.n_agents, config.transition_dim):
         raise ArtifactError(f"the tokenizer has {list(tok.edges.shape[:2])} (agents, columns), the model "
                             f"{[config.n_agents, config.transition_dim]}")
+    try:
+        with safetensors.safe_open(str(weights_path), framework="pt") as f:
+            check_finite((k, f.get_tensor(k)) for k in f.keys())  # noqa: SIM118
+    except ArtifactError:
+        raise
+    except Exception as exc:  # a header that lies about its data's extent
+        raise ArtifactError(f"the weights are not a readable safetensors file ({exc})") from exc
 
 
 def load_model_from_bytes(manifest: dict[str, Any], weights: bytes, device: str = "cpu") -> LoadedModel:
@@ -172,7 +193,8 @@ def load_model_from_bytes(manifest: dict[str, Any], weights: bytes, device: str 
         state = safetensors.torch.load(weights)
     except Exception as exc:  # safetensors raises its own error types for corrupt headers
         raise ArtifactError(f"weights are not a readable safetensors file ({exc})") from exc
-    model = COMAT(config)
+    check_finite(state.items())  # also what a registry written before publish checked them holds
+    model = COMAT(config)  # validate_manifest bounded its parameter count
     try:
         model.load_state_dict(state, strict=True)
     except RuntimeError as exc:

@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from comat_core.errors import ArtifactError, InvalidRequest, ModelNotFound, RegistryError
-from comat_core.manifest import MANIFEST_FILE, WEIGHTS_FILE, parse_manifest
+from comat_core.manifest import MANIFEST_FILE, WEIGHTS_FILE, check_values, parse_manifest
 from comat_core.registry.backend import (
     BlobsMissing,
     BlobStore,
@@ -103,12 +103,16 @@ class Registry:
         transaction. Re-publishing content identical to an existing version of ``name`` returns that version
         (with the given aliases, tags and metrics applied) instead of creating a new one. The version's
         metrics start as the manifest's ``metrics`` and are overridden by ``metrics``.
+
+        Refused (nothing stored) unless the artifact can load: every number of the manifest finite, not only
+        those the model reads, and every weight finite (:func:`~comat_core.artifact.check_artifact`).
         """
         validate_name(name)
         alias_list = tuple(validate_name(a, "alias") for a in aliases)
         weights_path, manifest_path = self._artifact_files(Path(artifact_dir))
         manifest_bytes = manifest_path.read_bytes()
         manifest = parse_manifest(manifest_bytes, str(manifest_path))
+        check_values(manifest, source=str(manifest_path))  # what the registry stores and serves is finite JSON
         weights_sha, weights_size = sha256_file(weights_path)
         if weights_sha != manifest["weights_sha256"]:
             raise ArtifactError(
@@ -330,8 +334,8 @@ class Registry:
 
     def verify(self) -> list[str]:
         """Re-hash every blob a version uses, check that each version can load (its weights' header against its
-        config, :func:`~comat_core.artifact.check_artifact`) and check the index; return the problems (empty
-        when healthy).
+        config and every weight finite, :func:`~comat_core.artifact.check_artifact`) and check the index; return
+        the problems (empty when healthy).
 
         Leftovers of interrupted publishes (temporary files, unreferenced blobs) are not problems: they are
         invisible to readers and :meth:`gc` removes them.

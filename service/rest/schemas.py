@@ -201,7 +201,10 @@ class ModelVersionDetailOut(ModelVersionOut):
 
 
 class AliasIn(_Strict):
-    version: int = Field(ge=1, le=MAX_VERSION, description="the version the alias should point to")
+    """``PUT /v1/models/{name}/aliases/{alias}``, a write: strictly typed, so ``"1"``, ``1.0`` or ``true`` is a 422
+    naming ``version``, never coerced to a version."""
+
+    version: Annotated[int, Strict()] = Field(ge=1, le=MAX_VERSION, description="the version the alias should point to")
 
 
 class ErrorDetail(BaseModel):
