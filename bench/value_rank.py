@@ -92,11 +92,13 @@ def held_out(loaded: LoadedModel, data: MultiAgentDataset, n: int, seed: int) ->
     rng = np.random.default_rng(seed)
     ep = rng.choice(val_ep, n)
     t_index = starts[ep] + (rng.random(n) * (ends[ep] - starts[ep])).astype(np.int64)
-    preds = []
+    preds, rewards = [], []
+    c = loaded.config.transition_dim
     for chunk in np.array_split(np.arange(n), max(1, n // 256)):
         tokens, valid = windows(loaded, columns, ends[ep[chunk]], t_index[chunk], starts[ep[chunk]])
-        preds.append(expected_columns(loaded, tokens, valid, loaded.config.transition_dim - 1).mean(dim=1).numpy())
-    pred = np.concatenate(preds)
+        preds.append(expected_columns(loaded, tokens, valid, c - 1).mean(dim=1).numpy())
+        rewards.append(expected_columns(loaded, tokens, valid, c - 2).mean(dim=1).numpy())
+    pred, reward = np.concatenate(preds), np.concatenate(rewards)
     t_in = t_index - starts[ep]
     mid = (t_in >= 100) & (t_in < 900)
     left = (ends[ep] - t_index).astype(np.float64)
@@ -109,6 +111,9 @@ def held_out(loaded: LoadedModel, data: MultiAgentDataset, n: int, seed: int) ->
         "spearman_tt_value": float(spearmanr(pred, tt[t_index]).statistic),
         "spearman_tt_value_t100_900": float(spearmanr(pred[mid], tt[t_index][mid]).statistic),
         "time_left_explains": float(1.0 - resid.var() / max(own[t_index].var(), 1e-12)),
+        "spearman_reward": float(spearmanr(reward, data.rewards[t_index]).statistic),
+        "value_std_predicted": float(pred.std()), "value_std_true": float(own[t_index].std()),
+        "value_std_true_t100_900": float(own[t_index][mid].std()),
         "predicted": pred.tolist()[:2000], "true": own[t_index].tolist()[:2000],
     }
 
@@ -231,7 +236,9 @@ def main(argv: list[str] | None = None) -> int:
               f"Spearman {h['spearman_trained_target']:.3f} against the trained target "
               f"({h['spearman_trained_target_t100_900']:.3f} at 100 <= t < 900), {h['spearman_tt_value']:.3f} "
               f"against TT's V ({h['spearman_tt_value_t100_900']:.3f}); the time left explains "
-              f"{100 * h['time_left_explains']:.1f}% of the trained target")
+              f"{100 * h['time_left_explains']:.1f}% of the trained target; predicted values spread "
+              f"{h['value_std_predicted']:.1f} (std) where the true ones spread {h['value_std_true']:.1f}; the "
+              f"predicted reward ranks the true one at {h['spearman_reward']:.3f}")
     if args.states > 0:
         c = candidates_at_states(loaded, args.seeds, args.states, args.candidates, args.rollout, args.noise,
                                  args.policy)
