@@ -13,6 +13,7 @@ RegistryError                 409     conflict           FAILED_PRECONDITION
 Unauthorized                  401     unauthorized       UNAUTHENTICATED
 Forbidden                     403     forbidden          PERMISSION_DENIED
 ArtifactError                 500     artifact_error     INTERNAL
+NonFinitePlan                 500     non_finite_plan    INTERNAL
 any other error               500     internal           INTERNAL
 ============================  ======  =================  ===================
 
@@ -66,6 +67,11 @@ class DeadlineExceeded(ComatError):
     """The request's deadline passed before a plan could be returned."""
 
 
+class NonFinitePlan(ComatError):
+    """The model answered a non-finite action, predicted return or message (NaN or infinity): the plan was withheld.
+    The message names the model version (``name:version``); its weights are the first suspect."""
+
+
 class SessionAborted(ComatError):
     """The session this stream belongs to was closed under it (a peer left or failed, or it sat idle)."""
 
@@ -96,6 +102,7 @@ TABLE: tuple[Row, ...] = (
     Row(SessionAborted, 409, "session_aborted", "ABORTED"),
     Row(RegistryError, 409, "conflict", "FAILED_PRECONDITION"),
     Row(ArtifactError, 500, "artifact_error", "INTERNAL"),
+    Row(NonFinitePlan, 500, "non_finite_plan", "INTERNAL"),
     Row(Unauthorized, 401, "unauthorized", "UNAUTHENTICATED"),
     Row(Forbidden, 403, "forbidden", "PERMISSION_DENIED"),
 )

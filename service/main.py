@@ -20,7 +20,7 @@ import sys
 import time
 from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, get_args
+from typing import TYPE_CHECKING, Any, get_args, get_origin
 
 import uvicorn
 from pydantic import ValidationError
@@ -83,6 +83,9 @@ def build_parser() -> argparse.ArgumentParser:
         text = f"{info.description} [default: {default}; env {env}]"
         if info.annotation is bool:
             group.add_argument(flag, dest=name, action=argparse.BooleanOptionalAction, default=None, help=text)
+            continue
+        if get_origin(info.annotation) is tuple:  # a list of numbers: the flag takes any number of them
+            group.add_argument(flag, dest=name, type=float, nargs="*", default=None, metavar="N", help=text)
             continue
         kind: Any = info.annotation if info.annotation in (int, float) else str
         if name in ("home", "port_file"):

@@ -8,6 +8,9 @@ collector registry so several servers in one process (tests) never clash. Both t
 - ``comat_batch_size``: requests per planner call, histogram.
 - ``comat_queue_depth``: requests queued and not yet planned, over every model version, gauge.
 - ``comat_errors_total{transport, code}``: refused or failed requests by error code, counter.
+- ``comat_non_finite_plans_total{model}``: answers withheld because the model (``name:version``) answered a
+  non-finite action, predicted return or message, counter (the requests failed with ``non_finite_plan``).
+- ``comat_batches_total{cost_class}``: planner calls by cost class (0: the cheapest), counter.
 """
 
 from __future__ import annotations
@@ -50,6 +53,13 @@ class Metrics:
         self.errors = Counter(
             "comat_errors", "Refused or failed requests by error code", ("transport", "code"), registry=self.registry
         )
+        self.non_finite = Counter(
+            "comat_non_finite_plans", "Answers withheld because the model answered NaN or infinity",
+            ("model",), registry=self.registry,
+        )
+        self.batches = Counter(
+            "comat_batches", "Planner calls by cost class (0: the cheapest)", ("cost_class",), registry=self.registry
+        )
         if service is not None:
             self.attach(service)
 
@@ -65,9 +75,12 @@ class Metrics:
         self.queue_depth.set_function(depth)
 
     def observe_batch(self, report: BatchReport) -> None:
-        """One planner call: its duration and size."""
+        """One planner call: its duration, size and cost class, and the answers it withheld as non-finite."""
         self.planning.observe(report.plan_s)
         self.batch_size.observe(report.size)
+        self.batches.labels(str(report.cost_class)).inc()
+        if report.non_finite:
+            self.non_finite.labels(f"{report.model}:{report.version}").inc(report.non_finite)
 
     def observe_request(self, transport: str, route: str, code: str | int, seconds: float) -> None:
         """One finished request on ``transport`` ("rest" or "grpc")."""

@@ -7,10 +7,11 @@ line wins. The model's own hyperparameters travel with its weights and are never
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import TYPE_CHECKING, Literal
 
-from pydantic import Field
+from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 if TYPE_CHECKING:  # imported when used: comat_core.planning loads torch, and --help should not wait for it
@@ -60,6 +61,20 @@ class Settings(BaseSettings):
         description="largest estimated working memory of one planner call, MiB: a request above it is refused "
         "(422 / INVALID_ARGUMENT naming planner.beam_width), a batch takes requests only while their sum fits",
     )
+    schedule_by_cost: bool = Field(
+        True, description="sort plans into cost classes (--cost-classes-gflop), each with its own queue and worker; "
+        "a costlier class's plan pauses between tokens while a cheaper one plans, so a greedy plan never waits "
+        "behind wide searches (off: one queue per model version, oldest first)")
+    cost_classes_gflop: tuple[float, ...] = Field(
+        (1.0, 16.0), description="ascending boundaries of the cost classes, estimated GFLOP per request (bundled "
+        "model: greedy 0.06, beam 16 about 0.3-0.5, the default beam 64 about 2, beam 256 x 16 about 40)")
+    preempt_share: float = Field(
+        0.5, ge=0, lt=1, description="most of the time a cost class's plan is held back for cheaper classes, "
+        "over a long stretch (bursts of up to 2 s preempt fully)")
+    release_memory: bool = Field(
+        True, description="after a plan estimated above --retain-mib, let its search buffers go and hand the C "
+        "heap's free pages back to the OS (glibc malloc_trim), so RSS falls back after bursts of large plans")
+    retain_mib: float = Field(64, ge=0, description="search buffers each planner keeps between plans, MiB")
     allow_naive: bool = Field(False, description="accept planner.mode 'naive' (the full-recomputation reference, "
                               "hundreds of times slower): off on a server unless asked for")
     session_idle_s: float = Field(60.0, gt=0, description="gRPC streaming sessions idle this long are dropped")
@@ -74,6 +89,13 @@ class Settings(BaseSettings):
     port_file: Path | None = Field(None, description="once ready, write {event, http_port, grpc_port} JSON here")
     log_level: LogLevel = Field("info", description="log level of the JSON-line logs")
     access_log: bool = Field(False, description="log every HTTP request")
+
+    @field_validator("cost_classes_gflop")
+    @classmethod
+    def _ascending(cls, bounds: tuple[float, ...]) -> tuple[float, ...]:
+        if any(not 0 < b < math.inf for b in bounds) or list(bounds) != sorted(set(bounds)):
+            raise ValueError(f"finite, positive and ascending, got {list(bounds)}")
+        return bounds
 
     def service_config(self) -> ServiceConfig:
         """The planning service's knobs."""
@@ -92,4 +114,9 @@ class Settings(BaseSettings):
             max_plan_bytes=int(self.max_plan_mib * 2**20),
             allow_naive=self.allow_naive,
             search_threads=self.search_threads,
+            schedule_by_cost=self.schedule_by_cost,
+            cost_classes=tuple(b * 1e9 for b in self.cost_classes_gflop),
+            preempt_share=self.preempt_share,
+            release_memory=self.release_memory,
+            retain_bytes=int(self.retain_mib * 2**20),
         )

@@ -16,6 +16,7 @@ import copy
 import logging
 import threading
 import time
+import weakref
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -191,6 +192,8 @@ class Planner:
                         else f"this CPU runs the library at level {lib.variant}, where it is slower than torch "
                         f"(COMAT_KERNEL_VARIANT={lib.variant} takes it anyway)")
         self._local = threading.local()  # per thread: the native stepper's reusable buffers
+        self._workspaces: weakref.WeakSet[Workspace] = weakref.WeakSet()  # every thread's, to let them go
+        self._workspaces_lock = threading.Lock()
         centers = np.zeros((cfg.n_agents, cfg.transition_dim, cfg.vocab_size))
         centers[:, :, : loaded.tokenizer.n_bins] = loaded.tokenizer.centers
         self.centers = torch.as_tensor(centers, dtype=torch.float32, device=self.device)  # (A, C, V)
@@ -293,7 +296,24 @@ class Planner:
         ws = getattr(self._local, "workspace", None)
         if ws is None:
             ws = self._local.workspace = Workspace()
+            with self._workspaces_lock:
+                self._workspaces.add(ws)
         return ws
+
+    def workspace_bytes(self) -> int:
+        """Bytes the search threads' reusable buffers hold between plans."""
+        with self._workspaces_lock:
+            return sum(ws.nbytes() for ws in self._workspaces)
+
+    def release_workspaces(self, keep_bytes: int = 0) -> int:
+        """Let go of every search thread's reusable buffers when together they hold more than ``keep_bytes``;
+        returns the bytes let go. Safe while a search runs: it keeps the buffers it took until it ends. The next
+        plan allocates (and faults in) afresh what it needs."""
+        with self._workspaces_lock:
+            spaces = list(self._workspaces)
+        if sum(ws.nbytes() for ws in spaces) <= keep_bytes:
+            return 0
+        return sum(ws.clear() for ws in spaces)
 
     def _uniforms(
         self,

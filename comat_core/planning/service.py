@@ -2,13 +2,16 @@
 
 :class:`PlanningService` resolves a model reference through the registry on every request (so a moved alias
 serves its new version from the next request on, while requests already queued finish on the old one),
-validates the request synchronously (a bad request never reaches a batch), and hands it to the micro-batcher
-of its model version: one worker thread per version owning one :class:`~comat_core.planning.planner.Planner`, fed by a
-bounded queue. The worker gathers up to ``max_batch`` queued requests with the same planner config (seeds
-aside: every request keeps its own) for at most ``max_wait_ms`` and plans them in one call, so throughput
-grows with concurrency. A full queue is refused (:class:`~comat_core.errors.QueueFull`) instead of letting
-latency grow without bound; a request still queued past its deadline fails with
-:class:`~comat_core.errors.DeadlineExceeded` without being planned.
+validates the request synchronously (a bad request never reaches a batch), estimates its cost, and hands it to
+the micro-batcher of its model version (:class:`~comat_core.planning.worker.VersionWorker`): per cost class, a
+bounded queue and one worker thread owning one :class:`~comat_core.planning.planner.Planner`. The worker gathers
+up to ``max_batch`` queued requests of the class with the same planner config (seeds aside: every request keeps
+its own) for at most ``max_wait_ms`` and plans them in one call, so throughput grows with concurrency; a costlier
+class's plan pauses between tokens while a cheaper class plans (:mod:`comat_core.planning.scheduling`), so a
+cheap plan never waits behind a queue of expensive ones. A full queue is refused
+(:class:`~comat_core.errors.QueueFull`) instead of letting latency grow without bound; a request still queued past
+its deadline fails with :class:`~comat_core.errors.DeadlineExceeded` without being planned; an answer with a
+non-finite number fails with :class:`~comat_wire.errors.NonFinitePlan`.
 """
 
 from __future__ import annotations
@@ -16,22 +19,24 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 import logging
+import math
 import random
 import threading
 import time
-from collections import deque
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from comat_core.artifact import LoadedModel
 from comat_core.episode import AgentState
-from comat_core.errors import DeadlineExceeded, InvalidRequest, QueueFull, ServiceClosed
-from comat_core.planning.planner import AgentPlan, Planner, SearchStopped, next_history, plan_bytes
-from comat_core.planning.request import CheckedAgents, validate_agents
+from comat_core.errors import DeadlineExceeded, InvalidRequest, ServiceClosed
+from comat_core.planning.planner import plan_bytes
+from comat_core.planning.request import validate_agents
+from comat_core.planning.scheduling import plan_flops
 from comat_core.planning.settings import SETTING, PlannerConfig, SettingError, ValueSpec, unknown_settings
+from comat_core.planning.worker import BatchReport, PlanResult, Request, VersionWorker
 from comat_core.registry import ModelVersion, Registry
 from comat_wire.agents import Message, message_shape
 
@@ -47,7 +52,7 @@ class ServiceConfig:
     max_wait_ms: float = 2.0
     """How long a worker waits for more requests to fill a batch, milliseconds."""
     max_queue: int = 256
-    """Queued requests per model version before new ones are refused with QueueFull."""
+    """Queued requests per model version and cost class before new ones are refused with QueueFull."""
     batching: bool = True
     """False: every request is planned on its own."""
     device: str = "cpu"
@@ -71,6 +76,24 @@ class ServiceConfig:
     search_threads: int = 1
     """Threads that search the agents of one planner call in parallel (``Planner(workers=...)``); plans do not
     depend on it."""
+    schedule_by_cost: bool = True
+    """Sort requests into the cost classes of ``cost_classes``, each with its own queue, thread and planner, a
+    class's plan pausing between two tokens while a cheaper class plans; False: one queue per model version,
+    served oldest first."""
+    cost_classes: tuple[float, ...] = (1e9, 16e9)
+    """Ascending boundaries of the cost classes, in estimated floating-point operations
+    (:func:`~comat_core.planning.scheduling.plan_flops`): a request estimated at most the first is of the
+    cheapest class, one above the last of the costliest. For the bundled model: greedy and beam 16 plans (0.06
+    and 0.3 to 0.5 GFLOP), the default beam 64 plan (2 GFLOP), beam 256 x 16 (40 GFLOP)."""
+    preempt_share: float = 0.5
+    """Most of the time a class's plan is held back for cheaper classes, over a long stretch."""
+    preempt_burst_s: float = 2.0
+    """Longest a burst of cheaper work holds a class's plan back in one go."""
+    release_memory: bool = True
+    """After a planner call estimated above ``retain_bytes`` (or one that grew its planner's reusable buffers past
+    it): let the buffers go and hand the C heap's free pages back to the operating system."""
+    retain_bytes: int = 64 << 20
+    """Reusable search buffers a planner keeps between plans."""
 
     def __post_init__(self) -> None:
         for name in ("max_batch", "max_queue", "max_agents", "max_beam_width", "max_n_expand", "max_search_rows",
@@ -81,30 +104,15 @@ class ServiceConfig:
             raise ValueError(f"max_wait_ms must be >= 0, got {self.max_wait_ms}")
         if not self.idle_worker_s > 0:
             raise ValueError(f"idle_worker_s must be > 0, got {self.idle_worker_s}")
-
-
-@dataclass
-class PlanResult:
-    """The answer to one request: the version that planned it, one plan per planned agent, and timings."""
-
-    model: str
-    version: int
-    agents: list[AgentPlan]
-    timings: dict[str, float]
-    """queue_s, plan_s, total_s (seconds) and batch_size (requests in the planner call)."""
-    messages: list[Message] | None = None
-    """Decentralized requests: the messages the planned agent sends its neighbours for the next step."""
-
-
-@dataclass(frozen=True)
-class BatchReport:
-    """What one planner call did, for metrics observers."""
-
-    model: str
-    version: int
-    size: int
-    plan_s: float
-    ok: bool
+        bounds = list(self.cost_classes)
+        if not all(b > 0 and math.isfinite(b) for b in bounds) or bounds != sorted(set(bounds)):
+            raise ValueError(f"cost_classes must be finite, positive and ascending, got {self.cost_classes}")
+        if not 0.0 <= self.preempt_share < 1.0:
+            raise ValueError(f"preempt_share must be in [0, 1), got {self.preempt_share}")
+        if not self.preempt_burst_s >= 0:
+            raise ValueError(f"preempt_burst_s must be >= 0, got {self.preempt_burst_s}")
+        if self.retain_bytes < 0:
+            raise ValueError(f"retain_bytes must be >= 0, got {self.retain_bytes}")
 
 
 def planner_config(
@@ -235,213 +243,11 @@ def _shape_empty_histories(agents: Sequence[AgentState], loaded: LoadedModel) ->
     return out
 
 
-@dataclass
-class _Request:
-    agents: CheckedAgents  # validated once, at submit: the planner trusts them
-    config: PlannerConfig  # seed cleared: requests with equal configs share a batch
-    seed: int
-    only: list[int] | None
-    deadline: float | None
-    submitted: float
-    future: concurrent.futures.Future[PlanResult] = field(default_factory=concurrent.futures.Future)
-    received: list[Message] | None = None
-    """Decentralized: the messages the one planned agent received; None for a joint request."""
-    bytes: int = 0
-    """The plan's estimated working memory (:func:`~comat_core.planning.planner.plan_bytes`)."""
-
-
-class _VersionWorker:
-    """One model version's queue and the thread that drains it into planner batches."""
-
-    def __init__(
-        self,
-        version: ModelVersion,
-        loaded: LoadedModel,
-        config: ServiceConfig,
-        observe: Callable[[BatchReport], None],
-        retired: Callable[[_VersionWorker], None],
-    ) -> None:
-        self.version, self.loaded, self.config, self.observe = version, loaded, config, observe
-        self.retired = retired
-        self.planner = Planner(loaded, device=config.device, workers=config.search_threads)
-        self.queue: deque[_Request] = deque()
-        self.cond = threading.Condition()
-        self.closed = False
-        self.stopping = False
-        """Set by close(): the plan in flight stops at its next token (an idle retirement only sets closed)."""
-        self.in_flight = 0
-        self.batches = 0
-        self.planned = 0
-        self.thread = threading.Thread(target=self._run, name=f"comat-plan-{version.ref}", daemon=True)
-        self.thread.start()
-
-    def enqueue(self, request: _Request) -> bool:
-        """Queue ``request``; False when this worker has retired (the caller makes a new one)."""
-        with self.cond:
-            if self.closed:
-                return False
-            if len(self.queue) >= self.config.max_queue:
-                raise QueueFull(
-                    f"{self.version.ref}: {len(self.queue)} requests queued (max_queue {self.config.max_queue}); "
-                    "retry later"
-                )
-            self.queue.append(request)
-            self.cond.notify()
-            return True
-
-    def close(self, reason: str) -> None:
-        """Refuse new work, fail what is queued, and stop the plan in flight at its next token."""
-        with self.cond:
-            self.closed = True
-            self.stopping = True
-            pending = list(self.queue)
-            self.queue.clear()
-            self.cond.notify_all()
-        for req in pending:
-            if req.future.set_running_or_notify_cancel():
-                req.future.set_exception(ServiceClosed(reason))
-
-    def _run(self) -> None:
-        while True:
-            batch = self._next_batch()
-            if batch is None:
-                self.retired(self)
-                return
-            if batch:
-                self._plan(batch)
-
-    def _next_batch(self) -> list[_Request] | None:
-        """Wait for work and gather one batch; None once closed or retired when idle."""
-        with self.cond:
-            idle_since = time.monotonic()
-            while not self.queue:
-                if self.closed:
-                    return None
-                left = self.config.idle_worker_s - (time.monotonic() - idle_since)
-                if left <= 0:
-                    self.closed = True  # retire: enqueue() now refuses, the service makes a fresh worker
-                    return None
-                self.cond.wait(left)
-            first = self.queue.popleft()
-            batch = [first]
-            if self.config.batching:
-                self._gather(batch, first.config)
-            self.in_flight = len(batch)
-        return self._admit(batch)
-
-    def _gather(self, batch: list[_Request], key: PlannerConfig) -> None:
-        """Move queued requests with planner config ``key`` into ``batch`` for at most max_wait_ms, while the
-        batch's estimated working memory stays within max_plan_bytes."""
-        until = time.monotonic() + self.config.max_wait_ms / 1000.0
-        held = sum(r.bytes for r in batch)
-        while True:
-            keep: deque[_Request] = deque()
-            while self.queue:
-                req = self.queue.popleft()
-                if (len(batch) < self.config.max_batch and req.config == key
-                        and held + req.bytes <= self.config.max_plan_bytes):
-                    batch.append(req)
-                    held += req.bytes
-                else:
-                    keep.append(req)
-            self.queue = keep
-            left = until - time.monotonic()
-            if len(batch) >= self.config.max_batch or left <= 0 or self.closed:
-                return
-            self.cond.wait(left)
-
-    @staticmethod
-    def _admit(batch: list[_Request]) -> list[_Request]:
-        """Drop cancelled requests and fail the expired ones; the rest are planned."""
-        now = time.monotonic()
-        admitted = []
-        for req in batch:
-            if not req.future.set_running_or_notify_cancel():
-                continue
-            if req.deadline is not None and now > req.deadline:
-                waited = (now - req.submitted) * 1000
-                req.future.set_exception(DeadlineExceeded(f"deadline passed after {waited:.1f} ms in the queue"))
-                continue
-            admitted.append(req)
-        return admitted
-
-    def _plan(self, batch: list[_Request]) -> None:
-        start = time.monotonic()
-        ok = False
-        deadlines = [r.deadline for r in batch]
-
-        def stop() -> bool:  # between tokens: shutting down, or nobody is waiting for this plan any more
-            if self.stopping:
-                return True
-            now = time.monotonic()
-            return all(d is not None and now > d for d in deadlines)
-
-        try:
-            only = [r.only for r in batch]
-            received = [r.received for r in batch]
-            plans = self.planner.plan(
-                [r.agents for r in batch],
-                batch[0].config,
-                seeds=[r.seed for r in batch],
-                only=only if any(o is not None for o in only) else None,
-                stop=stop,
-                received=received if any(m is not None for m in received) else None,
-            )
-            senders = [(k, r.only[0], next_history(r.agents[r.only[0]], plans[k].agents[0].action,
-                                                   self.loaded.config.context_len))
-                       for k, r in enumerate(batch) if r.received is not None and r.only]
-            sent = self.planner.messages([(agent, nxt) for _, agent, nxt in senders], batch[0].config.precision)
-            outgoing: dict[int, list[Message]] = {k: m for (k, _, _), m in zip(senders, sent, strict=True)}
-            ok = True
-        except SearchStopped:
-            spent = (time.monotonic() - start) * 1000
-            for req in batch:
-                req.future.set_exception(
-                    ServiceClosed(f"the planning service is shutting down: the plan was stopped after {spent:.0f} ms")
-                    if self.stopping else
-                    DeadlineExceeded(f"deadline passed while planning: the plan was stopped after {spent:.0f} ms"))
-        except Exception as exc:  # validated requests should never fail; if one does, fail its batch only
-            log.exception("planning a batch of %d on %s failed", len(batch), self.version.ref)
-            for req in batch:
-                req.future.set_exception(exc)
-        end = time.monotonic()
-        with self.cond:
-            self.in_flight = 0
-            self.batches += 1
-            self.planned += len(batch)
-        self.observe(BatchReport(self.version.name, self.version.version, len(batch), end - start, ok))
-        if not ok:
-            return
-        for k, (req, plan) in enumerate(zip(batch, plans, strict=True)):
-            timings = {
-                "queue_s": start - req.submitted,
-                "plan_s": end - start,
-                "total_s": time.monotonic() - req.submitted,
-                "batch_size": float(len(batch)),
-            }
-            if req.deadline is not None and end > req.deadline:
-                req.future.set_exception(
-                    DeadlineExceeded(f"deadline passed while planning ({timings['total_s'] * 1000:.1f} ms in all)")
-                )
-            else:
-                req.future.set_result(PlanResult(self.version.name, self.version.version, plan.agents, timings,
-                                                 outgoing.get(k)))
-
-    def stats(self) -> dict[str, Any]:
-        with self.cond:
-            return {
-                "queue_depth": len(self.queue),
-                "in_flight": self.in_flight,
-                "batches": self.batches,
-                "planned": self.planned,
-            }
-
-
 class PlanningService:
     """Plans requests for any model of ``registry``, batching concurrent requests per model version.
 
-    Thread-safe: submit from any thread or event loop. Each model version gets one worker thread with its own
-    planner; workers idle for ``config.idle_worker_s`` are retired.
+    Thread-safe: submit from any thread or event loop. Each model version gets one worker thread per cost class,
+    each with its own planner; workers idle for ``config.idle_worker_s`` are retired.
     """
 
     def __init__(self, registry: Registry, config: ServiceConfig = ServiceConfig()) -> None:
@@ -449,7 +255,7 @@ class PlanningService:
         self.config = config
         self.observers: list[Callable[[BatchReport], None]] = []
         """Called from the worker threads after every planner call (keep them cheap)."""
-        self._workers: dict[tuple[str, int], _VersionWorker] = {}
+        self._workers: dict[tuple[str, int], VersionWorker] = {}
         self._lock = threading.Lock()
         self._closed = False
 
@@ -496,10 +302,10 @@ class PlanningService:
         checked = validate_agents(loaded, _shape_empty_histories(agents, loaded))
         cfg = planner_config(planner, loaded, self.config)
         picked = _check_only(only, loaded.config.n_agents)
-        need = check_search_size(cfg, loaded, len(checked), len(picked) if picked is not None else len(checked),
-                                 self.config)
+        n_planned = len(picked) if picked is not None else len(checked)
+        need = check_search_size(cfg, loaded, len(checked), n_planned, self.config)
         seed = cfg.seed if cfg.seed is not None else random.getrandbits(62)
-        request = _Request(
+        request = Request(
             agents=checked,
             config=cfg.replace(seed=None),
             seed=seed,
@@ -509,6 +315,7 @@ class PlanningService:
             received=None if received is None else check_messages(
                 received, picked, loaded, checked[picked[0]].history_observations.shape[0] if picked else 0),
             bytes=need,
+            flops=plan_flops(loaded.config, cfg, len(checked), n_planned),
         )
         while not worker.enqueue(request):  # it retired between lookup and enqueue
             worker = self._worker(version, retired=worker)
@@ -582,7 +389,7 @@ class PlanningService:
         except TimeoutError:  # wait_for cancelled the future: if it was still queued it will not be planned
             raise DeadlineExceeded("deadline passed before the plan was ready") from None
 
-    def _worker(self, version: ModelVersion, retired: _VersionWorker | None = None) -> _VersionWorker:
+    def _worker(self, version: ModelVersion, retired: VersionWorker | None = None) -> VersionWorker:
         key = (version.name, version.version)
         with self._lock:
             if self._closed:
@@ -590,11 +397,11 @@ class PlanningService:
             worker = self._workers.get(key)
             if worker is None or worker is retired or worker.closed:
                 loaded = self.registry.load(version.ref, device=self.config.device)
-                worker = _VersionWorker(version, loaded, self.config, self._observe, self._forget)
+                worker = VersionWorker(version, loaded, self.config, self._observe, self._forget)
                 self._workers[key] = worker
             return worker
 
-    def _forget(self, worker: _VersionWorker) -> None:
+    def _forget(self, worker: VersionWorker) -> None:
         """Drop a retired worker (its planner and model) unless a fresh one already took its place."""
         with self._lock:
             key = (worker.version.name, worker.version.version)
@@ -629,7 +436,7 @@ class PlanningService:
             w.close("the planning service is shutting down")
         until = time.monotonic() + timeout
         for w in workers:
-            w.thread.join(max(0.0, until - time.monotonic()))
+            w.join(max(0.0, until - time.monotonic()))
 
     def __enter__(self) -> PlanningService:
         return self

@@ -252,6 +252,12 @@ class Workspace:
         """Bytes this workspace holds."""
         return sum(b.numel() * b.element_size() for b in self._buffers.values())
 
+    def clear(self) -> int:
+        """Drop every buffer (a search that took one keeps it until it ends); returns the bytes dropped."""
+        held = self.nbytes()
+        self._buffers = {}
+        return held
+
 
 class KernelStepper:
     """The cached search with each token's whole incremental step in one native call (CPU, see ``kernels``).

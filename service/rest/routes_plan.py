@@ -24,6 +24,8 @@ ERRORS: dict[int | str, dict[str, Any]] = {
     413: {"model": ErrorOut, "description": "request body too large"},
     422: {"model": ErrorOut, "description": "malformed request (the field is named)"},
     429: {"model": ErrorOut, "description": "planning queue full: retry later"},
+    500: {"model": ErrorOut, "description": "the model answered a non-finite action, predicted return or message "
+          "(code non_finite_plan, naming the model version): the plan was withheld"},
     503: {"model": ErrorOut, "description": "the server is shutting down"},
     504: {"model": ErrorOut, "description": "deadline passed before the plan was ready"},
 }
