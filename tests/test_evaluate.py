@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import subprocess
@@ -200,22 +201,39 @@ def test_latency_percentiles() -> None:
     assert latency_summary([])["n"] == 0
 
 
-@pytest.mark.slow
-def test_frames_are_rendered_offscreen_or_refused_clearly(artifact: Path, tmp_path: Path) -> None:
-    """Rendering needs EGL or OSMesa; without them comat-eval says so and exits, writing no frames."""
+def _eval_frames(artifact: Path, tmp_path: Path, gl: str) -> tuple[subprocess.CompletedProcess[str], Path]:
+    """comat-eval --frames in a process of its own (MuJoCo reads MUJOCO_GL once, when it is first imported)."""
     home = tmp_path / "home"
     open_registry(home).publish(artifact, "tiny-hc")
     frames = tmp_path / "frames"
-    env = {**os.environ, "COMAT_HOME": str(home), "OMP_WAIT_POLICY": "PASSIVE", "OMP_NUM_THREADS": "1"}
+    env = {**os.environ, "COMAT_HOME": str(home), "OMP_WAIT_POLICY": "PASSIVE", "OMP_NUM_THREADS": "1",
+           "MUJOCO_GL": gl}
     cmd = [sys.executable, "-m", "client.evaluate", "--local", "--model", "tiny-hc", "--episodes", "1",
            "--max-steps", "4", "--beam-width", "2", "--horizon", "1", "--frames", str(frames), "--no-progress"]
-    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=120)
-    if proc.returncode == 0:
-        result = json.loads(proc.stdout)
-        pngs = sorted(frames.glob("frame_*.png"))
-        assert [p.name for p in pngs] == [f"frame_{t:05d}.png" for t in range(4)]
-        assert result["frames"]["count"] == 4 and all(p.read_bytes()[:4] == b"\x89PNG" for p in pngs)
-    else:
-        assert proc.returncode == 2, proc.stderr
-        assert "offscreen rendering is not available" in proc.stderr
-        assert not list(frames.glob("*.png"))
+    return subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=120), frames
+
+
+@pytest.mark.slow
+def test_frames_are_rendered_offscreen_with_egl(artifact: Path, tmp_path: Path) -> None:
+    """EGL (here Mesa's software renderer; no display, no GPU) draws the tracked cheetah into every frame."""
+    import matplotlib.image
+
+    proc, frames = _eval_frames(artifact, tmp_path, "egl")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    result = json.loads(proc.stdout)
+    pngs = sorted(frames.glob("frame_*.png"))
+    assert [p.name for p in pngs] == [f"frame_{t:05d}.png" for t in range(4)]
+    assert result["frames"]["count"] == 4
+    images = [matplotlib.image.imread(p) for p in pngs]
+    assert all(im.shape[:2] == (320, 480) and im[..., :3].std() > 0.02 for im in images)  # a scene, not a blank
+    assert all(not np.array_equal(a, b) for a, b in itertools.pairwise(images))  # the cheetah moves
+
+
+@pytest.mark.slow
+def test_frames_are_refused_clearly_without_an_offscreen_platform(artifact: Path, tmp_path: Path) -> None:
+    """With no GL platform (MUJOCO_GL=disable, as in the service image) comat-eval says so and exits 2 before
+    playing, writing no frames."""
+    proc, frames = _eval_frames(artifact, tmp_path, "disable")
+    assert proc.returncode == 2, proc.stderr[-3000:]
+    assert "offscreen rendering is not available here (MUJOCO_GL=disable" in proc.stderr
+    assert not list(frames.glob("*.png")) and proc.stdout == ""

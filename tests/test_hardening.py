@@ -103,9 +103,11 @@ def test_one_request_cannot_ask_for_unbounded_work(http: httpx.Client) -> None:
     assert http.post("/v1/plan", json=body()).status_code == 200
 
 
-def test_a_short_deadline_stops_the_plan_and_frees_the_server(http: httpx.Client) -> None:
-    wide = {"beam_width": 256, "n_expand": 16, "horizon": 1}  # within the server's limits, yet slow
-    late = http.post("/v1/plan", json=body(planner=wide, deadline_ms=50))
+def test_a_deadline_that_has_passed_is_a_504_and_frees_the_server(http: httpx.Client) -> None:
+    """A deadline of 0 ms has passed before any work: the widest plan the limits allow is answered 504, not
+    planned. (Plans stopped between tokens when their deadline passes: test_planning_service.)"""
+    wide = {"beam_width": 256, "n_expand": 16, "horizon": 1}  # the most work the server's limits allow
+    late = http.post("/v1/plan", json=body(planner=wide, deadline_ms=0))
     assert refused(late, 504)["code"] == "deadline_exceeded"
     assert http.post("/v1/plan", json=body()).status_code == 200
 
@@ -298,30 +300,74 @@ def test_grpc_bytes_that_do_not_parse_are_invalid_argument(serve: dict[str, Any]
         assert client.plan("tiny", make_agents(), planner={"beam_width": 4, "horizon": 1})["agents"]
 
 
-@pytest.mark.slow
+# comat-serve whose plans never end on their own: each one asks its stop check, token after token, until it says
+# stop. The grace period is 3 s instead of 10 so that the test waits less; what happens within it is the same.
+ENDLESS_PLANS = """
+import sys
+import threading
+
+import service.main
+from comat_core.planning import planner
+
+
+def endless(self, requests, config=None, *, stop, **kwargs):
+    while not stop():
+        threading.Event().wait(0.01)
+    raise planner.SearchStopped("stopped")
+
+
+planner.Planner.plan = endless
+service.main.SHUTDOWN_GRACE_S = 3.0
+sys.exit(service.main.main(sys.argv[1:]))
+"""
+
+
 def test_sigterm_ends_the_plans_in_flight_with_a_proper_error(tmp_path: Path) -> None:
-    """Plans far longer than the grace period: whatever is unfinished a second before it ends is stopped and
-    answered 503 unavailable (JSON, never a cut connection or a 500), and the server exits 0."""
+    """Plans that would outlast any grace period: the one in flight is stopped a second before the period ends,
+    the queued ones are failed, all answered 503 unavailable (JSON, never a cut connection or a 500), and the
+    server exits 0."""
+    import json
+    import os
     import signal
+    import subprocess
+    import sys
     from concurrent.futures import ThreadPoolExecutor
 
-    registry = open_registry(tmp_path / "home")
-    publish_tiny(registry, tmp_path, n_embd=64, n_head=4, horizon=3)
-    heavy = {"beam_width": 1024, "n_expand": 64, "horizon": 3}  # about 12 s per plan on one 2-core machine core
-    flags = ("--default-model", "tiny", "--no-batching", "--max-beam-width", "1024", "--max-n-expand", "64",
-             "--max-search-rows", "1000000")
-    with comat_serve(tmp_path / "home", *flags) as ports, ThreadPoolExecutor(4) as pool:
-        def post() -> httpx.Response:
-            return httpx.post(f"{ports['url']}/v1/plan", json=body(planner=heavy), timeout=60)
+    home = tmp_path / "home"
+    publish_tiny(open_registry(home), tmp_path)
+    port_file = tmp_path / "ports.json"
+    cmd = [sys.executable, "-c", ENDLESS_PLANS, "--http-port", "0", "--grpc-port", "-1", "--port-file",
+           str(port_file), "--home", str(home), "--threads", "1", "--log-level", "warning", "--default-model",
+           "tiny", "--no-batching"]
+    env = {**os.environ, "OMP_WAIT_POLICY": "PASSIVE", "COMAT_HOME": str(home)}
+    repo = Path(__file__).resolve().parents[1]
+    log = tmp_path / "serve.log"
+    with log.open("w") as out:
+        proc = subprocess.Popen(cmd, cwd=repo, env=env, stdout=out, stderr=subprocess.STDOUT, text=True)
+    try:
+        until = time.monotonic() + 60
+        while not port_file.exists():
+            assert proc.poll() is None and time.monotonic() < until, log.read_text()[-3000:]
+            time.sleep(0.05)
+        url = f"http://127.0.0.1:{json.loads(port_file.read_text())['http_port']}"
+        with ThreadPoolExecutor(4) as pool:
+            def post() -> httpx.Response:
+                return httpx.post(f"{url}/v1/plan", json=body(), timeout=60)
 
-        answers = [pool.submit(post) for _ in range(4)]
-        until = time.monotonic() + 30
-        while "comat_queue_depth 3.0" not in httpx.get(f"{ports['url']}/metrics").text:
-            assert time.monotonic() < until  # one plan in flight, three queued: now stop the server
-            time.sleep(0.2)
-        ports["proc"].send_signal(signal.SIGTERM)
-        codes = [a.result() for a in answers]
-        assert ports["proc"].wait(timeout=30) == 0
-    assert all(r.status_code in (200, 503) for r in codes), [r.text for r in codes]
-    stopped = [r.json()["error"] for r in codes if r.status_code == 503]
-    assert stopped and all(e["code"] == "unavailable" for e in stopped)
+            answers = [pool.submit(post) for _ in range(4)]
+            until = time.monotonic() + 60
+            while "comat_queue_depth 3.0" not in httpx.get(f"{url}/metrics", timeout=10).text:
+                assert time.monotonic() < until  # one plan in flight, three queued: now stop the server
+                time.sleep(0.05)
+            proc.send_signal(signal.SIGTERM)
+            replies = [a.result() for a in answers]
+        assert proc.wait(timeout=60) == 0, log.read_text()[-3000:]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=30)
+    assert [r.status_code for r in replies] == [503] * 4, [r.text[:300] for r in replies]
+    errors = [r.json()["error"] for r in replies]
+    assert all(e["code"] == "unavailable" for e in errors)
+    stopped = [e for e in errors if "the plan was stopped" in e["message"]]
+    assert len(stopped) == 1, errors  # the one in flight; the three queued never started

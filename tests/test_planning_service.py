@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import asyncio
+import sys
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -28,10 +31,57 @@ def registry(tmp_path: Path) -> Registry:
 
 
 @pytest.fixture
-def service(registry: Registry) -> PlanningService:
+def service(registry: Registry) -> Iterator[PlanningService]:
     svc = PlanningService(registry, ServiceConfig(max_wait_ms=20.0))
     yield svc
     svc.close()
+
+
+class Clock:
+    """The planning modules' ``time``, whose ``monotonic()`` the test moves on by hand: deadlines pass when the
+    test says so, not when a machine happens to be slow enough."""
+
+    def __init__(self) -> None:
+        self.ahead = 0.0
+
+    def monotonic(self) -> float:
+        return time.monotonic() + self.ahead
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(time, name)
+
+
+@pytest.fixture
+def clock(monkeypatch: pytest.MonkeyPatch) -> Clock:
+    """A Clock as the ``time`` of every planning module that reads it (the service's, its workers')."""
+    fake = Clock()
+    for name, module in list(sys.modules.items()):
+        if name.startswith("comat_core.planning") and getattr(module, "time", None) is time:
+            monkeypatch.setattr(module, "time", fake)
+    return fake
+
+
+@pytest.fixture
+def hold(monkeypatch: pytest.MonkeyPatch) -> tuple[threading.Event, threading.Event]:
+    """(entered, release): the next plan that has a stop check is parked at its first one (before its first
+    token), ``entered`` set, until ``release`` is set; the check then answers as it would have."""
+    real = Planner.plan
+    entered, release = threading.Event(), threading.Event()
+
+    def plan(self: Planner, *args: Any, stop: Any = None, **kwargs: Any) -> Any:
+        if stop is None or entered.is_set():
+            return real(self, *args, stop=stop, **kwargs)
+
+        def held() -> bool:
+            if not entered.is_set():
+                entered.set()
+                release.wait(30)
+            return bool(stop())
+
+        return real(self, *args, stop=held, **kwargs)
+
+    monkeypatch.setattr(Planner, "plan", plan)
+    return entered, release
 
 
 def test_step_seed_is_pure_and_in_range() -> None:
@@ -67,13 +117,16 @@ def test_plan_only_some_agents(service: PlanningService) -> None:
 
 
 def test_concurrent_submits_are_batched_and_all_answered(service: PlanningService, registry: Registry) -> None:
+    """24 requests queued while the worker is busy are planned in batches of at most max_batch (16)."""
+    release = block_worker(service)
     reports: list[BatchReport] = []
     service.observers.append(reports.append)
     requests = [make_agents(seed=s) for s in range(24)]
     futures = [service.submit("tiny", a, {**FAST, "seed": s}) for s, a in enumerate(requests)]
+    release.set()
     results = [f.result(10) for f in futures]
-    assert max(r.timings["batch_size"] for r in results) > 1
-    assert sum(r.size for r in reports) == 24
+    assert [r.size for r in reports] == [16, 8]
+    assert [r.timings["batch_size"] for r in results] == [16.0] * 16 + [8.0] * 8
     planner = Planner(registry.load("tiny:1"))
     for s, (agents, result) in enumerate(zip(requests, results, strict=True)):  # batching changes no plan
         want = planner.plan([agents], PlannerConfig(beam_width=4, horizon=1, seed=s))[0]
@@ -81,18 +134,23 @@ def test_concurrent_submits_are_batched_and_all_answered(service: PlanningServic
 
 
 def test_different_planner_configs_never_share_a_batch(service: PlanningService) -> None:
+    """Eight queued requests, beam widths 2 and 3 in turn: one batch of each width, in the order they came."""
+    release = block_worker(service)
     reports: list[BatchReport] = []
     service.observers.append(reports.append)
     futures = [service.submit("tiny", make_agents(), {"beam_width": 2 + s % 2, "horizon": 1}) for s in range(8)]
+    release.set()
     results = [f.result(10) for f in futures]
-    assert all(r.timings["batch_size"] <= 4 for r in results)
-    assert sum(r.size for r in reports) == 8
+    assert [r.size for r in reports] == [4, 4]
+    assert [r.timings["batch_size"] for r in results] == [4.0] * 8
 
 
 def test_no_batching_plans_one_at_a_time(registry: Registry) -> None:
     with PlanningService(registry, ServiceConfig(batching=False, max_wait_ms=20.0)) as svc:
+        release = block_worker(svc)  # all six queued together, as a batching service would batch them
         futures = [svc.submit("tiny", make_agents(), FAST) for _ in range(6)]
-        assert all(f.result(10).timings["batch_size"] == 1 for f in futures)
+        release.set()
+        assert [f.result(10).timings["batch_size"] for f in futures] == [1.0] * 6
 
 
 def test_full_queue_is_refused(registry: Registry) -> None:
@@ -106,18 +164,19 @@ def test_full_queue_is_refused(registry: Registry) -> None:
         assert all(len(f.result(10).agents) == 2 for f in queued)
 
 
-def test_expired_deadline_is_not_planned(registry: Registry) -> None:
+def test_expired_deadline_is_not_planned(registry: Registry, clock: Clock) -> None:
     with PlanningService(registry, ServiceConfig(max_wait_ms=0.0)) as svc:
         release = block_worker(svc)
-        late = svc.submit("tiny", make_agents(), FAST, deadline=time.monotonic() + 0.05)
-        time.sleep(0.1)
+        late = svc.submit("tiny", make_agents(), FAST, deadline=clock.monotonic() + 60)
+        clock.ahead = 120  # its deadline passes while it waits behind the blocking request
         release.set()
-        with pytest.raises(DeadlineExceeded):
+        with pytest.raises(DeadlineExceeded, match="in the queue"):
             late.result(10)
-        time.sleep(0.1)
-        assert svc.stats()["models"]["tiny:1"]["planned"] == 1  # only the blocking request was planned
+        assert len(svc.plan("tiny", make_agents(), FAST).agents) == 2  # planned after the late one was dropped
+        counts = svc.stats()["models"]["tiny:1"]
+        assert (counts["batches"], counts["planned"]) == (2, 2)  # the blocking request and the last one only
         with pytest.raises(DeadlineExceeded):
-            svc.plan("tiny", make_agents(), FAST, deadline=time.monotonic() - 1.0)
+            svc.plan("tiny", make_agents(), FAST, deadline=clock.monotonic() - 1.0)
 
 
 def test_unknown_model(service: PlanningService) -> None:
@@ -178,9 +237,11 @@ def test_alias_move_is_picked_up(service: PlanningService, registry: Registry, t
 def test_idle_workers_retire_and_come_back(registry: Registry) -> None:
     with PlanningService(registry, ServiceConfig(idle_worker_s=0.05)) as svc:
         svc.plan("tiny", make_agents(), FAST)
-        time.sleep(0.3)
+        until = time.monotonic() + 30
+        while svc._workers:  # once idle for 50 ms it retires, and the service lets go of it and its planners
+            assert time.monotonic() < until, "the idle worker never retired"
+            time.sleep(0.01)
         assert svc.stats()["models"] == {}
-        assert svc._workers == {}  # retired workers let go of their planner
         assert len(svc.plan("tiny", make_agents(), FAST).agents) == 2
 
 
@@ -188,10 +249,13 @@ def test_close_fails_queued_requests(registry: Registry) -> None:
     svc = PlanningService(registry, ServiceConfig(max_wait_ms=0.0))
     release = block_worker(svc)
     queued = svc.submit("tiny", make_agents(), FAST)
-    threading.Timer(0.2, release.set).start()
-    svc.close()
+    closing = threading.Thread(target=svc.close)  # waits for the blocked batch to finish
+    closing.start()
     with pytest.raises(ServiceClosed):
-        queued.result(1)
+        queued.result(30)  # failed by close() while the worker was still busy with the batch before it
+    release.set()
+    closing.join(30)
+    assert not closing.is_alive()
     with pytest.raises(ServiceClosed):
         svc.submit("tiny", make_agents())
 
@@ -228,42 +292,44 @@ def test_plan_async_and_its_deadline(service: PlanningService) -> None:
     assert isinstance(err, DeadlineExceeded)
 
 
-HEAVY = {"beam_width": 1024, "n_expand": 16, "horizon": 1}  # hundreds of milliseconds for the tiny model
-WIDE = ServiceConfig(max_beam_width=1024, max_search_rows=1 << 20, max_wait_ms=0.0)
-
-
-def _in_flight(svc: PlanningService) -> None:
-    until = time.monotonic() + 10.0
-    while svc.stats()["in_flight"] < 1:
-        assert time.monotonic() < until
-        time.sleep(0.005)
-
-
-def test_a_plan_past_its_deadline_is_stopped_between_tokens(registry: Registry) -> None:
+def test_a_plan_past_its_deadline_is_stopped_between_tokens(
+    registry: Registry, clock: Clock, hold: tuple[threading.Event, threading.Event]
+) -> None:
     """Nobody waits for it any more, so it stops costing anything: the next request is planned at once."""
-    # Four times HEAVY (seconds of search) against a quarter-second deadline: long enough for the idle worker
-    # to take the request up on a loaded machine, far shorter than the search.
-    heavier = {**HEAVY, "beam_width": 4096}
-    config = ServiceConfig(max_beam_width=4096, max_search_rows=1 << 20, max_wait_ms=0.0)
-    with PlanningService(registry, config) as svc:
-        late = svc.submit("tiny", make_agents(), heavier, deadline=time.monotonic() + 0.25)
+    entered, release = hold
+    with PlanningService(registry, ServiceConfig(max_wait_ms=0.0)) as svc:
+        late = svc.submit("tiny", make_agents(), FAST, deadline=clock.monotonic() + 60)
+        assert entered.wait(30)  # taken up in time, and about to generate its first token
+        clock.ahead = 120  # now its deadline has passed
+        release.set()
         with pytest.raises(DeadlineExceeded, match="the plan was stopped"):
             late.result(30)
         assert svc.plan("tiny", make_agents(), FAST).agents  # the worker is free again
 
 
-def test_closing_the_service_stops_the_plan_in_flight(registry: Registry) -> None:
-    svc = PlanningService(registry, WIDE)
-    running = svc.submit("tiny", make_agents(), HEAVY)
-    _in_flight(svc)
-    svc.close()
+def test_closing_the_service_stops_the_plan_in_flight(
+    registry: Registry, hold: tuple[threading.Event, threading.Event]
+) -> None:
+    entered, release = hold
+    svc = PlanningService(registry, ServiceConfig(max_wait_ms=0.0))
+    running = svc.submit("tiny", make_agents(), FAST)
+    assert entered.wait(30)
+    svc.close(timeout=0.0)  # tells the plan in flight to stop, and does not wait for it
+    release.set()
     with pytest.raises(ServiceClosed, match="the plan was stopped"):
         running.result(30)
 
 
-def test_a_plan_with_time_left_is_not_stopped(registry: Registry) -> None:
-    with PlanningService(registry, WIDE) as svc:
-        result = svc.submit("tiny", make_agents(), FAST, deadline=time.monotonic() + 60).result(30)
+def test_a_plan_with_time_left_is_not_stopped(
+    registry: Registry, clock: Clock, hold: tuple[threading.Event, threading.Event]
+) -> None:
+    entered, release = hold
+    with PlanningService(registry, ServiceConfig(max_wait_ms=0.0)) as svc:
+        running = svc.submit("tiny", make_agents(), FAST, deadline=clock.monotonic() + 60)
+        assert entered.wait(30)
+        clock.ahead = 30  # half its time gone: it goes on
+        release.set()
+        result = running.result(30)
     assert len(result.agents) == 2
 
 
@@ -290,9 +356,8 @@ def test_a_batch_holds_no_more_than_the_memory_budget(registry: Registry) -> Non
         futures = [svc.submit("tiny", make_agents(seed=s), {**wide, "seed": s}) for s in range(6)]
         release.set()
         results = [f.result(30) for f in futures]
-    assert max(r.timings["batch_size"] for r in results) == 2
-    assert sum(r.size for r in reports if r.size > 1) + sum(1 for r in reports if r.size == 1) >= 6
-
+    assert [r.size for r in reports] == [2, 2, 2]  # in one batch of six without the budget
+    assert [r.timings["batch_size"] for r in results] == [2.0] * 6
 
 
 def test_a_request_is_validated_once(registry: Registry, monkeypatch: pytest.MonkeyPatch) -> None:

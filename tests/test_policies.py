@@ -108,7 +108,7 @@ def test_shipped_policies_drive_their_task(name: str) -> None:
 
 
 def test_export_from_stable_baselines3_matches_its_policy() -> None:
-    pytest.importorskip("stable_baselines3")
+    """stable-baselines3 comes with the dev extra: this runs wherever the tests do."""
     from comat_lab.behaviour.train_mujoco import Args, build, export_policy
 
     model, venv, _ = build(Args(n_envs=1, hidden=16, n_steps=64, batch_size=64))

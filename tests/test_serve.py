@@ -44,11 +44,16 @@ def wait_ready(proc: subprocess.Popen[str], port_file: Path, timeout: float = 60
     return info
 
 
-def stop(proc: subprocess.Popen[str]) -> tuple[int, float, str]:
-    start_s = time.monotonic()
+def stop(proc: subprocess.Popen[str]) -> tuple[int, str]:
+    """SIGTERM, and the exit status and output once it has exited."""
     proc.send_signal(signal.SIGTERM)
-    out = proc.communicate(timeout=20)[0]
-    return proc.returncode, time.monotonic() - start_s, out
+    out = proc.communicate(timeout=60)[0]  # only so that a server that never stops fails the test
+    return proc.returncode, out
+
+
+def events(out: str) -> list[dict[str, object]]:
+    """The JSON log lines of a run."""
+    return [json.loads(line) for line in out.splitlines() if line.startswith("{")]
 
 
 def test_first_start_serves_the_bundled_model_and_stops_on_sigterm(tmp_path: Path) -> None:
@@ -71,11 +76,13 @@ def test_first_start_serves_the_bundled_model_and_stops_on_sigterm(tmp_path: Pat
             spec["action_low"] - 1e-6 <= x <= spec["action_high"] + 1e-6 for a in plan["agents"] for x in a["action"]
         )
     finally:
-        code, seconds, out = stop(proc)
+        code, out = stop(proc)
     assert code == 0, out
-    assert seconds < 10
-    events = [json.loads(line)["event"] for line in out.splitlines() if line.startswith("{")]
-    assert "published the bundled model" in events and events[-1] == "stopped"
+    logged = [e for e in events(out) if e["logger"] == "comat.serve"]
+    names = [e["event"] for e in logged]
+    assert "published the bundled model" in names
+    assert names[-3:] == ["ready", "stopping", "stopped"]  # nothing between: both servers stopped without an error
+    assert logged[-2]["reason"] == "signal"  # by SIGTERM, not because a server ended by itself
 
     port_file.unlink()
     proc = start(home, port_file, "--grpc-port", "-1")  # a second start keeps the registry as it is
@@ -85,7 +92,7 @@ def test_first_start_serves_the_bundled_model_and_stops_on_sigterm(tmp_path: Pat
         with PlannerHttpClient(f"http://127.0.0.1:{info['http_port']}") as client:
             assert [m["n_versions"] for m in client.models()] == [1]
     finally:
-        code, _, out = stop(proc)
+        code, out = stop(proc)
     assert code == 0, out
     assert "published the bundled model" not in out
 

@@ -94,20 +94,33 @@ def test_mappo_trains_resumes_and_exports_a_team_that_plays_legally(tmp_path: Pa
 
 
 @pytest.mark.parametrize(("map_name", "obs_dim", "n_actions"), [("5m_vs_6m", 140, 11), ("3s5z_vs_3s6z", 218, 14)])
-def test_the_shipped_teams_fit_their_map_and_are_ordered_by_strength(map_name: str, obs_dim: int,
-                                                                     n_actions: int) -> None:
+def test_the_shipped_teams_fit_their_map(map_name: str, obs_dim: int, n_actions: int) -> None:
     from comat_core.envs.team_policy import load_team
 
-    levels = {level: load_team(map_name, level) for level in ("team", "medium", "poor")}
-    for level, team in levels.items():
+    for level in ("team", "medium", "poor"):
+        team = load_team(map_name, level)
         assert (team.obs_dim, team.n_actions) == (obs_dim, n_actions)
         assert team.info["level"] == level and team.info["evaluation"]["episodes"] >= 100
         assert "run_dir" not in team.info["settings"]  # nothing of the machine it was trained on
-    evaluation = {level: team.info["evaluation"] for level, team in levels.items()}
-    assert evaluation["team"]["mean_return"] > evaluation["medium"]["mean_return"] > evaluation["poor"]["mean_return"]
-    assert evaluation["team"]["win_rate"] > evaluation["poor"]["win_rate"]
     with pytest.raises(ComatError, match="train one"):
         load_team(map_name, "legendary")
+
+
+@pytest.mark.smax
+@pytest.mark.slow
+@pytest.mark.parametrize(("map_name", "battles"), [("5m_vs_6m", 200), ("3s5z_vs_3s6z", 48)])
+def test_the_shipped_teams_are_ordered_by_strength_in_play(map_name: str, battles: int) -> None:
+    """Each level plays the same seeded battles, sampling its actions as the dataset builds do: mean return
+    team > medium > poor, and the team wins more often than the poor one. ``battles`` keeps each gap at least
+    three standard errors wide by the shipped evaluations (the team and the medium one are close on 5m_vs_6m)."""
+    from comat_core.envs.team_policy import load_team
+    from comat_lab.behaviour.train_smax import evaluate_team
+
+    played = {level: evaluate_team(map_name, load_team(map_name, level), battles, seed=0)
+              for level in ("team", "medium", "poor")}
+    returns = {level: stats["mean_return"] for level, stats in played.items()}
+    assert returns["team"] > returns["medium"] > returns["poor"], played
+    assert played["team"]["win_rate"] > played["poor"]["win_rate"], played
 
 
 def _recurrent_team(obs_dim: int = 6, hidden: int = 5, n_actions: int = 4, seed: int = 0) -> TeamPolicy:

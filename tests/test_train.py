@@ -149,7 +149,7 @@ def test_cli_trains_an_artifact_that_loads(tmp_path: Path, small_dataset: MultiA
     assert np.isfinite(loaded.manifest["metrics"]["val_loss"])
     tokens = random_tokens(loaded.config)
     logits, _ = loaded.model(tokens, torch.ones(2, loaded.config.window_steps, dtype=torch.bool))
-    assert torch.isfinite(logits).any()
+    assert logits.shape[:3] == tokens.shape and torch.isfinite(logits).all()
     lines = (out / "metrics.jsonl").read_text().splitlines()
     assert [json.loads(line)["step"] for line in lines] == [3]
 
@@ -162,11 +162,14 @@ def test_cli_bad_dataset_path_exits_2_with_a_clear_message(tmp_path: Path, capsy
     assert not (tmp_path / "run").exists()
 
 
+@pytest.mark.slow
 def test_comat_beats_mat_on_the_coupled_dataset(tmp_path: Path) -> None:
-    """Same data, budget and seed: the neighbours' history (context) must lower the validation loss clearly."""
+    """Same data, budget and seed: the neighbours' history (context) must lower the validation loss clearly.
+
+    In fp32 on every machine: "auto" trains in bf16 where the CPU has it, and the margin is fp32's."""
     dataset = make_coupled_dataset(n_agents=3, n_episodes=200, episode_len=30, seed=0)
     cfg = TrainConfig(batch_size=64, max_steps=600, learning_rate=3e-3, val_fraction=0.25, eval_every=600,
-                      checkpoint_every=10000, seed=0)
+                      checkpoint_every=10000, seed=0, precision="fp32")
     val: dict[str, float] = {}
     t0 = time.perf_counter()
     for context in ("attention", "none"):
