@@ -72,7 +72,8 @@ def test_beam_search_finds_the_rare_good_action_that_greedy_decoding_misses(plan
     target = planner.loaded.manifest["train_config"]["value_target"]
     assert planner.value.target == target and planner.value.discount == (0.99 if target == "discounted" else 1.0)
     greedy, _, _ = played(planner, PlannerConfig(mode="greedy"))
-    beam, predicted, _ = played(planner, PlannerConfig(beam_width=8, n_expand=4, cdf_act=0.0, horizon=0))
+    beam, predicted, _ = played(planner, PlannerConfig(beam_width=8, n_expand=4, cdf_act=0.0, horizon=0,
+                                                        act="scored"))
     assert greedy <= 0.1, greedy  # the data's typical action earns nothing
     assert beam >= 0.8, (beam, greedy)
     # A one-step episode returns at most 1. Its reward is counted once: the plain sum's value R_0 already holds
@@ -83,7 +84,7 @@ def test_beam_search_finds_the_rare_good_action_that_greedy_decoding_misses(plan
 def test_the_acted_action_is_the_one_the_search_scored(planner: Planner) -> None:
     """With act='scored' a beam search whose best beam is the greedy candidate acts the greedy action; the legacy
     'expectation' act mixes dimensions and stays at the data's typical action here."""
-    one = PlannerConfig(beam_width=1, n_expand=1, horizon=0, seed=0)  # the greedy candidate alone is scored
+    one = PlannerConfig(beam_width=1, n_expand=1, horizon=0, seed=0, act="scored")  # the greedy candidate alone
     greedy = played(planner, PlannerConfig(mode="greedy"), n=4)[2]
     np.testing.assert_allclose(played(planner, one, n=4)[2], greedy, atol=1e-6)
     legacy, _, _ = played(planner, PlannerConfig(beam_width=8, n_expand=4, cdf_act=0.0, horizon=0, act="expectation"))

@@ -98,9 +98,11 @@ SETTINGS: tuple[Setting, ...] = (
             "top 40% of the mass; 0: every token)", low=0.0, high=1.0, high_open=True),
     Setting("discount", float, None, "discount of the predicted rewards and of the value at a beam's end (unset: "
             "the one the model's value was trained with)", low=0.0, high=1.0, low_open=True, optional=True),
-    Setting("act", str, "scored", "scored: act the best beam's own first action, the greedy (COMAT-BC) action "
-            "scored beside the sampled ones; expectation: each action dimension's expectation given the best "
-            "beam's earlier tokens (an action no beam scored)", choices=("scored", "expectation")),
+    Setting("act", str, "expectation", "expectation: each action dimension's expectation given the best beam's "
+            "earlier tokens (not an action any beam scored, but the one that drives the models trained here best); "
+            "scored: the best beam's own first action, the greedy (COMAT-BC) action scored beside the sampled ones "
+            "(the Trajectory Transformer's choice; it needs a value that ranks actions: docs/planner.md)",
+            choices=("expectation", "scored")),
     Setting("mode", str, "beam", "beam: the cached beam search; greedy: COMAT-BC, no search; naive: the search by "
             "full recomputation (a reference)", choices=("beam", "greedy", "naive")),
     Setting("precision", str, "fp32", "fp32; bf16; auto: bf16 on a GPU or a CPU with AMX / AVX-512 BF16, else fp32",
@@ -116,7 +118,7 @@ SETTING: dict[str, Setting] = {s.name: s for s in SETTINGS}
 
 Mode = Literal["beam", "greedy", "naive"]
 Decoding = Literal["expectation", "bin"]
-Act = Literal["scored", "expectation"]
+Act = Literal["expectation", "scored"]
 Precision = Literal["auto", "fp32", "bf16"]
 
 
