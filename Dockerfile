@@ -18,6 +18,7 @@ COPY comat_wire ./comat_wire
 COPY comat_core ./comat_core
 COPY service ./service
 COPY client ./client
+COPY comat_eval ./comat_eval
 COPY comat_lab ./comat_lab
 # The install compiles the planner's native CPU kernel (one library, a code path per CPU level); the compiler
 # goes again in the same layer: the installed kernel needs none at run time

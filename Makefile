@@ -19,7 +19,7 @@ $(VENV)/.installed: pyproject.toml setup.py requirements/smax-no-deps.txt
 setup: $(VENV)/.installed
 
 demo: setup
-	$(BIN)/python -m client.demo
+	$(BIN)/python -m comat_eval.demo
 
 lint: setup
 	$(BIN)/ruff check .

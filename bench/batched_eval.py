@@ -1,5 +1,5 @@
 """Batched against sequential evaluation: episodes in lockstep (one planner call per step for all of them) or
-one after the other, through ``comat-eval --local``'s own path (:func:`client.evaluate.evaluate`).
+one after the other, through ``comat-eval --local``'s own path (:func:`comat_eval.evaluate.evaluate`).
 
 For each planner setting (greedy, the COMAT-BC variant; beam 16 / horizon 2 by default) the same episodes are
 played both ways in the same run, on one torch thread, ``--repeats`` times alternating; the returns must be
@@ -38,10 +38,10 @@ from typing import Any
 
 import torch
 
-from client.evaluate import evaluate
-from client.transports import LocalTransport
 from comat_core.hardware import describe
 from comat_core.planning.steppers import KernelStepper
+from comat_eval.evaluate import evaluate
+from comat_eval.transports import LocalTransport
 
 SETTINGS: dict[str, dict[str, Any]] = {
     "greedy": {"mode": "greedy"},

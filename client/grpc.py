@@ -9,17 +9,20 @@ transport agnostic. ``agent_stream`` opens one agent's ``PlanStream`` into an ep
 from __future__ import annotations
 
 import queue
-from collections.abc import Iterator, Mapping, Sequence
-from typing import Any, NamedTuple
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from typing import Any, NamedTuple, TypeVar
 
 import grpc
 import numpy as np
 
 from comat_wire.agents import AgentState, Message
+from comat_wire.calls import called_with
 from comat_wire.grpc import messages as convert
 from comat_wire.grpc._gen import planner_pb2 as pb
 from comat_wire.grpc._gen import planner_pb2_grpc as pb_grpc
 from comat_wire.grpc.status import error_from_rpc
+
+Reply = TypeVar("Reply")
 
 
 class AgentStream:
@@ -126,10 +129,11 @@ class AgentPlanStream:
         self._call = stub.PlanAgentStream(iter(self._requests.get, None), timeout=timeout_s)
         self._replies: Iterator[pb.AgentPlanResponse] = iter(self._call)
 
-    def step(self, model: str, agent: int, state: AgentState, messages: Sequence[Message] = (),
-             planner: Mapping[str, Any] | None = None) -> dict[str, Any]:
-        """This step's answer, shaped like :meth:`PlannerGrpcClient.plan_agent`'s."""
-        self._requests.put(convert.agent_plan_request(model, agent, state, messages, planner))
+    @called_with(convert.agent_plan_request)
+    def step(self, request: pb.AgentPlanRequest) -> dict[str, Any]:
+        """This step's answer (the arguments of :meth:`PlannerGrpcClient.plan_agent` but its timeout), shaped like
+        :meth:`PlannerGrpcClient.plan_agent`'s."""
+        self._requests.put(request)
         try:
             return convert.agent_response_dict(next(self._replies))
         except grpc.RpcError as err:
@@ -202,11 +206,7 @@ class PlannerGrpcClient:
         ``timeout_s`` is the call's gRPC deadline (the server stops trying once it passes).
         """
         request = convert.plan_request(model, agents, planner, plan_agents)
-        try:
-            response = self.stub.Plan(request, timeout=timeout_s)
-        except grpc.RpcError as err:
-            raise error_from_rpc(err) from None
-        return convert.response_dict(response)
+        return convert.response_dict(self._call(self.stub.Plan, request, timeout_s))
 
     def plan_agent(
         self,
@@ -220,26 +220,16 @@ class PlannerGrpcClient:
         """Decentralized: plan ``agent`` from its own ``state`` and the ``messages`` its neighbours sent it;
         the answer (shaped like REST ``POST /v1/plan/agent``) carries the messages it sends them next."""
         request = convert.agent_plan_request(model, agent, state, messages, planner)
-        try:
-            response = self.stub.PlanAgent(request, timeout=timeout_s)
-        except grpc.RpcError as err:
-            raise error_from_rpc(err) from None
-        return convert.agent_response_dict(response)
+        return convert.agent_response_dict(self._call(self.stub.PlanAgent, request, timeout_s))
 
     def models(self, timeout_s: float | None = 30.0) -> list[dict[str, Any]]:
         """Every model name: ``{"name", "n_versions", "latest_version", "aliases", "updated_at"}``."""
-        try:
-            response = self.stub.ListModels(pb.ListModelsRequest(), timeout=timeout_s)
-        except grpc.RpcError as err:
-            raise error_from_rpc(err) from None
+        response = self._call(self.stub.ListModels, pb.ListModelsRequest(), timeout_s)
         return [convert.summary_dict(m) for m in response.models]
 
     def model(self, name: str, timeout_s: float | None = 30.0) -> dict[str, Any]:
         """One model name: ``{"name", "versions": [...oldest first], "aliases"}``."""
-        try:
-            response = self.stub.GetModel(pb.GetModelRequest(name=name), timeout=timeout_s)
-        except grpc.RpcError as err:
-            raise error_from_rpc(err) from None
+        response = self._call(self.stub.GetModel, pb.GetModelRequest(name=name), timeout_s)
         return {
             "name": response.name,
             "versions": [convert.version_dict(v) for v in response.versions],
@@ -270,6 +260,14 @@ class PlannerGrpcClient:
     def agent_plan_stream(self, timeout_s: float | None = None) -> AgentPlanStream:
         """A ``PlanAgentStream``: one agent's decentralized steps on one stream (the server keeps no state)."""
         return AgentPlanStream(self.stub, timeout_s)
+
+    @staticmethod
+    def _call(rpc: Callable[..., Reply], request: Any, timeout_s: float | None) -> Reply:
+        """One unary call; a failed one raises the comat error its status stands for."""
+        try:
+            return rpc(request, timeout=timeout_s)
+        except grpc.RpcError as err:
+            raise error_from_rpc(err) from None
 
     def close(self) -> None:
         self.channel.close()

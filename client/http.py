@@ -12,12 +12,11 @@ MuJoCo (the client-only install of ``docs/service.md``).
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
 from typing import Any
 
 import httpx
 
-from comat_wire.agents import AgentState, Message
+from comat_wire.calls import called_with
 from comat_wire.rest import agent_answer, agent_plan_body, error_of, plan_body
 
 
@@ -34,30 +33,18 @@ class PlannerHttpClient:
         headers = {"Authorization": f"Bearer {token}"} if token else None
         self._http = httpx.Client(base_url=base_url.rstrip("/"), timeout=timeout, headers=headers)
 
-    def plan(
-        self,
-        model: str,
-        agents: Sequence[AgentState],
-        planner: Mapping[str, Any] | None = None,
-        plan_agents: Sequence[int] | None = None,
-        deadline_ms: float | None = None,
-    ) -> dict[str, Any]:
-        """Plan one joint step; the response JSON ({"model", "agents", "timings"})."""
-        return self._json("POST", "/v1/plan", plan_body(model, agents, planner, plan_agents, deadline_ms))
+    @called_with(plan_body)
+    def plan(self, body: dict[str, Any]) -> dict[str, Any]:
+        """Plan one joint step (the arguments of :func:`~comat_wire.rest.plan_body`: model, agents, planner,
+        plan_agents, deadline_ms); the response JSON ({"model", "agents", "timings"})."""
+        return self._json("POST", "/v1/plan", body)
 
-    def plan_agent(
-        self,
-        model: str,
-        agent: int,
-        state: AgentState,
-        messages: Sequence[Message] = (),
-        planner: Mapping[str, Any] | None = None,
-        deadline_ms: float | None = None,
-    ) -> dict[str, Any]:
-        """Decentralized: plan ``agent`` from its own ``state`` and the ``messages`` its neighbours sent it; the
-        answer's ``messages`` (:class:`~comat_wire.agents.Message`) go to the neighbours for the next step."""
-        doc = self._json("POST", "/v1/plan/agent", agent_plan_body(model, agent, state, messages, planner, deadline_ms))
-        return agent_answer(doc, agent)
+    @called_with(agent_plan_body)
+    def plan_agent(self, body: dict[str, Any]) -> dict[str, Any]:
+        """Decentralized: plan ``agent`` from its own ``state`` and the ``messages`` its neighbours sent it (the
+        arguments of :func:`~comat_wire.rest.agent_plan_body`); the answer's ``messages``
+        (:class:`~comat_wire.agents.Message`) go to the neighbours for the next step."""
+        return agent_answer(self._json("POST", "/v1/plan/agent", body), body["agent"])
 
     def models(self) -> list[dict[str, Any]]:
         """Every model in the server's registry (name, n_versions, latest_version, aliases)."""
@@ -114,16 +101,10 @@ class AsyncPlannerHttpClient:
         self._http = httpx.AsyncClient(base_url=base_url.rstrip("/"), timeout=timeout, limits=limits,
                                        headers=headers)
 
-    async def plan(
-        self,
-        model: str,
-        agents: Sequence[AgentState],
-        planner: Mapping[str, Any] | None = None,
-        plan_agents: Sequence[int] | None = None,
-        deadline_ms: float | None = None,
-    ) -> dict[str, Any]:
-        """Plan one joint step; the response JSON."""
-        response = await self._http.post("/v1/plan", json=plan_body(model, agents, planner, plan_agents, deadline_ms))
+    @called_with(plan_body)
+    async def plan(self, body: dict[str, Any]) -> dict[str, Any]:
+        """Plan one joint step (the arguments of :meth:`PlannerHttpClient.plan`); the response JSON."""
+        response = await self._http.post("/v1/plan", json=body)
         raise_for_error(response)
         data: dict[str, Any] = response.json()
         return data

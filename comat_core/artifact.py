@@ -30,6 +30,7 @@ from comat_core.manifest import (
 )
 from comat_core.model import COMAT
 from comat_core.tokenizer import Tokenizer
+from comat_wire.models import ModelShape
 
 __all__ = [
     "FORMAT",
@@ -57,6 +58,11 @@ class LoadedModel:
     @property
     def config(self) -> ModelConfig:
         return self.model.config
+
+    @property
+    def shape(self) -> ModelShape:
+        """The shapes a client builds its requests with."""
+        return ModelShape.from_config(self.config.to_dict(), self.env_spec.to_dict())
 
 
 def write_atomic(path: Path, data: bytes) -> None:

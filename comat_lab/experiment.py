@@ -268,8 +268,8 @@ class Experiment:
 
     def evaluate(self, cell: Cell, ref: str) -> dict[str, Any]:
         """Play the scale's evaluation episodes with the published model, through the chosen transport."""
-        from client.evaluate import evaluate
-        from client.transports import open_transport
+        from comat_eval.evaluate import evaluate
+        from comat_eval.transports import open_transport
 
         planner = {**self.scale.planner, "mode": VARIANTS[cell.variant].mode}
         seeds = [EVAL_SEED_BASE + k for k in range(self.scale.eval_episodes)]
@@ -300,8 +300,8 @@ class Experiment:
         return run_dir, info
 
     def run_bc_mlp_cell(self, cell: Cell, dataset: Any) -> dict[str, Any]:
-        from client.evaluate import evaluate
-        from client.transports import LocalTransport
+        from comat_eval.evaluate import evaluate
+        from comat_eval.transports import LocalTransport
 
         run_dir, trained = self.trained_bc_mlp(cell, dataset)
         seeds = [EVAL_SEED_BASE + k for k in range(self.scale.eval_episodes)]
@@ -363,7 +363,7 @@ def behaviour_reference(dataset: Any, max_steps: int | None) -> dict[str, float]
     """The behaviour policy's return in the dataset, scored like the evaluation episodes.
 
     With ``max_steps`` each dataset episode is cut to its first ``max_steps`` steps, and its normalized score
-    scales that return to the episode's length, as :mod:`client.evaluate` scores capped episodes.
+    scales that return to the episode's length, as :mod:`comat_eval.evaluate` scores capped episodes.
     """
     from comat_core.envs.scores import has_references, normalized_score
 

@@ -7,9 +7,11 @@ line wins. The model's own hyperparameters travel with its weights and are never
 
 from __future__ import annotations
 
+import dataclasses
 import math
+from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -98,25 +100,23 @@ class Settings(BaseSettings):
         return bounds
 
     def service_config(self) -> ServiceConfig:
-        """The planning service's knobs."""
+        """The planning service's knobs: every field of ``ServiceConfig`` set here under its own name, or in other
+        units under the name of :data:`IN_OTHER_UNITS` (the rest keep ServiceConfig's defaults)."""
         from comat_core.planning.service import ServiceConfig
 
-        return ServiceConfig(
-            max_batch=self.max_batch,
-            max_wait_ms=self.max_wait_ms,
-            max_queue=self.max_queue,
-            batching=self.batching,
-            device=self.device,
-            max_agents=self.max_agents,
-            max_beam_width=self.max_beam_width,
-            max_n_expand=self.max_n_expand,
-            max_search_rows=self.max_search_rows,
-            max_plan_bytes=int(self.max_plan_mib * 2**20),
-            allow_naive=self.allow_naive,
-            search_threads=self.search_threads,
-            schedule_by_cost=self.schedule_by_cost,
-            cost_classes=tuple(b * 1e9 for b in self.cost_classes_gflop),
-            preempt_share=self.preempt_share,
-            release_memory=self.release_memory,
-            retain_bytes=int(self.retain_mib * 2**20),
-        )
+        values: dict[str, Any] = {}
+        for f in dataclasses.fields(ServiceConfig):
+            if f.name in IN_OTHER_UNITS:
+                name, convert = IN_OTHER_UNITS[f.name]
+                values[f.name] = convert(getattr(self, name))
+            elif f.name in type(self).model_fields:
+                values[f.name] = getattr(self, f.name)
+        return ServiceConfig(**values)
+
+
+IN_OTHER_UNITS: dict[str, tuple[str, Callable[[Any], Any]]] = {
+    "max_plan_bytes": ("max_plan_mib", lambda mib: int(mib * 2**20)),
+    "retain_bytes": ("retain_mib", lambda mib: int(mib * 2**20)),
+    "cost_classes": ("cost_classes_gflop", lambda bounds: tuple(b * 1e9 for b in bounds)),
+}
+"""ServiceConfig fields that the settings give in other units: the setting and its conversion."""

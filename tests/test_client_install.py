@@ -18,14 +18,26 @@ from servers import comat_serve, publish_tiny
 from comat_core.registry import open_registry
 
 REPO = Path(__file__).resolve().parents[1]
-HEAVY = ("torch", "mujoco", "gymnasium", "comat_core", "service", "fastapi", "pydantic")
+HEAVY = ("torch", "mujoco", "gymnasium", "comat_core", "comat_eval", "service", "fastapi", "pydantic")
+LIGHT = ("client", "comat_wire")
+"""The packages a robot runs: every module in them imports with the client-only install."""
+IMPORT_LIGHT = textwrap.dedent('''
+    import importlib, pkgutil
+    light = []
+    for package in %r:
+        root = importlib.import_module(package)
+        light += [package, *(m.name for m in pkgutil.walk_packages(root.__path__, package + "."))]
+    for name in light:
+        importlib.import_module(name)
+''') % (LIGHT,)
 
 
-def test_the_clients_import_neither_torch_nor_mujoco_nor_the_server() -> None:
-    code = ("import sys, client.http, client.grpc, comat_wire.rest, comat_wire.grpc.messages\n"
-            f"print([m for m in {HEAVY!r} if m in sys.modules])")
+def test_every_light_module_imports_neither_torch_nor_mujoco_nor_the_server() -> None:
+    code = IMPORT_LIGHT + f"import json, sys\nprint(json.dumps([light, [m for m in {HEAVY!r} if m in sys.modules]]))"
     out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == "[]", out.stdout + out.stderr
+    light, heavy = json.loads(out.stdout.strip().splitlines()[-1])
+    assert {"client.agent", "client.grpc", "client.http", "comat_wire.models", "comat_wire.grpc.messages"} <= set(light)
+    assert heavy == [], out.stdout + out.stderr
 
 
 @pytest.fixture(scope="module")
@@ -37,13 +49,14 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]
         yield ports
 
 
-CLIENT_SCRIPT = textwrap.dedent('''
+CLIENT_SCRIPT = IMPORT_LIGHT + textwrap.dedent('''
     import json, sys
     import numpy as np
     from client.grpc import PlannerGrpcClient
     from client.http import PlannerHttpClient
     from comat_wire.agents import AgentState
     from comat_wire.errors import InvalidRequest
+    from comat_wire.models import ModelShape, resolve_remote
 
     http_port, grpc_port = int(sys.argv[1]), int(sys.argv[2])
     rng = np.random.default_rng(0)
@@ -51,13 +64,15 @@ CLIENT_SCRIPT = textwrap.dedent('''
                          rng.normal(size=1)) for _ in range(2)]
     planner = {"beam_width": 4, "horizon": 1, "seed": 3, "precision": "fp32"}
     with PlannerHttpClient(f"http://127.0.0.1:{http_port}") as http:
-        rest = http.plan("tiny", agents, planner=planner)
+        pinned = f"tiny:{resolve_remote(http.model('tiny'), 'tiny')}"
+        rest = http.plan(pinned, agents, planner=planner)
         try:
             http.plan("tiny", agents[:1], planner=planner)
             refused = None
         except InvalidRequest as exc:
             refused = exc.field
     grpc_client = PlannerGrpcClient(f"127.0.0.1:{grpc_port}")
+    shape = ModelShape.from_dict(grpc_client.model("tiny")["versions"][0]["shape"])
     unary = grpc_client.plan("tiny", agents, planner=planner)
     grpc_client.close()
     try:
@@ -66,13 +81,15 @@ CLIENT_SCRIPT = textwrap.dedent('''
     except ModuleNotFoundError:
         has_torch = False
     print(json.dumps({"rest": [a["action"] for a in rest["agents"]], "grpc": [a["action"] for a in unary["agents"]],
-                      "refused": refused, "has_torch": has_torch}))
+                      "refused": refused, "has_torch": has_torch, "light": light, "pinned": pinned,
+                      "shape": [shape.n_agents, shape.obs_dim, shape.act_dim]}))
 ''')
 
 
 @pytest.mark.slow
 def test_the_client_only_install_plans_over_rest_and_grpc(server: dict[str, Any], tmp_path: Path) -> None:
-    """A fresh virtual environment with only client/requirements.txt plans against a real comat-serve."""
+    """A fresh virtual environment with only client/requirements.txt imports every light module and plans against
+    a real comat-serve."""
     env_dir = tmp_path / "client-env"
     venv.create(env_dir, with_pip=True)
     python = env_dir / "bin" / "python"
@@ -86,6 +103,8 @@ def test_the_client_only_install_plans_over_rest_and_grpc(server: dict[str, Any]
                          capture_output=True, text=True, env=env, timeout=120)
     assert out.returncode == 0, out.stderr
     got = json.loads(out.stdout.strip().splitlines()[-1])
-    assert got["has_torch"] is False
+    assert got["has_torch"] is False  # so every light module imported without it
+    assert "client.agent" in got["light"] and "comat_wire.models" in got["light"]
+    assert got["pinned"] == "tiny:1" and got["shape"] == [2, 3, 2]
     assert got["rest"] == got["grpc"] and len(got["rest"]) == 2 and len(got["rest"][0]) == 2
     assert got["refused"] == "agents"

@@ -184,9 +184,9 @@ def test_agents_in_their_own_processes_across_two_replicas_play_the_joint_episod
     from servers import comat_serve
     from test_evaluate import train_tiny_halfcheetah
 
-    from client.evaluate import evaluate
-    from client.transports import open_transport
     from comat_core.registry import open_registry
+    from comat_eval.evaluate import evaluate
+    from comat_eval.transports import open_transport
 
     home = tmp_path / "home"
     open_registry(home).publish(train_tiny_halfcheetah(tmp_path / "run"), "tiny-hc", aliases=("default",))

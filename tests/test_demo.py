@@ -32,7 +32,7 @@ def test_the_demo_serves_the_bundled_model_and_plays_an_episode() -> None:
     home = Path(os.environ["COMAT_HOME"])
     steps = 50
     run = subprocess.run(
-        [sys.executable, "-m", "client.demo", "--steps", str(steps), "--beam-width", "4"],
+        [sys.executable, "-m", "comat_eval.demo", "--steps", str(steps), "--beam-width", "4"],
         capture_output=True, text=True, timeout=300, check=False,
     )
     assert run.returncode == 0, run.stderr[-3000:]

@@ -25,8 +25,8 @@ from typing import Any
 import pytest
 from test_evaluate import EPISODE_FIELDS, RESULT_FIELDS, train_tiny_halfcheetah
 
-from client.evaluate import main as eval_main
 from comat_core.registry import open_registry
+from comat_eval.evaluate import main as eval_main
 
 pytestmark = [pytest.mark.mujoco, pytest.mark.slow]
 
@@ -145,7 +145,7 @@ def test_a_smax_battle_over_rest_and_grpc_streams_keeps_to_the_legal_actions(
 def test_the_comat_eval_command_over_grpc_streams(server: dict[str, Any], tmp_path: Path) -> None:
     """The installed entry point, as ``make demo`` runs it: one gRPC stream per agent, JSON on stdout."""
     env = {**os.environ, "OMP_WAIT_POLICY": "PASSIVE", "OMP_NUM_THREADS": "1"}
-    cmd = [*_script("comat-eval", "client.evaluate"), "--transport", "grpc", "--port-file",
+    cmd = [*_script("comat-eval", "comat_eval.evaluate"), "--transport", "grpc", "--port-file",
            str(server["port_file"]), *EVAL_ARGS, "--plot", str(tmp_path / "returns.png")]
     proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr

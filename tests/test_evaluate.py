@@ -13,13 +13,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from client.evaluate import evaluate, latency_summary, main, summary_line
-from client.transports import LocalTransport, default_workers, open_transport, resolve_remote
 from comat_core.config import ModelConfig, TrainConfig
 from comat_core.errors import ComatError, InvalidRequest, ModelNotFound
 from comat_core.planning.planner import Planner, PlannerConfig
 from comat_core.registry import open_registry
+from comat_eval.evaluate import evaluate, latency_summary, main, summary_line
+from comat_eval.transports import LocalTransport, default_workers, open_transport
 from comat_wire.agents import AgentHistory, step_seed
+from comat_wire.models import resolve_remote
 
 pytestmark = pytest.mark.mujoco
 
@@ -208,7 +209,7 @@ def _eval_frames(artifact: Path, tmp_path: Path, gl: str) -> tuple[subprocess.Co
     frames = tmp_path / "frames"
     env = {**os.environ, "COMAT_HOME": str(home), "OMP_WAIT_POLICY": "PASSIVE", "OMP_NUM_THREADS": "1",
            "MUJOCO_GL": gl}
-    cmd = [sys.executable, "-m", "client.evaluate", "--local", "--model", "tiny-hc", "--episodes", "1",
+    cmd = [sys.executable, "-m", "comat_eval.evaluate", "--local", "--model", "tiny-hc", "--episodes", "1",
            "--max-steps", "4", "--beam-width", "2", "--horizon", "1", "--frames", str(frames), "--no-progress"]
     return subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=120), frames
 

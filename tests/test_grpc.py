@@ -175,11 +175,13 @@ def test_list_and_get_models(client: PlannerGrpcClient, registry: Registry) -> N
 
 
 def test_a_grpc_client_learns_the_model_shape_without_rest(client: PlannerGrpcClient, registry: Registry) -> None:
-    from client.transports import _describe_grpc
+    from comat_eval.transports import _describe_grpc
 
     info = _describe_grpc(client, "tiny", "", 5.0)
-    cfg = registry.load("tiny:1").config
-    assert (info.ref, info.n_agents, info.context_len, info.horizon) == ("tiny:1", 2, cfg.context_len, cfg.horizon)
+    loaded = registry.load("tiny:1")
+    cfg, shape = loaded.config, info.shape
+    assert shape is not None and shape == loaded.shape  # GetModel's shape is the one the server plans with
+    assert (info.ref, shape.n_agents, shape.context_len, shape.horizon) == ("tiny:1", 2, cfg.context_len, cfg.horizon)
 
 
 def test_a_burst_of_concurrent_plans_loses_nothing(server: GrpcTestServer, client: PlannerGrpcClient) -> None:
@@ -530,6 +532,22 @@ def test_generated_code_is_reproducible(tmp_path: Path) -> None:
     assert "planner_pb2.py" in out.stdout
     for name in ("__init__.py", "planner_pb2.py", "planner_pb2.pyi", "planner_pb2_grpc.py"):
         assert (tmp_path / name).read_bytes() == (REPO / "comat_wire" / "grpc" / "_gen" / name).read_bytes(), name
+
+
+def test_the_model_shape_is_one_description_on_both_sides_of_the_wire(registry: Registry) -> None:
+    """The ModelShape dataclass and the proto's message hold the same fields (the message's message_len and
+    message_dim are the dataclass' message_shape), and a shape crosses the message and its JSON form unchanged."""
+    import dataclasses
+
+    from comat_wire.models import ModelShape
+
+    names = [f.name for f in dataclasses.fields(ModelShape) if f.name != "message_shape"]
+    assert [f.name for f in pb.ModelShape.DESCRIPTOR.fields] == [*names, "message_len", "message_dim"]
+    shape = registry.load("tiny:1").shape
+    assert shape.message_shape is not None
+    for each in (shape, dataclasses.replace(shape, message_shape=None)):
+        assert convert.shape_from_pb(convert.shape_to_pb(each)) == each
+        assert ModelShape.from_dict(each.to_dict()) == each
 
 
 def test_every_planner_setting_is_the_table_s_everywhere() -> None:

@@ -109,8 +109,8 @@ def test_cli_trains_a_bc_mlp_that_comat_eval_plays(tmp_path: Path, medium: Multi
                                                    capsys: pytest.CaptureFixture[str]) -> None:
     import json
 
-    from client.evaluate import main as eval_main
     from comat_core.cli import main
+    from comat_eval.evaluate import main as eval_main
 
     medium.save(tmp_path / "medium.h5")
     out = tmp_path / "bc"

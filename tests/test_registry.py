@@ -118,6 +118,35 @@ def test_bare_name_is_default_alias_else_newest(reg: Registry, tmp_path: Path) -
     assert reg.resolve("m").version == 3
 
 
+def test_a_client_resolves_references_as_the_registry_does(reg: Registry, tmp_path: Path) -> None:
+    """The registry and a client reading a server's model document (the REST ``GET /v1/models/{name}`` body)
+    apply the one rule of ``comat_wire.models``: every reference picks the same version, or none in both."""
+    from comat_wire.models import resolve_remote
+
+    for seed in range(3):
+        reg.publish(make_artifact(tmp_path / f"a{seed}", seed), "m", aliases=["prod"] if seed == 1 else ())
+
+    def document() -> dict[str, Any]:
+        versions = reg.versions("m")
+        return {"name": "m", "aliases": {a: v.version for v in versions for a in v.aliases},
+                "versions": [v.to_dict() for v in versions]}
+
+    refs = ["m", "m:1", "m:3", "m:4", "m@prod", "m@default", "m@nope"]
+    for default in (None, 1):
+        if default is not None:
+            reg.set_alias("m", "default", default)
+        for ref in refs:
+            try:
+                want: int | None = reg.resolve(ref).version
+            except ModelNotFound:
+                want = None
+            try:
+                got: int | None = resolve_remote(document(), ref)
+            except ModelNotFound:
+                got = None
+            assert got == want, (ref, default)
+
+
 def test_resolutions_are_cached_until_anything_is_committed(
     reg: Registry, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:

@@ -16,13 +16,14 @@ from comat_core.episode import AgentState, step_seed
 from comat_core.errors import DeadlineExceeded, InvalidRequest, ModelNotFound
 from comat_core.planning.service import PlanningService, ServiceConfig
 from comat_core.registry import open_registry
+from comat_wire.models import ModelShape
 from service.grpc.sessions import Session, SessionAborted, SessionManager, SessionsFull
 from service.grpc.steps import OpenSpec, SessionModel, StepInput, check_step
 
-CONT = SessionModel("m", 1, n_agents=4, obs_dim=3, act_dim=2, discrete=False, n_actions=0, context_len=2,
-                    neighbours=((1, 3), (0, 2), (1, 3), (0, 2)))
-DISC = SessionModel("d", 1, n_agents=2, obs_dim=3, act_dim=1, discrete=True, n_actions=5, context_len=2,
-                    neighbours=((1,), (0,)))
+CONT = SessionModel("m", 1, ModelShape(n_agents=4, obs_dim=3, act_dim=2, n_actions=0, discrete=False, context_len=2,
+                                       horizon=1), neighbours=((1, 3), (0, 2), (1, 3), (0, 2)))
+DISC = SessionModel("d", 1, ModelShape(n_agents=2, obs_dim=3, act_dim=1, n_actions=5, discrete=True, context_len=2,
+                                       horizon=1), neighbours=((1,), (0,)))
 PLANNER = {"beam_width": 4, "horizon": 1}
 
 
@@ -71,7 +72,7 @@ def test_a_good_step_is_normalised() -> None:
 
 
 def _session(model: SessionModel = CONT) -> Session:
-    return Session(OpenSpec("s", "m", 0, model.n_agents, dict(PLANNER), seed=3), model, 0.0)
+    return Session(OpenSpec("s", "m", 0, model.shape.n_agents, dict(PLANNER), seed=3), model, 0.0)
 
 
 def _do(session: Session, agent: int, t: int, value: float, reward: float | None = None) -> None:

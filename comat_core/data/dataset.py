@@ -16,9 +16,11 @@ versions, seed, sha256 of the arrays). An episode ends at every step where ``ter
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -31,6 +33,32 @@ from comat_core.errors import DatasetError
 REQUIRED = ("observations", "actions", "rewards", "terminals", "truncations")
 OPTIONAL = ("legals", "states")
 FORMAT = "comat.multi_agent_dataset/1"
+
+
+@contextlib.contextmanager
+def open_hdf5(path: Path, what: str = "file") -> Iterator[Any]:
+    """``path`` open for reading (an ``h5py.File``); DatasetError when there is no such ``what`` or it is not
+    HDF5."""
+    import h5py
+
+    if not path.exists():
+        raise DatasetError(f"{path}: no such {what}")
+    try:
+        f = h5py.File(path, "r")
+    except OSError as exc:
+        raise DatasetError(f"{path}: not a readable HDF5 file ({exc})") from exc
+    with f:
+        yield f
+
+
+def read_arrays(f: Any, path: Path, required: Sequence[str], optional: Sequence[str] = (), *, kind: str = "",
+                hint: str = "") -> dict[str, np.ndarray]:
+    """The ``required`` arrays of the open HDF5 file ``f`` and those of ``optional`` it holds; DatasetError naming
+    the missing ones (``kind``: whose arrays they are, ``hint``: what such a file holds)."""
+    missing = [name for name in required if name not in f]
+    if missing:
+        raise DatasetError(f"{path}: missing {kind + ' ' if kind else ''}array(s) {missing}; {hint}")
+    return {name: np.asarray(f[name][()]) for name in (*required, *optional) if name in f}
 
 
 def library_versions() -> dict[str, str]:
@@ -257,20 +285,9 @@ class MultiAgentDataset:
     @classmethod
     def load(cls, path: str | os.PathLike[str], verify: bool = True) -> MultiAgentDataset:
         """Read and validate a dataset file; with ``verify`` the recorded sha256 must match the arrays."""
-        import h5py
-
         path = Path(path)
-        if not path.exists():
-            raise DatasetError(f"{path}: no such dataset file")
-        try:
-            f = h5py.File(path, "r")
-        except OSError as exc:
-            raise DatasetError(f"{path}: not a readable HDF5 file ({exc})") from exc
-        with f:
-            missing = [name for name in REQUIRED if name not in f]
-            if missing:
-                raise DatasetError(f"{path}: missing array(s) {missing}; a dataset needs {list(REQUIRED)}")
-            arrays = {name: np.asarray(f[name][()]) for name in REQUIRED + OPTIONAL if name in f}
+        with open_hdf5(path, "dataset file") as f:
+            arrays = read_arrays(f, path, REQUIRED, OPTIONAL, hint=f"a dataset needs {list(REQUIRED)}")
             try:
                 meta = json.loads(f.attrs.get("metadata", "{}"))
             except (TypeError, json.JSONDecodeError) as exc:

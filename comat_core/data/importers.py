@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from comat_core.config import EnvSpec
-from comat_core.data.dataset import MultiAgentDataset
+from comat_core.data.dataset import MultiAgentDataset, open_hdf5, read_arrays
 from comat_core.errors import DatasetError
 
 D4RL_KEYS = ("observations", "actions", "rewards", "terminals", "timeouts")
@@ -90,20 +90,9 @@ def split_single_agent(
 
 def import_d4rl(path: str | os.PathLike[str], env_name: str = "2-halfcheetah", quality: str = "") -> MultiAgentDataset:
     """Read a D4RL-layout HDF5 file of single-agent MuJoCo data as the multi-agent task ``env_name``."""
-    import h5py
-
     path = Path(path)
-    if not path.exists():
-        raise DatasetError(f"{path}: no such file")
-    try:
-        f = h5py.File(path, "r")
-    except OSError as exc:
-        raise DatasetError(f"{path}: not a readable HDF5 file ({exc})") from exc
-    with f:
-        missing = [k for k in D4RL_KEYS if k not in f]
-        if missing:
-            raise DatasetError(f"{path}: missing D4RL array(s) {missing}; expected {list(D4RL_KEYS)}")
-        arrays = {k: np.asarray(f[k][()]) for k in D4RL_KEYS}
+    with open_hdf5(path) as f:
+        arrays = read_arrays(f, path, D4RL_KEYS, kind="D4RL", hint=f"expected {list(D4RL_KEYS)}")
     n = arrays["observations"].shape[0]
     for key in ("rewards", "terminals", "timeouts"):
         if arrays[key].reshape(-1).shape != (n,):
@@ -137,13 +126,7 @@ def _minari_env(dataset_id: str) -> str:
 
 
 def _minari_episodes(path: Path) -> list[dict[str, np.ndarray]]:
-    import h5py
-
-    try:
-        f = h5py.File(path, "r")
-    except OSError as exc:
-        raise DatasetError(f"{path}: not a readable HDF5 file ({exc})") from exc
-    with f:
+    with open_hdf5(path) as f:
         names = sorted((k for k in f if k.startswith("episode_")), key=lambda k: int(k.split("_")[1]))
         if not names:
             raise DatasetError(f"{path}: no 'episode_<i>' groups; not a Minari HDF5 dataset")

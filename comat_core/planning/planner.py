@@ -40,6 +40,7 @@ from comat_core.planning.steppers import (
     CachedStepper,
     KernelStepper,
     NaiveStepper,
+    Stepper,
     Workspace,
     supports,
 )
@@ -576,13 +577,9 @@ class _Search:
         self.n_steps = config.steps
         max_new = self.n_steps * self.cfg.transition_dim - self.cfg.obs_dim
         args = (model, prefix, agent, step_valid, encoded, ctx, self.width * self.expand_by, max_new, self.expand_by)
-        self.stepper: CachedStepper | KernelStepper | NaiveStepper
-        if config.mode == "naive":
-            self.stepper = NaiveStepper(*args)
-        elif workspace is not None:  # the planner passes one only where the native stepper takes the model
-            self.stepper = KernelStepper(*args, workspace=workspace)
-        else:
-            self.stepper = CachedStepper(*args)
+        # The planner passes a workspace only where the native stepper takes the model.
+        kind = NaiveStepper if config.mode == "naive" else KernelStepper if workspace is not None else CachedStepper
+        self.stepper: Stepper = kind(*args, workspace=workspace)
         self.pos = self.t0  # window position of the next token
         self.stop: Callable[[], bool] | None = None
         self.current_obs = prefix[:, -self.cfg.obs_dim :]

@@ -24,7 +24,7 @@ import random
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import KW_ONLY, dataclass
 from typing import Any
 
 import numpy as np
@@ -39,6 +39,7 @@ from comat_core.planning.settings import SETTING, PlannerConfig, SettingError, V
 from comat_core.planning.worker import BatchReport, PlanResult, Request, VersionWorker
 from comat_core.registry import ModelVersion, Registry
 from comat_wire.agents import Message, message_shape
+from comat_wire.calls import called_with
 
 log = logging.getLogger(__name__)
 
@@ -115,6 +116,28 @@ class ServiceConfig:
             raise ValueError(f"retain_bytes must be >= 0, got {self.retain_bytes}")
 
 
+@dataclass(frozen=True)
+class PlanCall:
+    """One plan request as a caller makes it, before any check: the arguments of :meth:`PlanningService.submit`,
+    :meth:`~PlanningService.plan` and :meth:`~PlanningService.plan_async`."""
+
+    model: str
+    """``name``, ``name:version`` or ``name@alias``."""
+    agents: list[AgentState]
+    """Every agent of the model, in order."""
+    planner: Mapping[str, Any] | None = None
+    """Planner overrides (PlannerConfig field names)."""
+    _: KW_ONLY
+    deadline: float | None = None
+    """An absolute ``time.monotonic()``: a request still queued past it fails with DeadlineExceeded."""
+    only: Sequence[int] | None = None
+    """The agents planned (default all)."""
+    received: Sequence[Message] | None = None
+    """Makes the request decentralized: ``only`` names the one agent planned, ``agents[only[0]]`` is its state (the
+    other entries are never read) and these are the messages its neighbours sent it; the result carries the
+    messages it sends them for the next step."""
+
+
 def planner_config(
     overrides: Mapping[str, Any] | None, loaded: LoadedModel, config: ServiceConfig = ServiceConfig()
 ) -> PlannerConfig:
@@ -165,11 +188,18 @@ def check_search_size(cfg: PlannerConfig, loaded: LoadedModel, n_agents: int, n_
     return need
 
 
+MAX_MESSAGE_VALUE = 1e6
+"""Largest magnitude of a received message's context value. A model's messages are activations of order one
+(the bundled model's stay below 2); from about 1e19 on, a finite float32 value overflows the receiver's layer norm
+and the plan comes out NaN."""
+
+
 def check_messages(received: Sequence[Message], picked: list[int] | None, loaded: LoadedModel,
                    history_steps: int) -> list[Message]:
     """A decentralized request's messages: for its one planned agent, from its neighbours, in the model's shape,
-    one from every neighbour once the agent has history (InvalidRequest naming ``messages[k]`` or ``messages``
-    otherwise). Only an episode's first step, with no history yet, goes without."""
+    finite and within :data:`MAX_MESSAGE_VALUE`, one from every neighbour once the agent has history
+    (InvalidRequest naming ``messages[k]`` or ``messages`` otherwise). Only an episode's first step, with no
+    history yet, goes without."""
     cfg = loaded.config
     if picked is None or len(picked) != 1:
         raise InvalidRequest("agent: a decentralized request plans exactly one agent", "agent")
@@ -191,6 +221,9 @@ def check_messages(received: Sequence[Message], picked: list[int] | None, loaded
                                  f"got {list(context.shape)} and {list(valid.shape)}", field)
         if not np.isfinite(context).all():
             raise InvalidRequest(f"{field}.context: values must be finite", f"{field}.context")
+        if np.abs(context).max() > MAX_MESSAGE_VALUE:
+            raise InvalidRequest(f"{field}.context: values must lie within |x| <= {MAX_MESSAGE_VALUE:g} (a "
+                                 "model's messages are of order one)", f"{field}.context")
         out.append(Message(int(m.sender), receiver, context, valid))
     if len({m.sender for m in out}) != len(out):
         raise InvalidRequest("messages: at most one message per neighbour", "messages")
@@ -268,40 +301,53 @@ class PlanningService:
         version = self.resolve(ref)
         return version, self._worker(version).loaded
 
-    def submit(
-        self,
-        model: str,
-        agents: list[AgentState],
-        planner: Mapping[str, Any] | None = None,
-        *,
-        deadline: float | None = None,
-        only: Sequence[int] | None = None,
-        received: Sequence[Message] | None = None,
-    ) -> concurrent.futures.Future[PlanResult]:
-        """Validate and queue one request; the future holds its :class:`PlanResult`.
-
-        ``received`` makes it decentralized: ``only`` names the one agent planned, ``agents[only[0]]`` is its
-        state (the other entries are never read) and ``received`` the messages its neighbours sent it; the
-        result carries the messages it sends them for the next step.
+    @called_with(PlanCall)
+    def submit(self, call: PlanCall) -> concurrent.futures.Future[PlanResult]:
+        """Validate and queue one request (the arguments of :class:`PlanCall`); the future holds its
+        :class:`PlanResult`.
 
         Raises synchronously: ModelNotFound (unknown ``model``), InvalidRequest (bad agents, planner overrides
-        ``planner.<key>`` or ``only`` indices ``plan_agents``), QueueFull. ``deadline`` is an absolute
-        ``time.monotonic()``: a request still queued past it fails with DeadlineExceeded.
+        ``planner.<key>`` or ``only`` indices ``plan_agents``), QueueFull.
         """
+        return self._queue(call)
+
+    @called_with(PlanCall)
+    def plan(self, call: PlanCall) -> PlanResult:
+        """:meth:`submit` and wait for the result (at most until ``deadline``)."""
+        future = self._queue(call)
+        timeout = None if call.deadline is None else max(0.0, call.deadline - time.monotonic())
+        try:
+            return future.result(timeout)
+        except concurrent.futures.TimeoutError:
+            future.cancel()
+            raise DeadlineExceeded("deadline passed before the plan was ready") from None
+
+    @called_with(PlanCall)
+    async def plan_async(self, call: PlanCall) -> PlanResult:
+        """:meth:`submit` and await the result without blocking the event loop (at most until ``deadline``).
+
+        The submission itself (the registry lookup, a first load of the model, validation) runs in the loop's
+        default executor, a bounded thread pool, so a slow disk never stalls the other requests.
+        """
+        future = await asyncio.to_thread(self._queue, call)
+        return await self._result(future, call.deadline)
+
+    def _queue(self, call: PlanCall) -> concurrent.futures.Future[PlanResult]:
         submitted = time.monotonic()
         if self._closed:
             raise ServiceClosed("the planning service is shutting down")
+        agents = call.agents
         if len(agents) > self.config.max_agents:
             raise InvalidRequest(
                 f"agents: at most {self.config.max_agents} agents per request on this server, got {len(agents)}",
                 "agents",
             )
-        version = self.resolve(model)
+        version = self.resolve(call.model)
         worker = self._worker(version)
         loaded = worker.loaded
         checked = validate_agents(loaded, _shape_empty_histories(agents, loaded))
-        cfg = planner_config(planner, loaded, self.config)
-        picked = _check_only(only, loaded.config.n_agents)
+        cfg = planner_config(call.planner, loaded, self.config)
+        picked = _check_only(call.only, loaded.config.n_agents)
         n_planned = len(picked) if picked is not None else len(checked)
         need = check_search_size(cfg, loaded, len(checked), n_planned, self.config)
         seed = cfg.seed if cfg.seed is not None else random.getrandbits(62)
@@ -310,54 +356,16 @@ class PlanningService:
             config=cfg.replace(seed=None),
             seed=seed,
             only=picked,
-            deadline=deadline,
+            deadline=call.deadline,
             submitted=submitted,
-            received=None if received is None else check_messages(
-                received, picked, loaded, checked[picked[0]].history_observations.shape[0] if picked else 0),
+            received=None if call.received is None else check_messages(
+                call.received, picked, loaded, checked[picked[0]].history_observations.shape[0] if picked else 0),
             bytes=need,
             flops=plan_flops(loaded.config, cfg, len(checked), n_planned),
         )
         while not worker.enqueue(request):  # it retired between lookup and enqueue
             worker = self._worker(version, retired=worker)
         return request.future
-
-    def plan(
-        self,
-        model: str,
-        agents: list[AgentState],
-        planner: Mapping[str, Any] | None = None,
-        *,
-        deadline: float | None = None,
-        only: Sequence[int] | None = None,
-        received: Sequence[Message] | None = None,
-    ) -> PlanResult:
-        """:meth:`submit` and wait for the result (at most until ``deadline``)."""
-        future = self.submit(model, agents, planner, deadline=deadline, only=only, received=received)
-        timeout = None if deadline is None else max(0.0, deadline - time.monotonic())
-        try:
-            return future.result(timeout)
-        except concurrent.futures.TimeoutError:
-            future.cancel()
-            raise DeadlineExceeded("deadline passed before the plan was ready") from None
-
-    async def plan_async(
-        self,
-        model: str,
-        agents: list[AgentState],
-        planner: Mapping[str, Any] | None = None,
-        *,
-        deadline: float | None = None,
-        only: Sequence[int] | None = None,
-        received: Sequence[Message] | None = None,
-    ) -> PlanResult:
-        """:meth:`submit` and await the result without blocking the event loop (at most until ``deadline``).
-
-        The submission itself (the registry lookup, a first load of the model, validation) runs in the loop's
-        default executor, a bounded thread pool, so a slow disk never stalls the other requests.
-        """
-        future = await asyncio.to_thread(self.submit, model, agents, planner, deadline=deadline, only=only,
-                                         received=received)
-        return await self._result(future, deadline)
 
     def submit_agent(self, model: str, agent: int, state: AgentState, received: Sequence[Message],
                      planner: Mapping[str, Any] | None = None, *, deadline: float | None = None,
@@ -368,8 +376,15 @@ class PlanningService:
         n_agents = loaded.config.n_agents
         if isinstance(agent, bool) or not 0 <= agent < n_agents:
             raise InvalidRequest(f"agent: an index in [0, {n_agents}), got {agent}", "agent")
-        return self.submit(version.ref, [state] * n_agents, planner, deadline=deadline, only=[agent],
-                           received=received)
+        try:
+            return self.submit(version.ref, [state] * n_agents, planner, deadline=deadline, only=[agent],
+                               received=received)
+        except InvalidRequest as exc:  # the one state stands in every agent's slot: name it as the caller does
+            field = exc.field or ""
+            if not field.startswith("agents[0]"):
+                raise
+            raise InvalidRequest("state" + str(exc).removeprefix("agents[0]"),
+                                 "state" + field.removeprefix("agents[0]")) from None
 
     async def plan_agent_async(self, model: str, agent: int, state: AgentState, received: Sequence[Message],
                                planner: Mapping[str, Any] | None = None, *, deadline: float | None = None,

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import ctypes
 import math
+from abc import ABC, abstractmethod
 from typing import cast
 
 import torch
@@ -36,14 +37,15 @@ def _first_logits(model: COMAT, last_emb: torch.Tensor, t0: int, ctx: ContextKV 
     return model.decode(last_emb.repeat_interleave(rows, dim=0), t0 - 1, ctx)[:, 0]
 
 
-class CachedStepper:
-    """Three-level key/value cache: prefix per group, completed steps per beam, the current step per expansion.
+class Stepper(ABC):
+    """One search's forward passes, a token at a time: every way of computing them is built from the same inputs
+    and answers the same four calls, all the beam search asks of it.
 
-    During a step's action, reward and reward-to-go tokens there are ``W * E`` rows (each beam expanded E times);
-    they share their beam's keys of the earlier steps, so those are stored once per beam (``W`` rows) and each
-    expansion keeps only its own current-step tokens. ``select`` keeps the best expansions as the new beams
-    (copying only the filled part of the beam cache); during the observation tokens there are ``W`` rows.
-    Keys are stored transposed, (rows, H, hd, capacity), the layout the batched score products read fastest.
+    Built from the search's rows, G groups (one agent of one request each): ``prefix`` (G, T0) tokens (history
+    and current observation), ``agent`` (G,), ``step_valid`` (G, window steps), ``encoded`` the model's pass over
+    the prefix (embeddings and key/value cache), ``ctx`` the context each group attends to, ``rows`` the rows
+    per group at the start (W * E), ``max_new`` the most tokens a row generates, ``expand_by`` E, and
+    ``workspace`` the buffers reused from one search to the next (the native stepper takes its caches there).
     """
 
     def __init__(
@@ -57,12 +59,50 @@ class CachedStepper:
         rows: int,
         max_new: int,
         expand_by: int = 1,
+        workspace: Workspace | None = None,
     ) -> None:
-        cfg = model.config
-        dtype = torch.float32  # attention runs in fp32 even for a bf16 model: its small products gain nothing
-        dev = prefix.device
         self.model, self.ctx_groups = model, ctx
         self.groups, self.t0 = prefix.shape
+        self.agent_g, self.rows, self.e = agent, rows, expand_by
+        self._build(prefix, step_valid, encoded, max_new, workspace)
+
+    @abstractmethod
+    def _build(self, prefix: torch.Tensor, step_valid: torch.Tensor, encoded: tuple[torch.Tensor, KVCache],
+               max_new: int, workspace: Workspace | None) -> None:
+        """Set up this stepper's caches (the inputs the base keeps are attributes already)."""
+
+    @abstractmethod
+    def first_logits(self, rows: int) -> torch.Tensor:
+        """Logits after the prefix, ``rows`` identical rows per group (G * rows, V)."""
+
+    @abstractmethod
+    def select(self, index: torch.Tensor) -> None:
+        """Keep rows ``index`` (flat, W per group, groups in order) as the beams of the next step."""
+
+    @abstractmethod
+    def expand(self) -> None:
+        """Start a new step: every beam becomes E expansion rows."""
+
+    @abstractmethod
+    def step(self, tokens: torch.Tensor, pos: int, ctx: ContextKV | None) -> torch.Tensor:
+        """Append one token per row (N,) at window position ``pos``; returns next-token logits (N, V)."""
+
+
+class CachedStepper(Stepper):
+    """Three-level key/value cache: prefix per group, completed steps per beam, the current step per expansion.
+
+    During a step's action, reward and reward-to-go tokens there are ``W * E`` rows (each beam expanded E times);
+    they share their beam's keys of the earlier steps, so those are stored once per beam (``W`` rows) and each
+    expansion keeps only its own current-step tokens. ``select`` keeps the best expansions as the new beams
+    (copying only the filled part of the beam cache); during the observation tokens there are ``W`` rows.
+    Keys are stored transposed, (rows, H, hd, capacity), the layout the batched score products read fastest.
+    """
+
+    def _build(self, prefix: torch.Tensor, step_valid: torch.Tensor, encoded: tuple[torch.Tensor, KVCache],
+               max_new: int, workspace: Workspace | None) -> None:
+        cfg = self.model.config
+        dtype = torch.float32  # attention runs in fp32 even for a bf16 model: its small products gain nothing
+        dev = prefix.device
         emb, cache = encoded  # model.prefix over the whole prefix, computed once by the planner
         # Heads lead every layout below, so no score or weight tensor is ever transposed and copied.
         self.pk = [k.permute(1, 0, 3, 2).float().contiguous() for k in cache.k]  # per layer (H, G, hd, T0)
@@ -71,18 +111,15 @@ class CachedStepper:
         self.p_bias.masked_fill_(~cache.key_ok[:, None, :], float("-inf"))  # (G, 1, T0)
         self.last_emb = emb[:, -1:]  # (G, 1, D)
         self.hd = cfg.n_embd // cfg.n_head
-        self.e = expand_by
-        self.beams = self.groups * rows // expand_by
+        self.beams = self.groups * self.rows // self.e
         self.beam_keys, self.beam_values = self._buffers(self.beams, max_new, dtype, dev)
         self.spare_keys, self.spare_values = self._buffers(self.beams, max_new, dtype, dev)
         self.beam_ok = torch.zeros(max_new, dtype=torch.bool, device=dev)
         self.beam_len = 0
-        self.exp_keys, self.exp_values = self._buffers(self.beams * expand_by, cfg.act_dim + 2, dtype, dev)
+        self.exp_keys, self.exp_values = self._buffers(self.beams * self.e, cfg.act_dim + 2, dtype, dev)
         self.exp_ok = torch.zeros(cfg.act_dim + 2, dtype=torch.bool, device=dev)
         self.exp_len = 0
         self.expanding = True  # a search starts with its first step's action tokens
-        self.agent_g = agent
-        self.rows = rows
         self.scale = 1.0 / math.sqrt(self.hd)
 
     def _buffers(
@@ -170,27 +207,13 @@ class CachedStepper:
         return model.decode(emb, pos, ctx)[:, 0]
 
 
-class NaiveStepper:
+class NaiveStepper(Stepper):
     """Recompute every row's full sequence for each new token (reference implementation)."""
 
-    def __init__(
-        self,
-        model: COMAT,
-        prefix: torch.Tensor,
-        agent: torch.Tensor,
-        step_valid: torch.Tensor,
-        encoded: tuple[torch.Tensor, KVCache],
-        ctx: ContextKV | None,
-        rows: int,
-        max_new: int,
-        expand_by: int = 1,
-    ) -> None:
-        self.model, self.ctx_groups = model, ctx
-        self.e = expand_by
-        self.groups, self.t0 = prefix.shape
-        self.prefix, self.agent_g, self.step_valid = prefix, agent, step_valid
-        self.generated = torch.zeros(self.groups * rows, 0, dtype=torch.long, device=prefix.device)
-        self.rows = rows
+    def _build(self, prefix: torch.Tensor, step_valid: torch.Tensor, encoded: tuple[torch.Tensor, KVCache],
+               max_new: int, workspace: Workspace | None) -> None:
+        self.prefix, self.step_valid = prefix, step_valid
+        self.generated = torch.zeros(self.groups * self.rows, 0, dtype=torch.long, device=prefix.device)
 
     def _forward(self, seq: torch.Tensor, group: torch.Tensor, ctx: ContextKV | None, rows: int = 1) -> torch.Tensor:
         model = self.model
@@ -259,7 +282,7 @@ class Workspace:
         return held
 
 
-class KernelStepper:
+class KernelStepper(Stepper):
     """The cached search with each token's whole incremental step in one native call (CPU, see ``kernels``).
 
     Same cache levels as :class:`CachedStepper` (prefix per group, completed steps per beam, the current step per
@@ -271,26 +294,14 @@ class KernelStepper:
 
     _BLOCK = 16  # the library's key tile (BLOCK in token_step.c)
 
-    def __init__(
-        self,
-        model: COMAT,
-        prefix: torch.Tensor,
-        agent: torch.Tensor,
-        step_valid: torch.Tensor,
-        encoded: tuple[torch.Tensor, KVCache],
-        ctx: ContextKV | None,
-        rows: int,
-        max_new: int,
-        expand_by: int = 1,
-        workspace: Workspace | None = None,
-    ) -> None:
+    def _build(self, prefix: torch.Tensor, step_valid: torch.Tensor, encoded: tuple[torch.Tensor, KVCache],
+               max_new: int, workspace: Workspace | None) -> None:
+        model, ctx, rows = self.model, self.ctx_groups, self.rows
         lib = kernels.load()
         if lib is None or prefix.device.type != "cpu" or not supports(model):
             raise RuntimeError(f"native stepper unavailable here ({kernels.status()}), or model/device unsupported")
         self.lib = lib
         cfg = model.config
-        self.model, self.ctx_groups = model, ctx
-        self.groups, self.t0 = prefix.shape
         self.dtype = model.pos_emb.dtype
         tile, g, h, hd, t0 = self._BLOCK, self.groups, cfg.n_head, cfg.n_embd // cfg.n_head, self.t0
         ws = workspace or Workspace()
@@ -310,16 +321,13 @@ class KernelStepper:
         # (with a tile's room past the window: beam scores are read by whole tiles).
         cols = torch.arange(cfg.block_size + 2 * tile) % cfg.transition_dim
         self.pos_bias = torch.zeros(cols.numel()).masked_fill_(model.is_rtg.cpu()[cols], float("-inf"))
-        self.e = expand_by
-        beams, n_max = g * rows // expand_by, g * rows
+        beams, n_max = g * rows // self.e, g * rows
         self.cap_b, self.cap_e = -(-max_new // tile) * tile, cfg.act_dim + 2
         self.beam_kv = self._buffers(ws, "beam", beams, self.cap_b)
         self.spare_kv = self._buffers(ws, "spare", beams, self.cap_b)
         self.exp_kv = self._buffers(ws, "expansion", n_max, self.cap_e)
         self.beam_len = self.exp_len = 0
         self.expanding = True  # a search starts with its first step's action tokens
-        self.agent_g = agent
-        self.rows = rows
         d = cfg.n_embd
         self.scratch = {name: ws.take(name, (n_max, width), self.dtype)
                         for name, width in (("x", d), ("h", d), ("y", d), ("qkv", 3 * d), ("hidden", 4 * d))}

@@ -316,9 +316,11 @@ class VersionWorker:
             stop=stop,
             received=received if any(m is not None for m in received) else None,
         )
+        # A non-finite action sends nothing (its plan is withheld as NonFinitePlan): its next window is no request.
         senders = [(k, r.only[0], next_history(r.agents[r.only[0]], plans[k].agents[0].action,
                                                self.loaded.config.context_len))
-                   for k, r in enumerate(batch) if r.received is not None and r.only]
+                   for k, r in enumerate(batch) if r.received is not None and r.only
+                   and np.isfinite(np.asarray(plans[k].agents[0].action, np.float64)).all()]
         sent = planner.messages([(agent, nxt) for _, agent, nxt in senders], batch[0].config.precision)
         return plans, {k: m for (k, _, _), m in zip(senders, sent, strict=True)}
 

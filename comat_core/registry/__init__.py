@@ -7,9 +7,9 @@
 from comat_core.registry.backend import BlobStore, IndexStore, ModelSummary, ModelVersion, NewVersion
 from comat_core.registry.cache import ModelCache
 from comat_core.registry.local_blobs import LocalBlobStore
-from comat_core.registry.refs import DEFAULT_ALIAS, ModelRef, parse_ref, validate_name
 from comat_core.registry.registry import Registry, default_home, open_registry, parse_manifest
 from comat_core.registry.sqlite_index import SQLiteIndex
+from comat_wire.models import DEFAULT_ALIAS, ModelRef, parse_ref, validate_name
 
 __all__ = [
     "DEFAULT_ALIAS",

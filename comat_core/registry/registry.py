@@ -28,8 +28,8 @@ from comat_core.registry.backend import (
 )
 from comat_core.registry.cache import ModelCache
 from comat_core.registry.local_blobs import LocalBlobStore, sha256_file
-from comat_core.registry.refs import DEFAULT_ALIAS, MAX_VERSION, ModelRef, parse_ref, shown, validate_name
 from comat_core.registry.sqlite_index import SQLiteIndex
+from comat_wire.models import MAX_VERSION, ModelRef, parse_ref, shown, target_version, validate_name
 
 Loader = Callable[[dict[str, Any], bytes, str], Any]
 """Builds a loaded model from a verified manifest, the weights' bytes and a device name."""
@@ -194,19 +194,16 @@ class Registry:
         raise ModelNotFound(self._missing_version(parsed.name, version))
 
     def _target(self, ref: ModelRef) -> int:
-        if ref.version is not None:
-            return ref.version
-        if ref.alias is not None:
-            target = self.index.alias_target(ref.name, ref.alias)
-            if target is None:
-                known = self._summary(ref.name).aliases
-                hint = f" (aliases: {', '.join(sorted(known))})" if known else " (it has no aliases)"
-                raise ModelNotFound(f"model {ref.name!r} has no alias {ref.alias!r}{hint}")
+        """The version number ``ref`` names by the rule of :func:`~comat_wire.models.target_version`, over the index."""
+        target = target_version(ref, lambda alias: self.index.alias_target(ref.name, alias),
+                                lambda: self.index.latest_version(ref.name))
+        if target is not None:
             return target
-        target = self.index.alias_target(ref.name, DEFAULT_ALIAS) or self.index.latest_version(ref.name)
-        if target is None:
-            raise ModelNotFound(f"no model named {ref.name!r}")
-        return target
+        if ref.alias is not None:
+            known = self._summary(ref.name).aliases
+            hint = f" (aliases: {', '.join(sorted(known))})" if known else " (it has no aliases)"
+            raise ModelNotFound(f"model {ref.name!r} has no alias {ref.alias!r}{hint}")
+        raise ModelNotFound(f"no model named {ref.name!r}")
 
     def _summary(self, name: str) -> ModelSummary:
         for summary in self.index.list_models():

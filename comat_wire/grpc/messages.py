@@ -8,6 +8,7 @@ server's side (messages to comat's planning types) is ``service.grpc.convert``.
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from dataclasses import fields
 from typing import Any
 
 import numpy as np
@@ -15,9 +16,13 @@ import numpy as np
 from comat_wire.agents import AgentState, Message
 from comat_wire.errors import InvalidRequest
 from comat_wire.grpc._gen import planner_pb2 as pb
+from comat_wire.models import ModelShape
 
 PLANNER_FIELDS = tuple(f.name for f in pb.PlannerOverrides.DESCRIPTOR.fields)
 """Every field of the contract's ``PlannerOverrides`` (the same names as PlannerConfig's: a test holds them equal)."""
+SHAPE_FIELDS = tuple(f.name for f in fields(ModelShape) if f.name != "message_shape")
+"""The fields :class:`~comat_wire.models.ModelShape` and the ``ModelShape`` message share by name (the message
+spells ``message_shape`` as ``message_len`` and ``message_dim``: a test holds the two equal)."""
 
 
 def set_action(msg: pb.AgentPlan | pb.StreamReply, action: np.ndarray | int) -> None:
@@ -147,13 +152,20 @@ def version_dict(msg: pb.ModelVersionInfo) -> dict[str, Any]:
         "aliases": list(msg.aliases),
         "tags": dict(msg.tags),
         "metrics": dict(msg.metrics),
-        "shape": {
-            "n_agents": msg.shape.n_agents, "obs_dim": msg.shape.obs_dim, "act_dim": msg.shape.act_dim,
-            "n_actions": msg.shape.n_actions, "discrete": msg.shape.discrete,
-            "context_len": msg.shape.context_len, "horizon": msg.shape.horizon,
-            "message_shape": [msg.shape.message_len, msg.shape.message_dim] if msg.shape.message_len else None,
-        } if msg.HasField("shape") else None,
+        "shape": shape_from_pb(msg.shape).to_dict() if msg.HasField("shape") else None,
     }
+
+
+def shape_to_pb(shape: ModelShape) -> pb.ModelShape:
+    """A :class:`~comat_wire.models.ModelShape` as its message (no context: a 0 x 0 message shape)."""
+    tc, d = shape.message_shape or (0, 0)
+    return pb.ModelShape(**{name: getattr(shape, name) for name in SHAPE_FIELDS}, message_len=tc, message_dim=d)
+
+
+def shape_from_pb(msg: pb.ModelShape) -> ModelShape:
+    """A ``ModelShape`` message back as the dataclass."""
+    return ModelShape(**{name: getattr(msg, name) for name in SHAPE_FIELDS},
+                      message_shape=(msg.message_len, msg.message_dim) if msg.message_len else None)
 
 
 def message_to_pb(m: Message) -> pb.ContextMessage:

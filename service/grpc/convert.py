@@ -18,9 +18,10 @@ from comat_core.errors import InvalidRequest
 from comat_core.planning.planner import AgentPlan
 from comat_core.planning.service import PlanResult
 from comat_core.registry import ModelSummary, ModelVersion
-from comat_wire.agents import Message, message_shape
+from comat_wire.agents import Message
 from comat_wire.grpc._gen import planner_pb2 as pb
-from comat_wire.grpc.messages import PLANNER_FIELDS, message_from_pb, message_to_pb, set_action
+from comat_wire.grpc.messages import PLANNER_FIELDS, message_from_pb, message_to_pb, set_action, shape_to_pb
+from comat_wire.models import ModelShape
 from service.grpc.steps import OpenSpec, StepInput, StepOutput
 
 # -- server side: messages in --
@@ -38,9 +39,10 @@ def _rows(values: Sequence[float], h: int, width: int, field: str) -> np.ndarray
     return arr.reshape(h, arr.size // h)
 
 
-def agent_state(msg: pb.AgentInput, index: int, loaded: LoadedModel) -> AgentState:
-    """One ``AgentInput`` as an :class:`AgentState` (the service checks it against the model's spec)."""
-    f = f"agents[{index}]"
+def agent_state(msg: pb.AgentInput, index: int | str, loaded: LoadedModel) -> AgentState:
+    """One ``AgentInput`` as an :class:`AgentState` (the service checks it against the model's spec); errors
+    name ``agents[index]``, or the field ``index`` when it is one (``state``)."""
+    f = index if isinstance(index, str) else f"agents[{index}]"
     cfg, hist = loaded.config, msg.history
     h = len(hist.rewards)
     hobs = _rows(hist.observations, h, cfg.obs_dim, f"{f}.history.observations")
@@ -165,19 +167,13 @@ def model_version(version: ModelVersion, manifest: Mapping[str, Any] | None = No
     """A version as a message; with its ``manifest``, the shapes a client builds requests with."""
     msg = pb.ModelVersionInfo(**version.to_dict())
     if manifest is not None:
-        cfg, spec = manifest["model_config"], manifest["env_spec"]
-        msg.shape.CopyFrom(pb.ModelShape(
-            n_agents=int(cfg["n_agents"]), obs_dim=int(cfg["obs_dim"]), act_dim=int(cfg["act_dim"]),
-            n_actions=int(cfg.get("n_actions") or 0), discrete=spec.get("action_kind") == "discrete",
-            context_len=int(cfg["context_len"]), horizon=int(cfg["horizon"]),
-            message_len=shape[0] if (shape := message_shape(cfg)) else 0, message_dim=shape[1] if shape else 0,
-        ))
+        msg.shape.CopyFrom(shape_to_pb(ModelShape.from_config(manifest["model_config"], manifest["env_spec"])))
     return msg
 
 
 def agent_request(msg: pb.AgentPlanRequest, loaded: LoadedModel) -> tuple[AgentState, list[Message]]:
     """A decentralized request's state and received messages (the service checks both against the model)."""
-    state = agent_state(msg.state, msg.agent, loaded)
+    state = agent_state(msg.state, "state", loaded)
     return state, [message_from_pb(m) for m in msg.messages]
 
 

@@ -25,17 +25,14 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Protocol
 
 import numpy as np
 
-from comat_core.artifact import LoadedModel
 from comat_core.episode import AgentState, step_seed
 from comat_core.errors import DeadlineExceeded, InvalidRequest, QueueFull, SessionAborted
-from comat_core.planning.service import PlanResult, ServiceConfig, planner_config
-from comat_core.registry import ModelVersion
+from comat_core.planning.service import PlanningService, planner_config
 from service.grpc.steps import OpenSpec, SessionModel, StepInput, StepOutput, check_step
 
 MAX_SESSION_ID = 128
@@ -43,22 +40,6 @@ MAX_SESSION_ID = 128
 
 class SessionsFull(QueueFull):
     """The server holds as many sessions as it may; a new one was refused."""
-
-
-class PlanBackend(Protocol):
-    """What sessions need of :class:`~comat_core.planning.service.PlanningService`."""
-
-    def loaded(self, ref: str) -> tuple[ModelVersion, LoadedModel]: ...
-
-    async def plan_async(
-        self,
-        model: str,
-        agents: list[AgentState],
-        planner: Mapping[str, Any] | None = None,
-        *,
-        deadline: float | None = None,
-        only: Sequence[int] | None = None,
-    ) -> PlanResult: ...
 
 
 @dataclass
@@ -80,7 +61,7 @@ class Session:
         self.model = model
         self.seed = spec.seed if spec.seed is not None else spec.planner.get("seed")
         self.planner = {k: v for k, v in spec.planner.items() if k != "seed"}
-        self.records: list[dict[int, _Record]] = [{} for _ in range(model.n_agents)]
+        self.records: list[dict[int, _Record]] = [{} for _ in range(model.shape.n_agents)]
         self.attached: set[int] = set()
         self.ended: set[int] = set()
         self.closed: str | None = None
@@ -117,12 +98,12 @@ class Session:
 
     def _history(self, agent: int, t: int, reader: int) -> AgentState:
         """Agent ``agent``'s last min(t, T_p) steps before t, as ``reader`` (who is at step t) sees them."""
-        h = min(t, self.model.context_len)
+        h = min(t, self.model.shape.context_len)
         steps = [self.records[agent][s] for s in range(t - h, t)]
         # The reward after a step is the team's: one the agent has not reported yet is the reader's report.
         rewards = [r.reward if r.reward is not None else self.records[reader][t - h + k].reward
                    for k, r in enumerate(steps)]
-        m = self.model
+        m = self.model.shape
         obs = np.array([r.observation for r in steps], np.float32).reshape(h, m.obs_dim)
         acts: np.ndarray = (
             np.array([r.action for r in steps], np.int64).reshape(h)
@@ -133,10 +114,10 @@ class Session:
 
     def request(self, agent: int, t: int) -> list[AgentState]:
         """The plan request of agent ``agent`` at step ``t`` (every agent of the model, in order)."""
-        m = self.model
+        m, neighbours = self.model.shape, self.model.neighbours[agent]
         states = []
         for j in range(m.n_agents):
-            if j == agent or j in m.neighbours[agent]:
+            if j == agent or j in neighbours:
                 states.append(self._history(j, t, agent))
             else:
                 states.append(AgentState.start(np.zeros(m.obs_dim, np.float32), discrete=m.discrete,
@@ -155,7 +136,7 @@ class Session:
             if step.action_taken is not None:
                 prev.action = step.action_taken
         recs[step.t] = _Record(step.observation, step.legal)
-        recs.pop(step.t - self.model.context_len - 2, None)  # older steps are never read again
+        recs.pop(step.t - self.model.shape.context_len - 2, None)  # older steps are never read again
         self.notify()
 
 
@@ -229,7 +210,7 @@ class AgentHandle:
 class SessionManager:
     """Every live session, bounded in number, with an idle sweep."""
 
-    def __init__(self, service: PlanBackend, *, idle_s: float = 60.0, max_sessions: int = 1024,
+    def __init__(self, service: PlanningService, *, idle_s: float = 60.0, max_sessions: int = 1024,
                  clock: Callable[[], float] = time.monotonic) -> None:
         if not idle_s > 0:
             raise ValueError(f"idle_s must be > 0, got {idle_s}")
@@ -274,7 +255,7 @@ class SessionManager:
         if existing is not None:
             return existing
         try:
-            planner_config(spec.planner, loaded, getattr(self.service, "config", None) or ServiceConfig())
+            planner_config(spec.planner, loaded, self.service.config)
         except InvalidRequest as exc:
             raise InvalidRequest(f"open.{exc}", f"open.{exc.field}") from exc
         return Session(spec, SessionModel.of(version, loaded), self.clock())
@@ -328,15 +309,14 @@ def _check_join(session: Session, spec: OpenSpec) -> None:
                 f"got {getattr(spec, name)!r}",
                 f"open.{name}",
             )
-    if spec.n_agents != session.model.n_agents:
+    n_agents = session.model.shape.n_agents
+    if spec.n_agents != n_agents:
         raise InvalidRequest(
-            f"open.n_agents: model {session.model.ref} plans for {session.model.n_agents} agents, got {spec.n_agents}",
+            f"open.n_agents: model {session.model.ref} plans for {n_agents} agents, got {spec.n_agents}",
             "open.n_agents",
         )
-    if not 0 <= spec.agent < session.model.n_agents:
-        raise InvalidRequest(
-            f"open.agent: agent indices are in [0, {session.model.n_agents}), got {spec.agent}", "open.agent"
-        )
+    if not 0 <= spec.agent < n_agents:
+        raise InvalidRequest(f"open.agent: agent indices are in [0, {n_agents}), got {spec.agent}", "open.agent")
     if spec.agent in session.attached or spec.agent in session.ended:
         raise InvalidRequest(
             f"open.agent: agent {spec.agent} is already attached to session {session.id!r}", "open.agent"

@@ -14,6 +14,7 @@ import numpy as np
 from comat_core.artifact import LoadedModel
 from comat_core.errors import InvalidRequest
 from comat_core.registry import ModelVersion
+from comat_wire.models import ModelShape
 
 
 @dataclass(frozen=True)
@@ -61,16 +62,11 @@ class StepOutput:
 
 @dataclass(frozen=True)
 class SessionModel:
-    """The parts of a pinned model version a session needs."""
+    """The parts of a pinned model version a session needs: its shape, and whose steps each agent's plan reads."""
 
     name: str
     version: int
-    n_agents: int
-    obs_dim: int
-    act_dim: int
-    discrete: bool
-    n_actions: int
-    context_len: int
+    shape: ModelShape
     neighbours: tuple[tuple[int, ...], ...]
 
     @property
@@ -79,18 +75,7 @@ class SessionModel:
 
     @classmethod
     def of(cls, version: ModelVersion, loaded: LoadedModel) -> SessionModel:
-        cfg = loaded.config
-        return cls(
-            name=version.name,
-            version=version.version,
-            n_agents=cfg.n_agents,
-            obs_dim=cfg.obs_dim,
-            act_dim=cfg.act_dim,
-            discrete=loaded.env_spec.discrete,
-            n_actions=cfg.n_actions,
-            context_len=cfg.context_len,
-            neighbours=tuple(tuple(n) for n in cfg.neighbours),
-        )
+        return cls(version.name, version.version, loaded.shape, tuple(tuple(n) for n in loaded.config.neighbours))
 
 
 def _vector(value: np.ndarray, field_name: str, size: int) -> np.ndarray:
@@ -102,26 +87,26 @@ def _vector(value: np.ndarray, field_name: str, size: int) -> np.ndarray:
     return arr
 
 
-def _legal(legal: np.ndarray | None, model: SessionModel) -> np.ndarray | None:
+def _legal(legal: np.ndarray | None, shape: ModelShape) -> np.ndarray | None:
     if legal is None or np.size(legal) == 0:
         return None
-    if not model.discrete:
+    if not shape.discrete:
         raise InvalidRequest("step.legal: legal-action masks are for discrete actions only", "step.legal")
     mask = np.asarray(legal, dtype=bool).reshape(-1)
-    if mask.shape != (model.n_actions,):
-        raise InvalidRequest(f"step.legal: expected shape [{model.n_actions}], got {list(mask.shape)}", "step.legal")
+    if mask.shape != (shape.n_actions,):
+        raise InvalidRequest(f"step.legal: expected shape [{shape.n_actions}], got {list(mask.shape)}", "step.legal")
     if not mask.any():
         raise InvalidRequest("step.legal: every action is masked; at least one must be legal", "step.legal")
     return mask
 
 
-def _action_taken(value: np.ndarray | int | None, model: SessionModel) -> np.ndarray | int | None:
+def _action_taken(value: np.ndarray | int | None, shape: ModelShape) -> np.ndarray | int | None:
     if value is None:
         return None
-    if model.discrete:
-        if not isinstance(value, int | np.integer) or not 0 <= int(value) < model.n_actions:
+    if shape.discrete:
+        if not isinstance(value, int | np.integer) or not 0 <= int(value) < shape.n_actions:
             raise InvalidRequest(
-                f"step.discrete_action_taken: a discrete action index in [0, {model.n_actions}), got {value!r}",
+                f"step.discrete_action_taken: a discrete action index in [0, {shape.n_actions}), got {value!r}",
                 "step.discrete_action_taken",
             )
         return int(value)
@@ -130,7 +115,7 @@ def _action_taken(value: np.ndarray | int | None, model: SessionModel) -> np.nda
             "step.discrete_action_taken: the model's actions are continuous (use action_taken)",
             "step.discrete_action_taken",
         )
-    return _vector(value, "step.action_taken", model.act_dim)
+    return _vector(value, "step.action_taken", shape.act_dim)
 
 
 def check_step(step: StepInput, model: SessionModel, expected_t: int) -> StepInput:
@@ -142,7 +127,7 @@ def check_step(step: StepInput, model: SessionModel, expected_t: int) -> StepInp
         raise InvalidRequest(
             f"step.t: expected {expected_t} (steps are numbered 0, 1, 2, ... in order), got {step.t}", "step.t"
         )
-    obs = _vector(step.observation, "step.observation", model.obs_dim)
+    obs = _vector(step.observation, "step.observation", model.shape.obs_dim)
     if step.t == 0 and step.reward is not None:
         raise InvalidRequest("step.reward: there is no reward before the first step (t=0)", "step.reward")
     if step.t > 0 and step.reward is None:
@@ -151,7 +136,8 @@ def check_step(step: StepInput, model: SessionModel, expected_t: int) -> StepInp
     if step.reward is not None and not np.isfinite(step.reward):
         raise InvalidRequest(f"step.reward: must be finite, got {step.reward}", "step.reward")
     if step.t == 0 and step.action_taken is not None:
-        field_name = "step.discrete_action_taken" if model.discrete else "step.action_taken"
+        field_name = "step.discrete_action_taken" if model.shape.discrete else "step.action_taken"
         raise InvalidRequest(f"{field_name}: there is no previous action at t=0", field_name)
     reward = None if step.reward is None else float(step.reward)
-    return StepInput(step.t, obs, reward, _legal(step.legal, model), _action_taken(step.action_taken, model))
+    return StepInput(step.t, obs, reward, _legal(step.legal, model.shape),
+                     _action_taken(step.action_taken, model.shape))

@@ -7,8 +7,7 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Depends, Path
 
 from comat_core.planning.service import PlanningService
-from comat_core.registry.refs import MAX_VERSION
-from comat_wire.agents import message_shape
+from comat_wire.models import MAX_VERSION, ModelShape
 from service.rest.deps import get_service, require_admin, require_api
 from service.rest.schemas import (
     AliasIn,
@@ -67,9 +66,9 @@ def get_version(name: Annotated[str, Path(max_length=128)], version: Annotated[i
     ref = f"{name}:{version}"
     found = service.registry.resolve(ref)
     manifest = service.registry.manifest(ref)
-    shape = message_shape(manifest["model_config"])
+    shape = ModelShape.from_config(manifest["model_config"], manifest["env_spec"]).to_dict()
     return {**found.to_dict(), "env_spec": manifest["env_spec"], "config": manifest["model_config"],
-            "message_shape": list(shape) if shape else None}
+            "message_shape": shape["message_shape"]}
 
 
 @router.put(

@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING, Annotated, Any, Literal
 from pydantic import AllowInfNan, BaseModel, ConfigDict, Field, FiniteFloat, Strict, create_model
 
 from comat_core.planning.settings import SETTINGS, Setting
-from comat_core.registry.refs import MAX_VERSION, NAME_PATTERN, REF_PATTERN
+from comat_wire.models import MAX_VERSION, NAME_PATTERN, REF_PATTERN
 
 MAX_VALUES = 4096
 """Longest observation, history or legal mask a request may carry (the server checks shapes against the

@@ -10,7 +10,7 @@
 4. Prints both returns side by side with the shipped medium behaviour policy's over the same steps, stops the
    server.
 
-    python -m client.demo [--steps 1000] [--beam-width 16] [--horizon 2] [--seed 0]
+    python -m comat_eval.demo [--steps 1000] [--beam-width 16] [--horizon 2] [--seed 0]
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ def behaviour_return(steps: int, seed: int) -> float:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of ``python -m client.demo``."""
+    """Entry point of ``python -m comat_eval.demo``."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--steps", type=int, default=1000, help="environment steps of the episode (1000: all of it)")
     p.add_argument("--beam-width", type=int, default=16, help="beam width of the beam-search run")
@@ -72,7 +72,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"comat-serve (pid {server.pid}): {name}, {args.steps} steps over gRPC, one stream per agent",
                   flush=True)
             evaluation = subprocess.run(
-                [sys.executable, "-m", "client.evaluate", "--transport", "grpc", "--port-file", str(port_file),
+                [sys.executable, "-m", "comat_eval.evaluate", "--transport", "grpc", "--port-file", str(port_file),
                  "--model", version.ref, "--env", "2-halfcheetah", "--seeds", str(args.seed),
                  "--max-steps", str(args.steps), *flags, "--seed", str(args.seed), "--timeout", "120",
                  "--no-progress", "--out", str(out)],

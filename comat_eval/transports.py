@@ -1,7 +1,7 @@
 """How ``comat-eval`` reaches a planner: in-process, over REST, or over gRPC (unary, or one stream per agent).
 
 Every transport answers one question, "the actions of these agents at step t of this episode", so the episode
-loop in :mod:`client.evaluate` is the same for all of them. The seeded protocol lives here too: an episode is
+loop in :mod:`comat_eval.evaluate` is the same for all of them. The seeded protocol lives here too: an episode is
 opened with a session seed ``s`` and step ``t`` is planned with seed ``step_seed(s, t)``. Joint transports
 (local, REST, gRPC unary) put that seed in each request; the gRPC streams send ``s`` once when they open and the
 server derives the same per-step seeds, so every transport plans the same actions for the same seeds.
@@ -22,24 +22,21 @@ from typing import Any
 import numpy as np
 
 from comat_core.episode import AgentState, Decision, as_action, planner_act, step_seed
-from comat_core.errors import ComatError, InvalidRequest, ModelNotFound
+from comat_core.errors import ComatError, InvalidRequest
+from comat_wire.models import ModelShape, parse_ref, resolve_remote
 
 TRANSPORTS = ("local", "rest", "grpc", "grpc-unary", "decentral")
 
 
 @dataclass(frozen=True)
 class ModelInfo:
-    """The model version a transport plans with, pinned when the transport opens."""
+    """The model version a transport plans with, pinned when the transport opens, and its shape."""
 
     name: str
     version: int
-    n_agents: int | None = None
-    """None when the transport cannot tell (gRPC streams without a REST URL): the environment decides."""
-    context_len: int | None = None
-    """T_p: how many history steps a joint request may carry (None: the server keeps the history)."""
-    horizon: int | None = None
-    """The model's T_h (the most a planner horizon may ask for)."""
-    discrete: bool = False
+    shape: ModelShape | None = None
+    """None when the transport cannot tell (gRPC streams from a server that sends no shape, and no REST URL): the
+    environment decides; the server keeps the history."""
 
     @property
     def ref(self) -> str:
@@ -127,14 +124,16 @@ class LocalTransport(Transport):
         from comat_core.planning.bc_policy import BCPolicy, is_bc_mlp
         from comat_core.planning.planner import Planner, PlannerConfig
         from comat_core.planning.service import planner_config
-        from comat_core.registry import open_registry, parse_ref
+        from comat_core.registry import open_registry
 
         self.planner_impl: Planner | BCPolicy
         if is_bc_mlp(model):
             self.planner_impl = BCPolicy.load(model)
             self.config = PlannerConfig(mode="greedy")
             spec = self.planner_impl.spec
-            self.info = ModelInfo(f"bc-mlp:{model}", 0, spec.n_agents, 0, 0, spec.discrete)
+            shape = ModelShape(spec.n_agents, spec.obs_dim, spec.act_dim, spec.n_actions, spec.discrete,
+                               context_len=0, horizon=0)  # it reads no history and plans no horizon
+            self.info = ModelInfo(f"bc-mlp:{model}", 0, shape)
             return
 
         registry = registry if registry is not None else open_registry()
@@ -145,9 +144,7 @@ class LocalTransport(Transport):
         self.config = planner_config(self.planner, loaded)  # the same resolution of overrides as the server's
         self.planner_impl = Planner(loaded, device=device,
                                     workers=default_workers(self.config.mode) if workers is None else workers)
-        cfg = loaded.config
-        self.info = ModelInfo(version.name, version.version, cfg.n_agents, cfg.context_len, cfg.horizon,
-                              loaded.env_spec.discrete)
+        self.info = ModelInfo(version.name, version.version, loaded.shape)
 
     batched = True
 
@@ -168,51 +165,22 @@ class LocalTransport(Transport):
 # ------------------------------------------------------------------------------------------ remote
 
 
-def resolve_remote(model_doc: Mapping[str, Any], ref: str) -> int:
-    """The version ``ref`` names, from a server's model document ``{"name", "aliases", "versions"}``.
-
-    The same rule as the registry's: ``name:N`` is N, ``name@alias`` the alias' version, a bare name the
-    ``default`` alias when set, else the newest version.
-    """
-    from comat_core.registry import DEFAULT_ALIAS, parse_ref
-
-    parsed = parse_ref(ref)
-    versions = sorted(int(v["version"]) for v in model_doc.get("versions", []))
-    aliases = {str(k): int(v) for k, v in (model_doc.get("aliases") or {}).items()}
-    if parsed.version is not None:
-        found: int | None = parsed.version if parsed.version in versions else None
-    elif parsed.alias is not None:
-        found = aliases.get(parsed.alias)
-    else:
-        found = aliases.get(DEFAULT_ALIAS, versions[-1] if versions else None)
-    if found is None:
-        raise ModelNotFound(f"the server has no {ref}")
-    return found
-
-
 def describe_http(client: Any, ref: str) -> ModelInfo:
     """Pin ``ref`` to the version it names now and read its shape through the REST model endpoints."""
-    from comat_core.registry import parse_ref
-
     name = parse_ref(ref).name
     version = resolve_remote(client.model(name), ref)
     doc = client.version(name, version)
-    cfg, spec = doc["config"], doc["env_spec"]
-    return ModelInfo(name, version, int(cfg["n_agents"]), int(cfg["context_len"]), int(cfg["horizon"]),
-                     spec.get("action_kind") == "discrete")
+    return ModelInfo(name, version, ModelShape.from_config(doc["config"], doc["env_spec"]))
 
 
 def _describe_grpc(client: Any, ref: str, url: str, timeout: float) -> ModelInfo:
     """Pin ``ref`` and read its shape from gRPC ``GetModel`` (from REST at ``url`` if the server sends none)."""
-    from comat_core.registry import parse_ref
-
     name = parse_ref(ref).name
     doc = client.model(name)
     version = resolve_remote(doc, ref)
     shape = next((v.get("shape") for v in doc["versions"] if int(v["version"]) == version), None)
     if shape:
-        return ModelInfo(name, version, int(shape["n_agents"]), int(shape["context_len"]), int(shape["horizon"]),
-                         bool(shape["discrete"]))
+        return ModelInfo(name, version, ModelShape.from_dict(shape))
     if url:
         from client.http import PlannerHttpClient
 
@@ -399,11 +367,12 @@ class DecentralTransport(Transport):
 
         with PlannerGrpcClient(targets[0]) as probe:
             self.info = _describe_grpc(probe, model, url, timeout)
-        if self.info.n_agents is None or self.info.context_len is None:
+        shape = self.info.shape
+        if shape is None:
             raise ComatError(f"{targets[0]} does not state {model}'s shape (GetModel); update the server")
         self.timeout = timeout
         ctx = multiprocessing.get_context("spawn")  # a fresh interpreter per agent: nothing shared but the queues
-        n = self.info.n_agents
+        n = shape.n_agents
         # Held here: Process.start() drops its arguments, and a queue collected before a child has unpickled it
         # takes its semaphore with it.
         self.inboxes = inboxes = [ctx.Queue() for _ in range(n)]
@@ -412,7 +381,7 @@ class DecentralTransport(Transport):
         from client.agent import run_agent_process
 
         self.procs = [ctx.Process(target=run_agent_process, name=f"comat-agent-{i}", daemon=True,
-                                  args=(i, self.info.context_len, "grpc", list(targets), self.info.ref,
+                                  args=(i, shape.context_len, "grpc", list(targets), self.info.ref,
                                         self.planner, self.commands[i], self.answers[i], inboxes))
                       for i in range(n)]
         for proc in self.procs:

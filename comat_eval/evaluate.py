@@ -1,6 +1,6 @@
 """``comat-eval``: play episodes of a task with a published COMAT model and report returns, scores and latency.
 
-The episode loop is :func:`comat_core.episode.play_episodes` for every transport (:mod:`client.transports`):
+The episode loop is :func:`comat_core.episode.play_episodes` for every transport (:mod:`comat_eval.transports`):
 each step every agent gets its plan (in-process, over REST, or over gRPC with one stream per agent in its own
 thread), and the environment steps once every agent has answered. In-process (``--local``) the episodes play
 in lockstep, one planner call per step for all of them (``--batch``). Step ``t`` of the episode with
@@ -38,11 +38,11 @@ from typing import Any
 
 import numpy as np
 
-from client.transports import TRANSPORTS, Transport, open_transport
 from comat_core.envs.base import MultiAgentEnv
 from comat_core.episode import AgentState, Decision, EpisodeResult, StepHook, play_episodes, step_seed
 from comat_core.errors import ComatError
 from comat_core.planning.settings import add_planner_flags, planner_flags
+from comat_eval.transports import TRANSPORTS, Transport, open_transport
 
 
 class FrameRecorder:
@@ -106,7 +106,8 @@ def play(envs: Sequence[MultiAgentEnv], transport: Transport, seeds: Sequence[in
          max_steps: int | None = None, *, on_step: StepHook | None = None) -> list[EpisodeResult]:
     """Play one episode per seed through ``transport``: all in lockstep (one call per step for every episode)
     when the transport is batched, else one after the other on ``envs[0]``."""
-    history_len = transport.info.context_len or 1  # streams keep the history on the server: only the rewards
+    shape = transport.info.shape
+    history_len = (shape.context_len if shape else 0) or 1  # streams keep the history on the server: the rewards
     if transport.batched:
         return play_episodes(envs, seeds, transport.act_many, history_len=history_len, planner_seed=planner_seed,
                              max_steps=max_steps, on_step=on_step)
@@ -210,9 +211,10 @@ def evaluate(transport: Transport, env_name: str, seeds: Sequence[int], *, plann
     with ExitStack() as stack:
         envs = [stack.enter_context(make_env(env_name)) for _ in range(min(lockstep, len(seeds)))]
         env = envs[0]
-        if transport.info.n_agents not in (None, env.spec.n_agents):
-            raise ComatError(f"{transport.info.ref} plans for {transport.info.n_agents} agents, "
-                             f"{env_name} has {env.spec.n_agents}")
+        shape = transport.info.shape
+        if shape is not None and shape.n_agents != env.spec.n_agents:
+            raise ComatError(f"{transport.info.ref} plans for {shape.n_agents} agents, {env_name} has "
+                             f"{env.spec.n_agents}")
         frames = FrameRecorder(env, frames_dir, *frame_size, every=frame_every) if frames_dir else None
         if frames is not None:
             stack.callback(frames.close)
