@@ -124,8 +124,8 @@ def test_a_smax_battle_over_rest_and_grpc_streams_keeps_to_the_legal_actions(
 ) -> None:
     """SMAXEnv refuses an illegal action, so a battle that plays to its end got only legal ones, over every
     transport, and the same seeds give the same returns as in-process."""
-    # cdf 0.4 draws from the likely actions that hold 60% of the mass: a model trained for 60 steps puts its top
-    # 40% on moves more than on attacks
+    # cdf 0.4 draws from the likely actions that hold 60% of the mass (the sampling of cdf 0.6 before it took the
+    # Trajectory Transformer's meaning): with the narrower default, this 60-step model's 40 steps took no health
     args = ["--model", "tiny-smax", "--env", "5m_vs_6m", "--seeds", "5", "6", "--max-steps", "40",
             "--beam-width", "4", "--horizon", "1", "--cdf-act", "0.4", "--no-progress"]
     results = {}
