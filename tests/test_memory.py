@@ -46,7 +46,8 @@ def test_a_burst_of_large_plans_leaves_no_high_water_mark(tmp_path: Path, releas
         after = rss_mib()
         held = svc._workers[("tiny", 1)].planner.workspace_bytes()
     rise = max(peaks) - start
-    assert rise > 200, f"the burst should need hundreds of MiB, it raised the resident set by {rise:.0f} MiB"
+    # One large plan alone needs about 130 MiB; the three batch as they arrive (one, then two, or all three)
+    assert rise > 100, f"the burst should need over 100 MiB, it raised the resident set by {rise:.0f} MiB"
     if release:
         assert held <= config.retain_bytes
         assert after - start < min(96.0, rise / 4), f"start {start:.0f}, peak {max(peaks):.0f}, after {after:.0f} MiB"
