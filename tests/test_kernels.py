@@ -282,6 +282,17 @@ def test_add_layer_norm_matches_torch(dtype: torch.dtype, width: int) -> None:
 
 
 # ------------------------------------------------------------------------------------------ the native stepper
+def assert_plans_agree(got: tuple[np.ndarray, np.ndarray], want: tuple[np.ndarray, np.ndarray]) -> None:
+    """Native and torch plans of the same request, (actions, predicted returns) per planned agent.
+
+    Their products round differently (docs/planner.md), so two beams the search scores alike up to that rounding
+    may come out in either order: what holds on every CPU level is that each path's best beam scores what the
+    other's does, and that the actions agree except where such a tie was broken apart (one agent at most here)."""
+    np.testing.assert_allclose(got[1], want[1], rtol=1e-4, atol=1e-5)
+    differ = ~np.isclose(np.asarray(got[0], float), np.asarray(want[0], float), atol=1e-5).reshape(len(got[1]), -1)
+    assert differ.any(axis=1).sum() <= 1, (got[0], want[0])
+
+
 def _loaded(n_agents: int = 2, discrete: bool = False, context: str = "attention", **overrides: object) -> LoadedModel:
     """A small model the native stepper takes (head size 16)."""
     sizes: dict[str, object] = {"n_embd": 32, **overrides}
@@ -296,8 +307,7 @@ def test_native_search_equals_torch_at_wider_heads(n_embd: int, n_head: int) -> 
     requests = [agent_states(loaded.model.config, 3, seed=1), agent_states(loaded.model.config, 1, seed=2)]
     cfg = PlannerConfig(precision="fp32", beam_width=6, horizon=2, seed=3, decoding="bin")
     got, want = plan_results(native.plan(requests, cfg)), plan_results(torch_only.plan(requests, cfg))
-    np.testing.assert_array_equal(got[0], want[0])
-    np.testing.assert_allclose(got[1], want[1], rtol=1e-4, atol=1e-5)
+    assert_plans_agree(got, want)
 
 
 @needs_kernels
@@ -316,12 +326,7 @@ def test_native_search_equals_torch_and_naive(n_agents, discrete, context, beam_
         got = plan_results(native.plan(requests, cfg))
         for other in (torch_only.plan(requests, cfg), torch_only.plan(requests, cfg.replace(mode="naive"))):
             want = plan_results(other)
-            # Native and torch products round differently (docs/planner.md), so two beams the search scores alike
-            # up to that rounding may come out in either order: what holds on every CPU level is that each path's
-            # best beam scores what the other's does, and that the actions agree wherever no such tie was met.
-            np.testing.assert_allclose(got[1], want[1], rtol=1e-4, atol=1e-5)
-            differ = ~np.isclose(got[0], want[0], atol=1e-5).all(axis=1)
-            assert differ.sum() <= 1, (decoding, got[0], want[0])
+            assert_plans_agree(got, want)
 
 
 def _encoded(planner: Planner, model, agents):  # type: ignore[no-untyped-def]
@@ -443,8 +448,7 @@ def test_bundled_model_plans_the_same_natively() -> None:
     plan_cfg = PlannerConfig(precision="fp32", beam_width=16, horizon=1, seed=11, decoding="bin")
     native = plan_results(Planner(loaded, native=True).plan([agents], plan_cfg))
     reference = plan_results(Planner(loaded, native=False).plan([agents], plan_cfg))
-    np.testing.assert_array_equal(native[0], reference[0])
-    np.testing.assert_allclose(native[1], reference[1], rtol=1e-4, atol=1e-5)
+    assert_plans_agree(native, reference)
 
 
 @needs_kernels
@@ -456,8 +460,7 @@ def test_native_search_with_a_vocabulary_wider_than_the_mlp() -> None:
     cfg = PlannerConfig(precision="fp32", beam_width=16, horizon=1, seed=2, decoding="bin")
     native = plan_results(Planner(loaded, native=True).plan(requests, cfg))
     reference = plan_results(Planner(loaded, native=False).plan(requests, cfg))
-    np.testing.assert_array_equal(native[0], reference[0])
-    np.testing.assert_allclose(native[1], reference[1], rtol=1e-4, atol=1e-5)
+    assert_plans_agree(native, reference)
 
 
 @needs_kernels
