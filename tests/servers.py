@@ -22,8 +22,10 @@ from helpers import tiny_config, tiny_model
 from comat_core.artifact import save_artifact
 from comat_core.config import EnvSpec, ModelConfig
 from comat_core.episode import AgentState
+from comat_core.planning.service import PlanningService
 from comat_core.registry import ModelVersion, Registry
 from comat_core.tokenizer import Tokenizer
+from service.grpc.server import GrpcServer, serve_grpc
 
 
 def tiny_spec(n_agents: int = 2, discrete: bool = False) -> EnvSpec:
@@ -196,3 +198,46 @@ def comat_serve(home: Path, *flags: str, timeout: float = 60.0) -> Iterator[dict
         if proc.poll() is None:
             proc.send_signal(signal.SIGTERM)
         proc.communicate(timeout=30)
+
+
+class GrpcTestServer:
+    """``serve_grpc`` on its own event loop in a background thread."""
+
+    def __init__(self, service: PlanningService, **kwargs: Any) -> None:
+        self.service = service
+        self.loop = asyncio.new_event_loop()
+        self.thread = threading.Thread(target=self.loop.run_forever, name="grpc-server", daemon=True)
+        self.thread.start()
+        self.started: GrpcServer = self.call(serve_grpc(service, "127.0.0.1", 0, **kwargs))
+
+    def call(self, coro: Any, timeout: float = 10.0) -> Any:
+        return asyncio.run_coroutine_threadsafe(coro, self.loop).result(timeout)
+
+    @property
+    def target(self) -> str:
+        return f"127.0.0.1:{self.started.port}"
+
+    def session_ids(self) -> list[str]:
+        async def ids() -> list[str]:
+            return list(self.started.sessions.sessions)
+
+        return list(self.call(ids()))
+
+    def wait_sessions(self, expected: list[str], timeout: float = 5.0) -> None:
+        until = time.monotonic() + timeout
+        while sorted(self.session_ids()) != sorted(expected):
+            assert time.monotonic() < until, f"sessions {self.session_ids()}, expected {expected}"
+            time.sleep(0.01)
+
+    def wait_gone(self, session: str, timeout: float = 5.0) -> None:
+        until = time.monotonic() + timeout
+        while session in self.session_ids():
+            assert time.monotonic() < until, f"session {session} outlived its streams"
+            time.sleep(0.01)
+
+    def stop(self) -> None:
+        self.call(self.started.stop(0))
+        self.loop.call_soon_threadsafe(self.loop.stop)
+        self.thread.join(10.0)
+        self.loop.close()
+        self.loop.close()

@@ -19,13 +19,10 @@ Every run draws the same cases (derandomized): CI never flakes on a lucky draw.
 
 from __future__ import annotations
 
-import asyncio
 import itertools
 import json
 import math
 import random
-import threading
-import time
 import zlib
 from collections import Counter
 from collections.abc import Callable, Iterator, Mapping, Sequence
@@ -40,7 +37,7 @@ import pytest
 import torch
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
-from servers import rest_server
+from servers import GrpcTestServer, rest_server
 
 from client.grpc import PlannerGrpcClient
 from comat_core.bundled import BUNDLED_NAME, publish_bundled
@@ -53,7 +50,6 @@ from comat_wire.agents import Message, message_shape
 from comat_wire.grpc import messages as convert
 from comat_wire.grpc._gen import planner_pb2 as pb
 from comat_wire.grpc._gen import planner_pb2_grpc as pb_grpc
-from service.grpc.server import GrpcServer, serve_grpc
 from service.rest.deps import AppOptions
 from service.settings import Settings
 
@@ -578,46 +574,11 @@ def agent_cases(draw: st.DrawFn, model: Target, grpc: bool = False) -> Case:
 # -- servers --
 
 
-class GrpcThread:
-    """``serve_grpc`` on its own event loop in a background thread."""
-
-    def __init__(self, service: PlanningService, **kwargs: Any) -> None:
-        self.loop = asyncio.new_event_loop()
-        self.thread = threading.Thread(target=self.loop.run_forever, name="grpc-fuzz-server", daemon=True)
-        self.thread.start()
-        self.started: GrpcServer = self.call(serve_grpc(service, "127.0.0.1", 0, **kwargs))
-
-    def call(self, coro: Any, timeout: float = 10.0) -> Any:
-        return asyncio.run_coroutine_threadsafe(coro, self.loop).result(timeout)
-
-    @property
-    def target(self) -> str:
-        return f"127.0.0.1:{self.started.port}"
-
-    def session_ids(self) -> list[str]:
-        async def ids() -> list[str]:
-            return list(self.started.sessions.sessions)
-
-        return list(self.call(ids()))
-
-    def wait_gone(self, session: str, timeout: float = 5.0) -> None:
-        until = time.monotonic() + timeout
-        while session in self.session_ids():
-            assert time.monotonic() < until, f"session {session} outlived its streams"
-            time.sleep(0.01)
-
-    def stop(self) -> None:
-        self.call(self.started.stop(0))
-        self.loop.call_soon_threadsafe(self.loop.stop)
-        self.thread.join(10.0)
-        self.loop.close()
-
-
 @dataclass
 class Servers:
     model: Target
     url: str
-    grpc: GrpcThread
+    grpc: GrpcTestServer
 
 
 @pytest.fixture(scope="module")
@@ -630,7 +591,7 @@ def servers(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Servers]:
     config = Settings.model_validate({"max_beam_width": MAX_BEAM_WIDTH, "max_n_expand": MAX_N_EXPAND,
                                       "allow_naive": True, "max_wait_ms": 0.0}).service_config()
     service = PlanningService(registry, config)
-    grpc_server = GrpcThread(service, max_message_bytes=MAX_BODY)
+    grpc_server = GrpcTestServer(service, max_message_bytes=MAX_BODY)
     try:
         with rest_server(service, AppOptions(default_model=BUNDLED_NAME, max_body_bytes=MAX_BODY)) as rest:
             yield Servers(Target.of(registry, BUNDLED_NAME, config), rest.url, grpc_server)

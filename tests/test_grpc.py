@@ -8,11 +8,9 @@ model listing; the generated code is reproducible.
 
 from __future__ import annotations
 
-import asyncio
 import subprocess
 import sys
 import threading
-import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -22,7 +20,7 @@ import numpy as np
 import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
-from servers import block_worker, make_agents, publish_tiny, rest_server
+from servers import GrpcTestServer, block_worker, make_agents, publish_tiny, rest_server
 
 from client.grpc import PlannerGrpcClient
 from client.http import PlannerHttpClient
@@ -33,47 +31,10 @@ from comat_core.registry import Registry, open_registry
 from comat_wire.grpc import messages as convert
 from comat_wire.grpc._gen import planner_pb2 as pb
 from comat_wire.grpc._gen import planner_pb2_grpc as pb_grpc
-from service.grpc.server import GrpcServer, serve_grpc
 from service.grpc.sessions import SessionAborted
 
 REPO = Path(__file__).resolve().parents[1]
 PLANNER = {"beam_width": 4, "horizon": 1}
-
-
-class GrpcTestServer:
-    """``serve_grpc`` on its own event loop in a background thread."""
-
-    def __init__(self, service: PlanningService, **kwargs: Any) -> None:
-        self.service = service
-        self.loop = asyncio.new_event_loop()
-        self.thread = threading.Thread(target=self.loop.run_forever, name="grpc-server", daemon=True)
-        self.thread.start()
-        self.started: GrpcServer = self.call(serve_grpc(service, "127.0.0.1", 0, **kwargs))
-
-    def call(self, coro: Any, timeout: float = 10.0) -> Any:
-        return asyncio.run_coroutine_threadsafe(coro, self.loop).result(timeout)
-
-    @property
-    def target(self) -> str:
-        return f"127.0.0.1:{self.started.port}"
-
-    def session_ids(self) -> list[str]:
-        async def ids() -> list[str]:
-            return list(self.started.sessions.sessions)
-
-        return list(self.call(ids()))
-
-    def wait_sessions(self, expected: list[str], timeout: float = 5.0) -> None:
-        until = time.monotonic() + timeout
-        while sorted(self.session_ids()) != sorted(expected):
-            assert time.monotonic() < until, f"sessions {self.session_ids()}, expected {expected}"
-            time.sleep(0.01)
-
-    def stop(self) -> None:
-        self.call(self.started.stop(0))
-        self.loop.call_soon_threadsafe(self.loop.stop)
-        self.thread.join(10.0)
-        self.loop.close()
 
 
 @pytest.fixture
