@@ -250,6 +250,10 @@ _IMAGE = re.compile(r"!\[[^\]]*\]\(([^)\s]+)")
 _LINK = re.compile(r"(?<!!)\[[^\]]*\]\(([^)\s#]+)(?:#[^)]*)?\)")
 
 
+OUTPUTS = ROOT / "bench" / "results"
+"""Where the benchmarks write their JSON: ignored by git, so never a path a clone must hold."""
+
+
 def _named_paths() -> list[tuple[str, Path]]:
     """(where, path) for every repository path a doc names: in its text, its code blocks, images and links."""
     out = []
@@ -263,8 +267,10 @@ def _named_paths() -> list[tuple[str, Path]]:
                     out.append((where, (doc.parent / m.group(1)).resolve()))
             for m in _PATH.finditer(line):
                 path = ROOT / m.group(1).rstrip(".")
-                if line[m.end():m.end() + 1] == "<" or path.parent == ROOT / "bench" / "results":
-                    path = path.parent  # a name pattern ("_token_step<EXT_SUFFIX>"), a benchmark's output
+                if path == OUTPUTS or path.is_relative_to(OUTPUTS):
+                    continue  # what the benchmarks write (a fresh clone has none of it)
+                if line[m.end():m.end() + 1] == "<":
+                    path = path.parent  # a name pattern ("_token_step<EXT_SUFFIX>")
                 out.append((where, path))
     return out
 
