@@ -253,6 +253,14 @@ def wire_bytes(url: str, target: str | None, version: dict[str, Any], agents: li
 def started_server(*flags: str) -> Iterator[tuple[str, str | None]]:
     """``comat-serve`` with ``flags`` on free ports with a fresh registry (the bundled model), stopped with SIGTERM;
     yields its REST URL and gRPC target (the benchmarks that need a real server share it)."""
+    with started_server_process(*flags) as (url, grpc, _):
+        yield url, grpc
+
+
+@contextmanager
+def started_server_process(*flags: str) -> Iterator[tuple[str, str | None, subprocess.Popen[bytes]]]:
+    """:func:`started_server`, also yielding the server's process (whose memory a benchmark reads); a later flag
+    overrides an earlier one (``--grpc-port -1``: REST only)."""
     with tempfile.TemporaryDirectory(prefix="comat-serve-bench-") as tmp:
         port_file = Path(tmp) / "ports.json"
         cmd = [sys.executable, "-m", "service.main", "--home", str(Path(tmp) / "home"), "--http-port", "0",
@@ -266,7 +274,7 @@ def started_server(*flags: str) -> Iterator[tuple[str, str | None]]:
                 time.sleep(0.1)
             ports = json.loads(port_file.read_text())
             grpc = f"127.0.0.1:{ports['grpc_port']}" if ports["grpc_port"] else None
-            yield f"http://127.0.0.1:{ports['http_port']}", grpc
+            yield f"http://127.0.0.1:{ports['http_port']}", grpc, proc
         finally:
             proc.send_signal(signal.SIGTERM)
             proc.wait(30)

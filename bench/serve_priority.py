@@ -25,11 +25,9 @@ import argparse
 import contextlib
 import json
 import platform
-import signal
 import statistics
 import subprocess
 import sys
-import tempfile
 import threading
 import time
 from collections.abc import Iterator
@@ -37,6 +35,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from serve_load import started_server_process
 
 from client.http import PlannerHttpClient
 from comat_wire.agents import AgentState
@@ -49,24 +50,10 @@ GREEDY = {"mode": "greedy", "seed": 7}
 
 @contextlib.contextmanager
 def serve(*flags: str) -> Iterator[tuple[str, subprocess.Popen[bytes]]]:
-    """``comat-serve`` with ``flags`` (REST only, free port, fresh registry with the bundled model), stopped with
-    SIGTERM; yields its URL and process (whose memory the memory benchmark reads)."""
-    with tempfile.TemporaryDirectory(prefix="comat-serve-bench-") as tmp:
-        port_file = Path(tmp) / "ports.json"
-        cmd = [sys.executable, "-m", "service.main", "--home", str(Path(tmp) / "home"), "--http-port", "0",
-               "--grpc-port", "-1", "--port-file", str(port_file), "--log-level", "warning", "--threads", "1",
-               *flags]
-        proc = subprocess.Popen(cmd, cwd=REPO, env={**os.environ, "OMP_WAIT_POLICY": "PASSIVE"})
-        try:
-            until = time.monotonic() + 120
-            while not port_file.exists():
-                if proc.poll() is not None or time.monotonic() > until:
-                    raise SystemExit(f"comat-serve did not start (exit {proc.poll()})")
-                time.sleep(0.1)
-            yield f"http://127.0.0.1:{json.loads(port_file.read_text())['http_port']}", proc
-        finally:
-            proc.send_signal(signal.SIGTERM)
-            proc.wait(60)
+    """``comat-serve`` with ``flags`` (REST only, one torch thread, free port, fresh registry with the bundled model),
+    stopped with SIGTERM; yields its URL and process (whose memory the memory benchmark reads)."""
+    with started_server_process("--grpc-port", "-1", "--threads", "1", *flags) as (url, _, proc):
+        yield url, proc
 
 
 def request_agents(client: PlannerHttpClient, seed: int = 0) -> list[AgentState]:
