@@ -1,4 +1,5 @@
-"""Test-wide settings: quiet OpenMP on small machines, one torch thread, hypothesis profiles."""
+"""Test-wide settings: quiet OpenMP on small machines, one torch thread, hypothesis profiles; the registry most
+service tests plan from."""
 
 import os
 
@@ -11,9 +12,14 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 # whatever a test module computes before it imports comat_core (MKL reads it at a process's first product).
 os.environ.setdefault("MKL_CBWR", "AUTO,STRICT")
 
+from pathlib import Path
+
 import pytest
 import torch
 from hypothesis import settings
+from servers import publish_tiny
+
+from comat_core.registry import Registry, open_registry
 
 torch.set_num_threads(1)
 settings.register_profile("ci", max_examples=30, deadline=None)
@@ -24,3 +30,12 @@ settings.load_profile("ci")
 def _comat_home(tmp_path_factory: pytest.TempPathFactory, monkeypatch: pytest.MonkeyPatch) -> None:
     """Every test gets its own empty registry home, never the user's ~/.comat."""
     monkeypatch.setenv("COMAT_HOME", str(tmp_path_factory.mktemp("comat_home")))
+
+
+@pytest.fixture
+def registry(tmp_path: Path) -> Registry:
+    """The default registry (this test's own COMAT_HOME) holding the tiny model as ``tiny``; test files that need
+    other models define their own."""
+    reg = open_registry()
+    publish_tiny(reg, tmp_path)
+    return reg

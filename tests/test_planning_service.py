@@ -24,13 +24,6 @@ FAST = {"beam_width": 4, "horizon": 1}
 
 
 @pytest.fixture
-def registry(tmp_path: Path) -> Registry:
-    reg = open_registry()
-    publish_tiny(reg, tmp_path)
-    return reg
-
-
-@pytest.fixture
 def service(registry: Registry) -> Iterator[PlanningService]:
     svc = PlanningService(registry, ServiceConfig(max_wait_ms=20.0))
     yield svc

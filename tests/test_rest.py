@@ -16,19 +16,12 @@ from servers import RestServer, agents_json, block_worker, make_agents, publish_
 from client.http import AsyncPlannerHttpClient, PlannerHttpClient
 from comat_core.errors import DeadlineExceeded, InvalidRequest, ModelNotFound, QueueFull
 from comat_core.planning.service import PlanningService, ServiceConfig
-from comat_core.registry import Registry, open_registry
+from comat_core.registry import Registry
 from service.rest.deps import AppOptions
 
 FAST = {"beam_width": 4, "horizon": 1}
 ADMIN = "test-admin-token"
 AUTH = {"Authorization": f"Bearer {ADMIN}"}
-
-
-@pytest.fixture
-def registry(tmp_path: Path) -> Registry:
-    reg = open_registry()
-    publish_tiny(reg, tmp_path)
-    return reg
 
 
 @pytest.fixture

@@ -13,20 +13,19 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
 from helpers import planner_model
-from servers import make_agents, publish_tiny
+from servers import make_agents
 
 from comat_core.errors import QueueFull, ServiceClosed
 from comat_core.planning.planner import Planner, PlannerConfig
 from comat_core.planning.scheduling import Share, cost_class, plan_flops
 from comat_core.planning.service import PlanningService, PlanResult, ServiceConfig
 from comat_core.planning.settings import ValueSpec
-from comat_core.registry import Registry, open_registry
+from comat_core.registry import Registry
 from service.main import load_settings
 
 FAST = {"beam_width": 4, "horizon": 1}  # about 0.002 GFLOP on the tiny model: the cheap class
@@ -70,13 +69,6 @@ class Counter:
             return real(*args, stop=counted, **kwargs)
 
         planner.plan = plan  # type: ignore[method-assign]
-
-
-@pytest.fixture
-def registry(tmp_path: Path) -> Registry:
-    reg = open_registry()
-    publish_tiny(reg, tmp_path)
-    return reg
 
 
 @pytest.fixture
