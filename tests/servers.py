@@ -171,7 +171,8 @@ def rest_server(service: Any, options: Any = None) -> Iterator[RestServer]:
 @contextlib.contextmanager
 def comat_serve(home: Path, *flags: str, timeout: float = 60.0) -> Iterator[dict[str, Any]]:
     """``comat-serve`` as a subprocess of this environment on free ports over registry ``home``; yields
-    ``{"http_port", "grpc_port", "url", "target", "proc"}`` once it is ready, and stops it with SIGTERM."""
+    ``{"http_port", "grpc_port", "url", "target", "port_file", "proc"}`` once it is ready, and stops it with
+    SIGTERM (the caller may check ``proc.returncode`` afterwards)."""
     import json
     import os
     import signal
@@ -193,7 +194,7 @@ def comat_serve(home: Path, *flags: str, timeout: float = 60.0) -> Iterator[dict
     ports = json.loads(port_file.read_text())
     try:
         yield {**ports, "url": f"http://127.0.0.1:{ports['http_port']}",
-               "target": f"127.0.0.1:{ports['grpc_port']}", "proc": proc}
+               "target": f"127.0.0.1:{ports['grpc_port']}", "port_file": port_file, "proc": proc}
     finally:
         if proc.poll() is None:
             proc.send_signal(signal.SIGTERM)

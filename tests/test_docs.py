@@ -15,15 +15,10 @@ import importlib
 import importlib.util
 import inspect
 import io
-import json
-import os
 import re
 import shlex
 import shutil
-import signal
-import subprocess
 import sys
-import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,6 +27,7 @@ from typing import Any
 
 import mktestdocs
 import pytest
+from servers import comat_serve
 
 ROOT = Path(__file__).resolve().parent.parent
 DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
@@ -355,27 +351,10 @@ def test_python_block_runs(block: Block, doc_registry: Path) -> None:
 def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, str]]:
     """A real ``comat-serve`` on free ports over an empty registry (so it publishes the bundled model)."""
     root = tmp_path_factory.mktemp("docs-serve")
-    home, port_file = root / "home", root / "ports.json"
-    script = Path(sys.executable).with_name("comat-serve")
-    cmd = [str(script)] if script.exists() else [sys.executable, "-m", "service.main"]
-    cmd += ["--http-port", "0", "--grpc-port", "0", "--port-file", str(port_file), "--home", str(home),
-            "--threads", "1", "--no-batching"]
-    env = {**os.environ, "OMP_WAIT_POLICY": "PASSIVE", "COMAT_HOME": str(home)}
-    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    until = time.monotonic() + 60
-    while not port_file.exists():
-        if proc.poll() is not None or time.monotonic() > until:
-            proc.kill()
-            raise AssertionError(f"comat-serve did not get ready:\n{proc.communicate()[0]}")
-        time.sleep(0.05)
-    time.sleep(0.1)  # the port file is written whole, but give the writer its close
-    ports = json.loads(port_file.read_text())
-    try:
-        yield {"grpc": f"127.0.0.1:{ports['grpc_port']}", "http": f"http://127.0.0.1:{ports['http_port']}"}
-    finally:
-        proc.send_signal(signal.SIGTERM)
-        out = proc.communicate(timeout=30)[0]
-        assert proc.returncode == 0, out
+    home = root / "home"
+    with comat_serve(home, "--no-batching") as served:
+        yield {"grpc": served["target"], "http": served["url"]}
+    assert served["proc"].returncode == 0
 
 
 @pytest.mark.timeout(120)

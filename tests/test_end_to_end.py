@@ -14,15 +14,14 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import subprocess
 import sys
-import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
+from servers import comat_serve
 from test_evaluate import EPISODE_FIELDS, RESULT_FIELDS, train_tiny_halfcheetah
 
 from comat_core.registry import open_registry
@@ -64,26 +63,14 @@ def _script(name: str, module: str) -> list[str]:
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
     """``comat-serve`` on free ports over a registry holding the tiny trained model as tiny-hc@default."""
     root = tmp_path_factory.mktemp("e2e")
-    home, port_file = root / "home", root / "ports.json"
+    home = root / "home"
     registry = open_registry(home)
     registry.publish(train_tiny_halfcheetah(root / "run"), "tiny-hc", aliases=("default",))
     registry.publish(train_tiny_smax(root / "run-smax"), "tiny-smax")
-    env = {**os.environ, "OMP_WAIT_POLICY": "PASSIVE", "COMAT_HOME": str(home)}
-    cmd = [*_script("comat-serve", "service.main"), "--http-port", "0", "--grpc-port", "0", "--port-file",
-           str(port_file), "--home", str(home), "--threads", "1", "--default-model", "tiny-hc", "--no-batching"]
-    proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    until = time.monotonic() + 60
-    while not port_file.exists():
-        if proc.poll() is not None or time.monotonic() > until:
-            proc.kill()
-            raise AssertionError(f"comat-serve did not get ready:\n{proc.communicate()[0]}")
-        time.sleep(0.05)
-    try:
-        yield {"home": home, "port_file": port_file, "ports": json.loads(port_file.read_text())}
-    finally:
-        proc.send_signal(signal.SIGTERM)
-        out = proc.communicate(timeout=30)[0]
-        assert proc.returncode == 0, out
+    with comat_serve(home, "--default-model", "tiny-hc", "--no-batching") as served:
+        yield {"home": home, "port_file": served["port_file"],
+               "ports": {k: served[k] for k in ("http_port", "grpc_port")}}
+    assert served["proc"].returncode == 0
 
 
 def evaluate_over(transport: str, server: dict[str, Any], out: Path) -> dict[str, Any]:
