@@ -48,15 +48,15 @@ from comat_core.tokenizer import dataset_columns
 from comat_core.training.train import split_episodes
 
 
-def expected_columns(loaded: LoadedModel, tokens: torch.Tensor, valid: torch.Tensor, t_col: int) -> torch.Tensor:
-    """Teacher-forced expectation of column ``t_col`` at each window's current step, (B, A)."""
+def expected_columns(loaded: LoadedModel, logits: torch.Tensor, t_col: int) -> torch.Tensor:
+    """From full-window logits (B, A, L, V), the expectation of column ``t_col`` at each window's current step,
+    (B, A)."""
     cfg = loaded.config
-    logits, _ = loaded.model(tokens, valid)
     pos = cfg.context_len * cfg.transition_dim + t_col  # the token's position; logits at pos - 1 predict it
     centers = np.zeros((cfg.n_agents, cfg.vocab_size))
     centers[:, : loaded.tokenizer.n_bins] = loaded.tokenizer.centers[:, t_col]
     c = torch.as_tensor(centers, dtype=torch.float32)
-    b = tokens.shape[0]
+    b = logits.shape[0]
     out = [expectation(logits[:, i, pos - 1], c[i].expand(b, -1)) for i in range(cfg.n_agents)]
     return torch.stack(out, dim=1)
 
@@ -96,8 +96,9 @@ def held_out(loaded: LoadedModel, data: MultiAgentDataset, n: int, seed: int) ->
     c = loaded.config.transition_dim
     for chunk in np.array_split(np.arange(n), max(1, n // 256)):
         tokens, valid = windows(loaded, columns, ends[ep[chunk]], t_index[chunk], starts[ep[chunk]])
-        preds.append(expected_columns(loaded, tokens, valid, c - 1).mean(dim=1).numpy())
-        rewards.append(expected_columns(loaded, tokens, valid, c - 2).mean(dim=1).numpy())
+        logits, _ = loaded.model(tokens, valid)
+        preds.append(expected_columns(loaded, logits, c - 1).mean(dim=1).numpy())
+        rewards.append(expected_columns(loaded, logits, c - 2).mean(dim=1).numpy())
     pred, reward = np.concatenate(preds), np.concatenate(rewards)
     t_in = t_index - starts[ep]
     mid = (t_in >= 100) & (t_in < 900)
@@ -152,9 +153,10 @@ def first_step_scores(loaded: LoadedModel, states: list[AgentState], actions: np
     rew_col, val_col = cfg.transition_dim - 2, cfg.transition_dim - 1
     logits, _ = loaded.model(tokens, valid)
     pos_r = cfg.context_len * cfg.transition_dim + rew_col
+    reward = expected_columns(loaded, logits, rew_col)  # read before the reward token: unchanged by it
     tokens[:, :, pos_r] = logits[:, :, pos_r - 1].argmax(dim=-1)  # the search's reward token
-    reward = expected_columns(loaded, tokens, valid, rew_col)
-    v = expected_columns(loaded, tokens, valid, val_col)
+    logits, _ = loaded.model(tokens, valid)
+    v = expected_columns(loaded, logits, val_col)
     score = reward + value.discount * v if value.target == "discounted" else v
     return score.sum(dim=1).numpy()
 
@@ -166,7 +168,7 @@ def candidates_at_states(loaded: LoadedModel, seeds: list[int], n_states: int, n
     discount = value.discount
     actor = policy_actor(load_shipped_policy(policy_name), stochastic=False)
     env, probe = make_env("2-halfcheetah"), make_env("2-halfcheetah")
-    limit = env.episode_limit  # type: ignore[attr-defined]
+    limit = env.episode_limit
     at = np.linspace(20, limit - rollout - 20, max(1, n_states // len(seeds))).astype(int)
     rng = np.random.default_rng(0)
     per_state, spread = [], []
