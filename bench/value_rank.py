@@ -15,6 +15,11 @@
     python bench/value_rank.py --model runs/hc --dataset data/hc-medium-1000.h5 --plot value_rank.png
 
 A model whose value ranks candidates scores near 1 in both; near 0 the search cannot tell actions apart.
+
+``--probe-steps N`` adds a ceiling for both checks: an MLP critic trained for N steps, by regression on the model's
+own training split, from every agent's current observation and action to the trained value target. Where the
+probe ranks and the model does not, the model's value is under-trained; where neither ranks, the data's values
+cannot be told apart from the state and action, and no value-guided search on this data can beat its mean action.
 """
 
 from __future__ import annotations
@@ -79,7 +84,8 @@ def windows(loaded: LoadedModel, columns: np.ndarray, ends_at: np.ndarray, t_ind
 
 
 @torch.inference_mode()
-def held_out(loaded: LoadedModel, data: MultiAgentDataset, n: int, seed: int) -> dict[str, Any]:
+def held_out(loaded: LoadedModel, data: MultiAgentDataset, n: int, seed: int, probe_steps: int = 0
+             ) -> tuple[dict[str, Any], Critic | None]:
     value = ValueSpec.of(loaded.manifest)
     train = loaded.manifest.get("train_config") or {}
     starts, ends = data.episode_bounds()
@@ -105,6 +111,16 @@ def held_out(loaded: LoadedModel, data: MultiAgentDataset, n: int, seed: int) ->
     left = (ends[ep] - t_index).astype(np.float64)
     fit = np.polyfit(left, own[t_index], 1)
     resid = own[t_index] - np.polyval(fit, left)
+    critic, probe = None, {}
+    if probe_steps > 0:
+        train_ep = np.setdiff1d(np.arange(len(starts)), val_ep)
+        train_steps = np.concatenate([np.arange(starts[e], ends[e]) for e in train_ep])
+        critic = Critic(data, own, train_steps, probe_steps, seed)
+        q = critic(data.observations[t_index], data.actions[t_index])
+        probe = {"probe_steps": probe_steps,
+                 "probe_spearman_trained_target": float(spearmanr(q, own[t_index]).statistic),
+                 "probe_spearman_trained_target_t100_900": float(spearmanr(q[mid], own[t_index][mid]).statistic),
+                 "probe_value_std": float(q.std())}
     return {
         "windows": int(n), "value_target": value.target, "discount": value.discount,
         "spearman_trained_target": float(spearmanr(pred, own[t_index]).statistic),
@@ -115,8 +131,47 @@ def held_out(loaded: LoadedModel, data: MultiAgentDataset, n: int, seed: int) ->
         "spearman_reward": float(spearmanr(reward, data.rewards[t_index]).statistic),
         "value_std_predicted": float(pred.std()), "value_std_true": float(own[t_index].std()),
         "value_std_true_t100_900": float(own[t_index][mid].std()),
-        "predicted": pred.tolist()[:2000], "true": own[t_index].tolist()[:2000],
-    }
+        "predicted": pred.tolist()[:2000], "true": own[t_index].tolist()[:2000], **probe,
+    }, critic
+
+
+class Critic:
+    """An MLP from every agent's observation and action at a step to the (standardized) value target."""
+
+    def __init__(self, data: MultiAgentDataset, target: np.ndarray, train_steps: np.ndarray, steps: int,
+                 seed: int = 0) -> None:
+        with torch.inference_mode(False), torch.enable_grad():  # the held-out check runs in inference mode
+            self._fit(data, target, train_steps, steps, seed)
+
+    def _fit(self, data: MultiAgentDataset, target: np.ndarray, train_steps: np.ndarray, steps: int, seed: int
+             ) -> None:
+        x = self.features(data.observations[train_steps], data.actions[train_steps])
+        self.mean, self.std = x.mean(0), x.std(0) + 1e-6
+        y = target[train_steps]
+        self.y_mean, self.y_std = float(y.mean()), float(y.std() + 1e-6)
+        torch.manual_seed(seed)
+        self.net = torch.nn.Sequential(torch.nn.Linear(x.shape[1], 256), torch.nn.ReLU(), torch.nn.Linear(256, 256),
+                                       torch.nn.ReLU(), torch.nn.Linear(256, 1))
+        opt = torch.optim.Adam(self.net.parameters(), lr=1e-3)
+        xt = torch.as_tensor((x - self.mean) / self.std, dtype=torch.float32)
+        yt = torch.as_tensor((y - self.y_mean) / self.y_std, dtype=torch.float32)
+        rng = np.random.default_rng(seed)
+        for _ in range(steps):
+            i = torch.as_tensor(rng.integers(0, len(xt), 1024))
+            loss = torch.nn.functional.mse_loss(self.net(xt[i]).squeeze(-1), yt[i])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+
+    @staticmethod
+    def features(obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        n = obs.shape[0]
+        return np.concatenate([obs.reshape(n, -1), actions.reshape(n, -1)], axis=1).astype(np.float32)
+
+    @torch.inference_mode()
+    def __call__(self, obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        x = torch.as_tensor((self.features(obs, actions) - self.mean) / self.std, dtype=torch.float32)
+        return self.net(x).squeeze(-1).numpy() * self.y_std + self.y_mean
 
 
 def history_tokens(loaded: LoadedModel, states: list[AgentState], actions: np.ndarray) -> tuple[torch.Tensor,
@@ -162,7 +217,7 @@ def first_step_scores(loaded: LoadedModel, states: list[AgentState], actions: np
 
 
 def candidates_at_states(loaded: LoadedModel, seeds: list[int], n_states: int, n_candidates: int, rollout: int,
-                         noise: float, policy_name: str) -> dict[str, Any]:
+                         noise: float, policy_name: str, critic: Critic | None = None) -> dict[str, Any]:
     planner = Planner(loaded)
     value = ValueSpec.of(loaded.manifest)
     discount = value.discount
@@ -171,7 +226,7 @@ def candidates_at_states(loaded: LoadedModel, seeds: list[int], n_states: int, n
     limit = env.episode_limit
     at = np.linspace(20, limit - rollout - 20, max(1, n_states // len(seeds))).astype(int)
     rng = np.random.default_rng(0)
-    per_state, spread = [], []
+    per_state, spread, per_state_probe = [], [], []
     cfg = PlannerConfig(mode="greedy")
     spec = env.spec
     for seed in seeds:
@@ -201,6 +256,11 @@ def candidates_at_states(loaded: LoadedModel, seeds: list[int], n_states: int, n
                     returns.append(total)
                 per_state.append(float(spearmanr(scores, returns).statistic))
                 spread.append({"t": int(t), "seed": seed, "scores": scores.tolist(), "returns": returns})
+                if critic is not None:
+                    obs_k = np.repeat(np.stack([st.observation for st in states])[None], len(cands), axis=0)
+                    q = critic(obs_k, cands)
+                    per_state_probe.append(float(spearmanr(q, returns).statistic))
+                    spread[-1]["probe"] = q.tolist()
             out = env.step(greedy)
             for i in range(spec.n_agents):
                 hist[i] = (hist[i] + [(obs[i], greedy[i], out.reward)])[-planner.history_len:]
@@ -208,9 +268,14 @@ def candidates_at_states(loaded: LoadedModel, seeds: list[int], n_states: int, n
     env.close()
     probe.close()
     valid = [r for r in per_state if np.isfinite(r)]
-    return {"states": len(per_state), "candidates": n_candidates, "rollout": rollout, "noise": noise,
-            "spearman_mean": float(np.mean(valid)) if valid else float("nan"),
-            "spearman_std": float(np.std(valid)) if valid else float("nan"), "per_state": spread}
+    out: dict[str, Any] = {"states": len(per_state), "candidates": n_candidates, "rollout": rollout, "noise": noise,
+                           "spearman_mean": float(np.mean(valid)) if valid else float("nan"),
+                           "spearman_std": float(np.std(valid)) if valid else float("nan"), "per_state": spread}
+    if critic is not None:
+        ok = [r for r in per_state_probe if np.isfinite(r)]
+        out["probe_spearman_mean"] = float(np.mean(ok)) if ok else float("nan")
+        out["probe_spearman_std"] = float(np.std(ok)) if ok else float("nan")
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -225,14 +290,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--noise", type=float, default=0.2, help="std of the perturbations of the greedy action")
     p.add_argument("--rollout", type=int, default=100, help="steps each candidate is played for")
     p.add_argument("--policy", default="2-halfcheetah-medium", help="the behaviour policy that continues a rollout")
+    p.add_argument("--probe-steps", type=int, default=0,
+                   help="train an MLP critic for this many steps on the training split, as a ceiling (0: none)")
     p.add_argument("--out", type=Path, default=Path("bench/results/value_rank.json"))
     p.add_argument("--plot", type=Path, help="write a PNG: predicted against true value, and scores against returns")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     loaded = load_artifact(args.model)
     result: dict[str, Any] = {"cpu": describe(), "model": str(args.model)}
+    critic = None
     if args.dataset is not None:
-        result["held_out"] = held_out(loaded, MultiAgentDataset.load(args.dataset), args.windows, seed=0)
+        result["held_out"], critic = held_out(loaded, MultiAgentDataset.load(args.dataset), args.windows, seed=0,
+                                              probe_steps=args.probe_steps)
         h = result["held_out"]
         print(f"held-out windows ({h['windows']}, value '{h['value_target']}', discount {h['discount']}): "
               f"Spearman {h['spearman_trained_target']:.3f} against the trained target "
@@ -241,13 +310,20 @@ def main(argv: list[str] | None = None) -> int:
               f"{100 * h['time_left_explains']:.1f}% of the trained target; predicted values spread "
               f"{h['value_std_predicted']:.1f} (std) where the true ones spread {h['value_std_true']:.1f}; the "
               f"predicted reward ranks the true one at {h['spearman_reward']:.3f}")
+        if critic is not None:
+            print(f"  MLP critic probe ({h['probe_steps']} steps on the training split): Spearman "
+                  f"{h['probe_spearman_trained_target']:.3f} ({h['probe_spearman_trained_target_t100_900']:.3f} at "
+                  f"100 <= t < 900), predicted spread {h['probe_value_std']:.1f}")
     if args.states > 0:
         c = candidates_at_states(loaded, args.seeds, args.states, args.candidates, args.rollout, args.noise,
-                                 args.policy)
+                                 args.policy, critic)
         result["candidates"] = c
         print(f"candidate first actions ({c['states']} states x {c['candidates']}, noise {c['noise']}, rollout "
               f"{c['rollout']}): Spearman of the search's scores with the returns they lead to "
               f"{c['spearman_mean']:.3f} ± {c['spearman_std']:.3f}")
+        if critic is not None:
+            print(f"  MLP critic probe on the same candidates: {c['probe_spearman_mean']:.3f} ± "
+                  f"{c['probe_spearman_std']:.3f}")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=1))
     if args.plot is not None:
