@@ -1,21 +1,22 @@
 """The errors comat raises on purpose, and the one table that reports each over REST and gRPC.
 
-============================  ======  =================  ===================
-exception                     HTTP    REST code          gRPC status
-============================  ======  =================  ===================
-ModelNotFound                 404     model_not_found    NOT_FOUND
-InvalidRequest                422     invalid_request    INVALID_ARGUMENT
-ServiceClosed                 503     unavailable        UNAVAILABLE
-QueueFull                     429     queue_full         RESOURCE_EXHAUSTED
-DeadlineExceeded              504     deadline_exceeded  DEADLINE_EXCEEDED
-SessionAborted                409     session_aborted    ABORTED
-RegistryError                 409     conflict           FAILED_PRECONDITION
-Unauthorized                  401     unauthorized       UNAUTHENTICATED
-Forbidden                     403     forbidden          PERMISSION_DENIED
-ArtifactError                 500     artifact_error     INTERNAL
-NonFinitePlan                 500     non_finite_plan    INTERNAL
-any other error               500     internal           INTERNAL
-============================  ======  =================  ===================
+============================  ======  ====================  ===================
+exception                     HTTP    REST code             gRPC status
+============================  ======  ====================  ===================
+ModelNotFound                 404     model_not_found       NOT_FOUND
+InvalidRequest                422     invalid_request       INVALID_ARGUMENT
+ServiceClosed                 503     unavailable           UNAVAILABLE
+QueueFull                     429     queue_full            RESOURCE_EXHAUSTED
+DeadlineExceeded              504     deadline_exceeded     DEADLINE_EXCEEDED
+SessionAborted                409     session_aborted       ABORTED
+RegistryUnavailable           503     registry_unavailable  UNAVAILABLE
+RegistryError                 409     conflict              FAILED_PRECONDITION
+Unauthorized                  401     unauthorized          UNAUTHENTICATED
+Forbidden                     403     forbidden             PERMISSION_DENIED
+ArtifactError                 500     artifact_error        INTERNAL
+NonFinitePlan                 500     non_finite_plan       INTERNAL
+any other error               500     internal              INTERNAL
+============================  ======  ====================  ===================
 
 Servers report an error with the first row its class matches (most specific first); clients raise the class
 a response names (its REST code, or gRPC's ``comat-error`` metadata), so a caller catches the same exception
@@ -53,6 +54,11 @@ class ModelNotFound(ComatError, LookupError):
 
 class RegistryError(ComatError):
     """The registry refused an operation (for example deleting a version an alias points to)."""
+
+
+class RegistryUnavailable(RegistryError):
+    """The registry's index or blob store cannot be reached (a database or object store down, a closed port,
+    refused credentials); the message names the store by its URL with any password masked."""
 
 
 class QueueFull(ComatError):
@@ -100,13 +106,14 @@ TABLE: tuple[Row, ...] = (
     Row(QueueFull, 429, "queue_full", "RESOURCE_EXHAUSTED"),
     Row(DeadlineExceeded, 504, "deadline_exceeded", "DEADLINE_EXCEEDED"),
     Row(SessionAborted, 409, "session_aborted", "ABORTED"),
+    Row(RegistryUnavailable, 503, "registry_unavailable", "UNAVAILABLE"),
     Row(RegistryError, 409, "conflict", "FAILED_PRECONDITION"),
     Row(ArtifactError, 500, "artifact_error", "INTERNAL"),
     Row(NonFinitePlan, 500, "non_finite_plan", "INTERNAL"),
     Row(Unauthorized, 401, "unauthorized", "UNAUTHENTICATED"),
     Row(Forbidden, 403, "forbidden", "PERMISSION_DENIED"),
 )
-"""Most specific first: ServiceClosed is a QueueFull."""
+"""Most specific first: ServiceClosed is a QueueFull, RegistryUnavailable a RegistryError."""
 OTHER = Row(ComatError, 500, "internal", "INTERNAL")
 """Any other error."""
 

@@ -45,6 +45,8 @@ SIGTERM or SIGINT stops both gracefully (in-flight requests finish; plans still 
 EPILOG = """\
 every flag can also come from the environment: COMAT_<FLAG> with dashes as underscores
 (COMAT_HTTP_PORT=9000, COMAT_BATCHING=false, COMAT_HOME=/srv/comat); flags win over the environment.
+replicas share one registry with COMAT_INDEX=postgresql://USER:PASSWORD@HOST:PORT/DB and
+COMAT_BLOBS=s3://BUCKET/PREFIX (with the AWS_* variables); logs show such URLs with the password masked.
 
 examples:
   comat-serve                                   # REST on 127.0.0.1:8000, gRPC on :50051, registry ~/.comat
@@ -73,7 +75,7 @@ def build_parser() -> argparse.ArgumentParser:
     where = {
         "host": "network", "http_port": "network", "grpc_port": "network", "max_body_bytes": "network",
         "session_idle_s": "network", "port_file": "process", "log_level": "process", "access_log": "process",
-        "home": "process", "threads": "process",
+        "home": "process", "index": "process", "blobs": "process", "threads": "process",
     }  # fmt: skip
     for name, info in Settings.model_fields.items():
         group = groups[where.get(name, "planning")]
@@ -238,7 +240,7 @@ async def serve(settings: Settings) -> int:
     from comat_core.planning.service import PlanningService
     from comat_core.registry import open_registry
 
-    registry = open_registry(settings.home)
+    registry = open_registry(settings.home, index=settings.index, blobs=settings.blobs)
     ensure_bundled_model(registry)
     service = PlanningService(registry, settings.service_config())
     stop = asyncio.Event()

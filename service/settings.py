@@ -13,7 +13,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
-from pydantic import Field, field_validator
+from pydantic import Field, field_serializer, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 if TYPE_CHECKING:  # imported when used: comat_core.planning loads torch, and --help should not wait for it
@@ -31,6 +31,13 @@ class Settings(BaseSettings):
     http_port: int = Field(8000, ge=0, le=65535, description="REST port (0: pick a free one)")
     grpc_port: int = Field(50051, ge=-1, le=65535, description="gRPC port (0: pick a free one; -1: no gRPC)")
     home: Path | None = Field(None, description="registry home (default: $COMAT_HOME, else ~/.comat)")
+    index: str | None = Field(
+        None, repr=False, description="registry index shared by replicas: postgresql://USER:PASSWORD@HOST:PORT/DB "
+        "(or sqlite:///PATH); unset: the SQLite file under the home")
+    blobs: str | None = Field(
+        None, repr=False, description="registry blob store shared by replicas: s3://BUCKET/PREFIX, endpoint and "
+        "credentials from AWS_ENDPOINT_URL, AWS_ACCESS_KEY_ID, AWS_SECRET_ACCESS_KEY (or file:///PATH); unset: the "
+        "directory under the home; blobs are cached in HOME/blob-cache")
     device: str = Field("cpu", description="torch device the planners run on (cpu, cuda, cuda:N)")
     threads: int = Field(
         1, ge=0,
@@ -91,6 +98,13 @@ class Settings(BaseSettings):
     port_file: Path | None = Field(None, description="once ready, write {event, http_port, grpc_port} JSON here")
     log_level: LogLevel = Field("info", description="log level of the JSON-line logs")
     access_log: bool = Field(False, description="log every HTTP request")
+
+    @field_serializer("index", "blobs")
+    def _redacted(self, url: str | None) -> str | None:
+        """Dumped (the startup log) with any password masked; the field itself keeps the URL."""
+        from comat_core.registry.registry import redact_url
+
+        return None if url is None else redact_url(url)
 
     @field_validator("cost_classes_gflop")
     @classmethod

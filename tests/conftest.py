@@ -16,6 +16,13 @@ from pathlib import Path
 
 import pytest
 import torch
+from backends import (  # noqa: F401  (fixtures: the registry's real PostgreSQL and S3 backends)
+    _embedded_registry_unless_asked,
+    postgres_server,
+    registry_backend,
+    s3_env,
+    s3_server,
+)
 from hypothesis import settings
 from servers import publish_tiny
 

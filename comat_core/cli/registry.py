@@ -1,4 +1,5 @@
-"""``comat registry``: list, show, publish, alias, tag, delete, verify and gc models in the local registry.
+"""``comat registry``: list, show, publish, alias, tag, delete, verify and gc models in the registry (the local one
+under ``--home``, or a shared one named by ``--index`` and ``--blobs``).
 
 Exit codes: 0 success, 1 ``verify`` found problems, 2 a user error (unknown model, version or alias, a refused
 operation, a malformed argument), reported as ``comat: error: ...`` on stderr.
@@ -43,7 +44,7 @@ def _key_value(text: str) -> tuple[str, str]:
 
 
 def _open(args: argparse.Namespace) -> Registry:
-    return open_registry(args.home)
+    return open_registry(args.home, index=args.index, blobs=args.blobs)
 
 
 def _fmt_metrics(metrics: dict[str, float]) -> str:
@@ -203,10 +204,25 @@ def cmd_gc(args: argparse.Namespace) -> int:
     return 0
 
 
+def add_store_flags(parser: argparse.ArgumentParser | Any) -> None:
+    """``--index URL`` and ``--blobs URL``: a shared registry instead of the embedded one under the home."""
+    parser.add_argument(
+        "--index", metavar="URL", default=None,
+        help="registry index: postgresql://USER:PASSWORD@HOST:PORT/DB or sqlite:///PATH "
+        "(default: $COMAT_INDEX, else the SQLite file under the home)",
+    )
+    parser.add_argument(
+        "--blobs", metavar="URL", default=None,
+        help="registry blob store: s3://BUCKET/PREFIX (endpoint and credentials from the AWS_* variables) or "
+        "file:///PATH (default: $COMAT_BLOBS, else the directory under the home)",
+    )
+
+
 def add_parser(subparsers: Any) -> None:
     """Register ``comat registry`` and its subcommands."""
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--home", default=None, help="registry home (default: $COMAT_HOME or ~/.comat)")
+    add_store_flags(common)
     parser = subparsers.add_parser("registry", help="list, publish and manage model versions")
     sub = parser.add_subparsers(dest="registry_command", metavar="ACTION", required=True)
 

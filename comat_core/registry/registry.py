@@ -1,8 +1,9 @@
 """The model registry: publish artifacts as immutable numbered versions, resolve references, load models.
 
 Storage goes through an :class:`~comat_core.registry.backend.IndexStore` and a
-:class:`~comat_core.registry.backend.BlobStore`; :func:`open_registry` builds the local default (SQLite plus a
-blob directory under ``COMAT_HOME``). Weights are safetensors and metadata is JSON: nothing is unpickled.
+:class:`~comat_core.registry.backend.BlobStore`; :func:`open_registry` builds them from URLs (``COMAT_INDEX``,
+``COMAT_BLOBS``), by default the embedded SQLite file plus a blob directory under ``COMAT_HOME``. Weights are
+safetensors and metadata is JSON: nothing is unpickled.
 """
 
 from __future__ import annotations
@@ -10,11 +11,13 @@ from __future__ import annotations
 import hashlib
 import math
 import os
+import re
 import threading
 import time
 from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 from typing import Any
+from urllib.parse import parse_qsl, unquote, urlencode, urlsplit
 
 from comat_core.errors import ArtifactError, InvalidRequest, ModelNotFound, RegistryError
 from comat_core.manifest import MANIFEST_FILE, WEIGHTS_FILE, check_values, parse_manifest
@@ -41,13 +44,163 @@ def default_home() -> Path:
     return Path(env).expanduser() if env else Path.home() / ".comat"
 
 
-def open_registry(home: str | Path | None = None, cache_size: int = 8) -> Registry:
-    """The local registry under ``home`` (default :func:`default_home`), created on first use.
+INDEX_ENV = "COMAT_INDEX"
+"""The environment variable :func:`open_registry` reads the index's URL from."""
+BLOBS_ENV = "COMAT_BLOBS"
+"""The environment variable :func:`open_registry` reads the blob store's URL from."""
+BLOB_CACHE_ENV = "COMAT_BLOB_CACHE_BYTES"
+"""The environment variable that caps the local cache of a remote blob store, in bytes (0: no cache)."""
+DEFAULT_BLOB_CACHE_BYTES = 4 * 2**30
 
-    The index is ``<home>/registry/index.sqlite`` and the blobs live in ``<home>/registry/blobs/<sha256>``.
+_SECRET_PARAMS = frozenset({"password", "passwd", "pwd", "secret", "token", "sslpassword", "access_key",
+                            "secret_key", "secret_access_key", "session_token", "aws_secret_access_key"})
+
+
+def _split_userinfo(url: str) -> tuple[str, str, str] | None:
+    """``(scheme://, userinfo, rest)`` of a URL that has userinfo, else None.
+
+    The userinfo ends at the last ``@`` before the query, so that a password holding an unescaped ``@``, ``/`` or
+    ``#`` is still masked whole (and at the first ``@`` when a ``:`` precedes it but the ``@`` follows a ``?``);
+    redacting too much is harmless, too little is not."""
+    scheme, sep, rest = url.partition("://")
+    if not sep or "@" not in rest:
+        return None
+    before_query = rest.split("?", 1)[0]
+    if "@" in before_query:
+        at = before_query.rindex("@")
+    elif ":" in rest[: rest.index("@")]:
+        at = rest.index("@")
+    else:
+        return None
+    userinfo = rest[:at]
+    if ":" not in userinfo and "@" not in re.split(r"[/?#]", rest, maxsplit=1)[0]:
+        return None  # an "@" in the path, and no password anywhere
+    return scheme + sep, userinfo, rest[at + 1 :]
+
+
+def redact_url(url: str) -> str:
+    """``url`` with any password masked, fit for logs, metrics, errors and reprs:
+    ``postgresql://user:***@host:5432/db``; secret query parameters (``?password=...``) become ``***`` too, and
+    a libpq keyword string (``host=h password=p``) keeps its keywords with the password masked."""
+    url = str(url)
+    if "://" not in url:
+        return re.sub(r"(?i)\b(password|sslpassword)\s*=\s*('(?:[^'\\]|\\.)*'|\S+)", r"\1=***", url)
+    parts = _split_userinfo(url)
+    if parts is not None:
+        head, userinfo, rest = parts
+        user, colon, _ = userinfo.partition(":")
+        url = f"{head}{user}{':***' if colon else ''}@{rest}"
+    base, question, query = url.partition("?")
+    if not question:
+        return url
+    query, hash_mark, fragment = query.partition("#")
+    pairs = [(k, "***" if k.lower() in _SECRET_PARAMS else v) for k, v in parse_qsl(query, keep_blank_values=True)]
+    return f"{base}?{urlencode(pairs, safe='*:/')}{hash_mark}{fragment}"
+
+
+def _secrets_of(url: str) -> set[str]:
+    """The passwords and secret parameters a URL (or libpq keyword string) holds, as written and unescaped."""
+    found: set[str] = set()
+    if "://" not in url:
+        found |= {m[1].strip("'") for m in re.finditer(r"(?i)\bpassword\s*=\s*('[^']*'|\S+)", url)}
+    parts = _split_userinfo(url)
+    if parts is not None and ":" in parts[1]:
+        found.add(parts[1].partition(":")[2])
+    if "?" in url:
+        query = url.partition("?")[2].partition("#")[0]
+        found |= {v for k, v in parse_qsl(query) if k.lower() in _SECRET_PARAMS}
+    return {variant for secret in found if secret for variant in (secret, unquote(secret))}
+
+
+def scrub_secrets(text: str, *urls: str) -> str:
+    """``text`` (an error message from a driver, say) with every password of ``urls`` replaced by ``***`` and
+    each URL itself redacted."""
+    for url in urls:
+        text = text.replace(url, redact_url(url))
+        for secret in sorted(_secrets_of(url), key=len, reverse=True):
+            text = text.replace(secret, "***")
+    return text
+
+
+def _chosen(value: str | None, env: str) -> tuple[str | None, str]:
+    """The URL given (a flag or an argument), else the environment's; with where it came from, for errors."""
+    if value is not None and str(value).strip():
+        return str(value).strip(), env.lower().removeprefix("comat_")
+    from_env = os.environ.get(env, "").strip()
+    return (from_env or None), env
+
+
+def _path_of(url: str, field: str) -> Path:
+    parsed = urlsplit(url)
+    if parsed.netloc not in ("", "localhost") or not parsed.path:
+        raise InvalidRequest(f"{field}: expected {parsed.scheme}:///absolute/path, got {redact_url(url)!r}", field)
+    return Path(unquote(parsed.path))
+
+
+def open_index(url: str | None, home: Path, field: str = INDEX_ENV) -> IndexStore:
+    """The index a URL names: ``postgresql://user:password@host:port/db`` (``postgres://`` too) or
+    ``sqlite:///path/index.sqlite``; None: ``<home>/registry/index.sqlite``."""
+    if url is None:
+        return SQLiteIndex(home / "registry" / "index.sqlite")
+    scheme = urlsplit(url).scheme.lower() if "://" in url else ""
+    if scheme in ("postgresql", "postgres"):
+        from comat_core.registry.postgres_index import PostgresIndex  # psycopg: only for this index
+
+        return PostgresIndex(url)
+    if scheme == "sqlite":
+        return SQLiteIndex(_path_of(url, field))
+    raise InvalidRequest(
+        f"{field}: expected postgresql://USER:PASSWORD@HOST:PORT/DB or sqlite:///PATH, got {redact_url(url)!r}", field
+    )
+
+
+def open_blobs(url: str | None, home: Path, field: str = BLOBS_ENV) -> BlobStore:
+    """The blob store a URL names: ``s3://bucket/prefix`` (endpoint and credentials from the usual AWS variables,
+    with a local cache in ``<home>/blob-cache`` capped by ``COMAT_BLOB_CACHE_BYTES``) or ``file:///path``; None:
+    ``<home>/registry/blobs``."""
+    if url is None:
+        return LocalBlobStore(home / "registry" / "blobs")
+    scheme = urlsplit(url).scheme.lower() if "://" in url else ""
+    if scheme == "s3":
+        from comat_core.registry.s3_blobs import S3BlobStore  # boto3: only for this store
+
+        parsed = urlsplit(url)
+        if not parsed.netloc or "@" in parsed.netloc or parsed.query:
+            raise InvalidRequest(f"{field}: expected s3://BUCKET/PREFIX, got {redact_url(url)!r}", field)
+        raw = os.environ.get(BLOB_CACHE_ENV, "").strip()
+        try:
+            cache_bytes = int(raw) if raw else DEFAULT_BLOB_CACHE_BYTES
+        except ValueError:
+            raise InvalidRequest(f"{BLOB_CACHE_ENV}: expected a number of bytes, got {raw!r}", BLOB_CACHE_ENV) from None
+        if cache_bytes < 0:
+            raise InvalidRequest(f"{BLOB_CACHE_ENV}: expected 0 or more bytes, got {cache_bytes}", BLOB_CACHE_ENV)
+        return S3BlobStore(parsed.netloc, parsed.path.strip("/"), cache_dir=home / "blob-cache",
+                           cache_max_bytes=cache_bytes)
+    if scheme == "file":
+        return LocalBlobStore(_path_of(url, field))
+    raise InvalidRequest(f"{field}: expected s3://BUCKET/PREFIX or file:///PATH, got {redact_url(url)!r}", field)
+
+
+def open_registry(
+    home: str | Path | None = None, cache_size: int = 8, *, index: str | None = None, blobs: str | None = None
+) -> Registry:
+    """The registry whose index and blob store the URLs ``index`` and ``blobs`` name (each defaulting to the
+    environment's ``COMAT_INDEX`` and ``COMAT_BLOBS``), created on first use.
+
+    With neither given nor set, the local registry under ``home`` (default :func:`default_home`): the index is
+    ``<home>/registry/index.sqlite`` and the blobs live in ``<home>/registry/blobs/<sha256>``. A shared index
+    is ``postgresql://user:password@host:port/db`` and shared blobs ``s3://bucket/prefix``
+    (:func:`open_index`, :func:`open_blobs`); a store that cannot be reached raises
+    :class:`~comat_core.errors.RegistryUnavailable`.
     """
-    root = (Path(home).expanduser() if home is not None else default_home()) / "registry"
-    return Registry(SQLiteIndex(root / "index.sqlite"), LocalBlobStore(root / "blobs"), cache_size=cache_size)
+    root = Path(home).expanduser() if home is not None else default_home()
+    index_url, index_field = _chosen(index, INDEX_ENV)
+    blobs_url, blobs_field = _chosen(blobs, BLOBS_ENV)
+    if index_url is None and blobs_url is None:
+        root = root / "registry"
+        return Registry(SQLiteIndex(root / "index.sqlite"), LocalBlobStore(root / "blobs"), cache_size=cache_size)
+    return Registry(open_index(index_url, root, index_field), open_blobs(blobs_url, root, blobs_field),
+                    cache_size=cache_size)
 
 
 def _artifact_loader(manifest: dict[str, Any], weights: bytes, device: str) -> Any:
@@ -349,15 +502,21 @@ class Registry:
                 problems += self._manifest_problems(mv, weights_ok=checked[mv.weights_sha256] is None)
         return problems
 
+    def _stored(self, key: str) -> bytes:
+        """A blob's bytes as the store itself holds them: a store with a local cache (``read_stored``) is asked
+        past it, so ``verify`` checks what every replica would fetch."""
+        read: Callable[[str], bytes] = getattr(self.blobs, "read_stored", self.blobs.read)
+        return read(key)
+
     def _blob_problem(self, key: str, what: str) -> str | None:
         if not self.blobs.exists(key):
             return f"{what} blob {key} is missing"
-        actual = hashlib.sha256(self.blobs.read(key)).hexdigest()
+        actual = hashlib.sha256(self._stored(key)).hexdigest()
         return None if actual == key else f"{what} blob {key} is corrupt (its bytes hash to {actual})"
 
     def _manifest_problems(self, mv: ModelVersion, weights_ok: bool) -> list[str]:
         try:
-            manifest = parse_manifest(self.blobs.read(mv.manifest_sha256), mv.ref)
+            manifest = parse_manifest(self._stored(mv.manifest_sha256), mv.ref)
         except ArtifactError as exc:
             return [str(exc)]
         if manifest["weights_sha256"] != mv.weights_sha256:
@@ -373,7 +532,7 @@ class Registry:
 
         with tempfile.TemporaryDirectory() as tmp:  # the blob store may not be files: check a copy
             weights = Path(tmp) / WEIGHTS_FILE
-            weights.write_bytes(self.blobs.read(mv.weights_sha256))
+            weights.write_bytes(self._stored(mv.weights_sha256))
             try:
                 check_artifact(manifest, weights)
             except ArtifactError as exc:

@@ -1,0 +1,1 @@
+"""Versioned schema migrations of the registry's shared index, as numbered SQL files per database."""
