@@ -38,6 +38,7 @@ from typing import Any
 
 import torch
 
+from comat_core import tiny
 from comat_core.hardware import describe
 from comat_core.planning.steppers import KernelStepper
 from comat_eval.evaluate import evaluate
@@ -143,7 +144,7 @@ def main() -> None:
                         "best batched is compared with the best sequential")
     parser.add_argument("--repeats", type=int, default=3, help="alternating runs of each way; medians are reported")
     parser.add_argument("--out", type=Path, default=Path("bench/results/batched_eval.json"))
-    args = parser.parse_args()
+    args = tiny.shrink(parser.parse_args(), "bench/batched_eval.py")
     torch.set_num_threads(args.threads)
     print(describe())
     seeds = list(range(args.episodes))

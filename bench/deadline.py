@@ -30,6 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from serve_load import started_server
 
 from client.grpc import PlannerGrpcClient
+from comat_core import tiny
 from comat_core.envs import make_env
 from comat_core.errors import DeadlineExceeded
 from comat_wire.agents import AgentState
@@ -43,7 +44,7 @@ def main() -> None:
     p.add_argument("--deadlines", type=float, nargs="+", default=[20.0, 50.0, 100.0], help="milliseconds")
     p.add_argument("--repeats", type=int, default=9)
     p.add_argument("--out", type=Path, default=Path("bench/results/deadline.json"))
-    args = p.parse_args()
+    args = tiny.shrink(p.parse_args(), "bench/deadline.py")
     from comat_core.hardware import describe
 
     print(describe(), flush=True)

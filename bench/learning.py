@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from comat_core import tiny
 from comat_core.artifact import load_artifact
 from comat_core.config import BCConfig
 from comat_core.data.build import mean_action_return
@@ -200,9 +201,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--horizon", type=int, default=2, help="horizon of the beam rungs")
     parser.add_argument("--no-beam", action="store_true", help="greedy rungs only")
     parser.add_argument("--open-loop-episodes", type=int, default=4, help="held-out episodes read open loop")
+    parser.add_argument("--open-loop-states", type=int, default=100,
+                        help="states read open loop per held-out episode (steps 0-25 always, the rest evenly)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
     parser.add_argument("--out", type=Path, default=Path("bench/results/learning.json"))
-    args = parser.parse_args(argv)
+    args = tiny.shrink(parser.parse_args(argv), "bench/learning.py")
     torch.set_num_threads(args.threads)
 
     dataset = MultiAgentDataset.load(args.dataset)
@@ -247,7 +250,8 @@ def main(argv: list[str] | None = None) -> int:
         t0 = time.perf_counter()
         row: dict[str, Any] = {"name": name, "planner": cfg.to_dict()}
         row.update(closed_loop(policy, cfg, env_name, seeds, args.steps, behaviour))
-        row["open_loop_error"] = open_loop(policy, cfg, dataset, held_out, behaviour, env, per_episode=100)
+        row["open_loop_error"] = open_loop(policy, cfg, dataset, held_out, behaviour, env,
+                                           per_episode=args.open_loop_states)
         row["wall_s"] = time.perf_counter() - t0
         report["rungs"].append(row)
         print(f"{name}: return {row['return_mean']:.0f} +- {row['return_std']:.0f} ({row['wall_s']:.0f} s)",

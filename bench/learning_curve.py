@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from comat_core import tiny
 from comat_core.artifact import LoadedModel, load_artifact
 from comat_core.envs import make_env
 from comat_core.envs.scores import has_references, normalized_score
@@ -77,7 +78,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--title", default=None, help="the plot's title (default: the run directory's name)")
     parser.add_argument("--reference", action="append", default=[], metavar="LABEL=RETURN",
                         help="a return to draw as a dashed line (the behaviour policy's, BC-MLP's); repeatable")
-    args = parser.parse_args(argv)
+    args = tiny.shrink(parser.parse_args(argv), "bench/learning_curve.py")
     torch.set_num_threads(args.threads)
 
     run = load_artifact(args.run) if (args.run / "manifest.json").exists() else None

@@ -40,8 +40,10 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # numpy's BLAS threads would
 
 import numpy as np
 import torch
+from _common import matmul_gflops  # bench/, beside this script
 from torch.utils.flop_counter import FlopCounterMode
 
+from comat_core import tiny
 from comat_core.artifact import LoadedModel
 from comat_core.config import EnvSpec, ModelConfig
 from comat_core.episode import AgentState
@@ -81,15 +83,6 @@ def time_plans(planner: Planner, agents: list[AgentState], cfg: PlannerConfig, r
         planner.plan([agents], cfg)
         out.append((time.perf_counter() - t) * 1e3)
     return out
-
-
-def matmul_gflops(dtype: torch.dtype, repeats: int = 20) -> float:
-    a, b = torch.randn(8192, 128, dtype=dtype), torch.randn(128, 512, dtype=dtype)
-    a @ b
-    t = time.perf_counter()
-    for _ in range(repeats):
-        a @ b
-    return 2 * 8192 * 128 * 512 * repeats / (time.perf_counter() - t) / 1e9
 
 
 def plan_flops(planner: Planner, agents: list[AgentState], cfg: PlannerConfig) -> float:
@@ -169,7 +162,7 @@ def main() -> None:
                    help="a checkout of jannerm/trajectory-transformer: time its beam_plan for one agent too")
     p.add_argument("--tt-repeats", type=int, default=2, help="timed beam_plan calls per shape (after a warm-up)")
     p.add_argument("--out", type=Path, default=Path("bench/results/plan_latency.json"))
-    args = p.parse_args()
+    args = tiny.shrink(p.parse_args(), "bench/plan_latency.py")
     levels = kernels.runnable() if args.levels == ["all"] else args.levels or [None]
     print(describe(), flush=True)  # the CPU and the flags that decide what precision="auto" plans in
     results: dict[str, object] = {

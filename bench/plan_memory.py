@@ -23,6 +23,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from comat_core import tiny
+
 SETTINGS = [  # (shape, beam_width, n_expand, horizon, mode)
     ("2-halfcheetah", 16, 2, 2, "beam"),
     ("2-halfcheetah", 64, 2, 3, "beam"),
@@ -65,7 +67,7 @@ def main() -> None:
     p.add_argument("--out", type=Path, default=Path("bench/results/plan_memory.json"))
     p.add_argument("--skip-naive", action="store_true", help="leave the naive reference out (slow)")
     p.add_argument("--child", nargs=5, help=argparse.SUPPRESS)
-    args = p.parse_args()
+    args = tiny.shrink(p.parse_args(), "bench/plan_memory.py")
     if args.child:
         shape, beam, expand, horizon, mode = args.child
         print(json.dumps(child(shape, int(beam), int(expand), int(horizon), mode)))

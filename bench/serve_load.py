@@ -48,17 +48,21 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import numpy as np
 
 from client.http import PlannerHttpClient
+from comat_core import tiny
 from comat_wire.agents import AgentState, Message
 from comat_wire.rest import agent_plan_body, plan_body
 
 REPO = Path(__file__).resolve().parents[1]
 MODEL = "halfcheetah-medium@default"
+WARMUP_S = 1.0
+"""Seconds of every cell before its latencies count (``--warmup``)."""
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--concurrency", type=int, nargs="+", default=[1, 4, 16, 64], help="concurrent agents")
-    p.add_argument("--seconds", type=float, default=4.0, help="measured seconds per cell (after a 1 s warm-up)")
+    p.add_argument("--seconds", type=float, default=4.0, help="measured seconds per cell (after the warm-up)")
+    p.add_argument("--warmup", type=float, default=WARMUP_S, help="seconds of warm-up per cell")
     p.add_argument("--beam-width", type=int, default=16, help="planner beam width of every request")
     p.add_argument("--horizon", type=int, default=1, help="planner horizon of every request")
     p.add_argument("--max-batch", type=int, default=64, help="--max-batch of the started servers")
@@ -70,7 +74,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--http-url", default=None, help="measure this running server instead (e.g. http://host:8000)")
     p.add_argument("--grpc-target", default=None, help="gRPC target of that server (e.g. host:50051)")
     p.add_argument("--out", type=Path, default=REPO / "bench" / "results" / "serve_load.json")
-    return p.parse_args(argv)
+    return tiny.shrink(p.parse_args(argv), "bench/serve_load.py")
 
 
 def request_agents(version: dict[str, Any], seed: int = 0) -> list[AgentState]:
@@ -101,12 +105,13 @@ def summarise(latencies: list[float], errors: int, seconds: float) -> dict[str, 
 
 
 def closed_loop(call: Callable[[int], Any], n: int, seconds: float) -> dict[str, Any]:
-    """``n`` threads each calling ``call(i)`` back to back for 1 s of warm-up plus ``seconds``; the summary."""
+    """``n`` threads each calling ``call(i)`` back to back for ``WARMUP_S`` of warm-up plus ``seconds``; the
+    summary."""
     latencies: list[float] = []
     errors = [0]
     lock = threading.Lock()
     start = time.monotonic()
-    warm_until, stop_at = start + 1.0, start + 1.0 + seconds
+    warm_until, stop_at = start + WARMUP_S, start + WARMUP_S + seconds
 
     def client_loop(i: int) -> None:
         while (now := time.monotonic()) < stop_at:
@@ -326,7 +331,9 @@ def print_row(row: dict[str, Any]) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    global WARMUP_S
     args = parse_args(argv)
+    WARMUP_S = args.warmup
     print(f"{'batching':>8} {'proto':>5} {'mode':>9} {'conc':>5} {'bytes':>7} {'plans/s':>9} {'p50 ms':>8} "
           f"{'p99 ms':>8} {'errors':>6}")
     rows: list[dict[str, Any]] = []

@@ -30,6 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from serve_priority import GREEDY, LARGE, MODEL, REPO, burst, request_agents, serve
 
 from client.http import PlannerHttpClient
+from comat_core import tiny
 
 SMALL = {"beam_width": 16, "horizon": 1, "seed": 0}
 
@@ -92,7 +93,7 @@ def main() -> None:
     p.add_argument("--large", type=int, default=4, help="concurrent large plans per burst")
     p.add_argument("--settle", type=float, default=2.0, help="idle seconds before the last reading")
     p.add_argument("--out", type=Path, default=REPO / "bench" / "results" / "serve_memory.json")
-    args = p.parse_args()
+    args = tiny.shrink(p.parse_args(), "bench/serve_memory.py")
     from comat_core.hardware import describe
 
     print(describe(), flush=True)

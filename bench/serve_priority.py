@@ -40,6 +40,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from serve_load import started_server_process
 
 from client.http import PlannerHttpClient
+from comat_core import tiny
 from comat_wire.agents import AgentState
 
 REPO = Path(__file__).resolve().parents[1]
@@ -132,7 +133,7 @@ def main() -> None:
     p.add_argument("--every", type=float, default=0.3, help="seconds between two greedy probes")
     p.add_argument("--modes", nargs="+", default=["cost", "fifo"], choices=["cost", "fifo"])
     p.add_argument("--out", type=Path, default=REPO / "bench" / "results" / "serve_priority.json")
-    args = p.parse_args()
+    args = tiny.shrink(p.parse_args(), "bench/serve_priority.py")
     from comat_core.hardware import describe
 
     print(describe(), flush=True)

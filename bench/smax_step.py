@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from comat_core import tiny
 from comat_core.envs import make_env
 from comat_core.envs.smax import import_jaxmarl
 from comat_core.hardware import describe
@@ -90,7 +91,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--batches", type=int, nargs="+", default=[1, 16, 64, 256])
     parser.add_argument("--out", type=Path, default=Path("bench/results/smax_step.json"))
-    args = parser.parse_args()
+    args = tiny.shrink(parser.parse_args(), "bench/smax_step.py")
     print(describe())
     rates = {"adapter": statistics.median(adapter_rate(args.map, args.steps // 4) for _ in range(3))}
     rates.update(scan_rates(args.map, args.batches, args.steps, args.repeats))

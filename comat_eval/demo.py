@@ -41,7 +41,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--horizon", type=int, default=2, help="horizon of the beam-search run")
     p.add_argument("--seed", type=int, default=0, help="environment and planner seed")
     p.add_argument("--home", type=Path, default=None, help="registry home (default: $COMAT_HOME or ~/.comat)")
-    args = p.parse_args(argv)
+    from comat_core import tiny
+
+    args = tiny.shrink(p.parse_args(argv), "python -m comat_eval.demo")
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
     from comat_core.bundled import bundled_version

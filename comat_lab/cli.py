@@ -74,7 +74,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def build_scale(args: argparse.Namespace) -> Any:
-    """The preset with the command line's overrides applied."""
+    """The preset with the command line's overrides applied (under ``COMAT_TINY``, its sizes shrunk too)."""
+    from dataclasses import replace
+
+    from comat_core import tiny
     from comat_lab.experiment import PRESETS, scale_with
 
     base = PRESETS[args.scale]
@@ -83,7 +86,7 @@ def build_scale(args: argparse.Namespace) -> Any:
     if args.beam_width is not None or args.plan_horizon is not None:
         planner = {**base.planner, **({"beam_width": args.beam_width} if args.beam_width else {}),
                    **({"horizon": args.plan_horizon} if args.plan_horizon is not None else {})}
-    return scale_with(
+    scale = scale_with(
         args.scale,
         envs=tuple(args.envs) if args.envs else None,
         qualities=tuple(args.qualities) if args.qualities else None,
@@ -95,6 +98,12 @@ def build_scale(args: argparse.Namespace) -> Any:
         eval_max_steps=args.eval_max_steps,
         planner=planner,
     )
+    if not tiny.enabled():
+        return scale
+    return replace(scale, model=tiny.shrink_settings(scale.model, tiny.MODEL),
+                   train=tiny.shrink_settings(scale.train, tiny.TRAIN),
+                   bc_mlp=tiny.shrink_settings(scale.bc_mlp, tiny.BC_MLP), dataset_batch=min(scale.dataset_batch, 2),
+                   notes=(*scale.notes, f"{tiny.ENV_VAR}: every size shrunk to a smoke run, not a result"))
 
 
 def run_experiment(args: argparse.Namespace) -> int:
@@ -102,9 +111,11 @@ def run_experiment(args: argparse.Namespace) -> int:
     import torch
     from rich.console import Console
 
+    from comat_core import tiny
     from comat_core.errors import ComatError
     from comat_lab.experiment import Experiment, Options, grid
 
+    tiny.shrink(args, "comat experiment")
     if args.workers is not None and args.workers < 1:
         raise ComatError(f"--workers: must be at least 1, got {args.workers}")
     console = Console(stderr=True)

@@ -29,6 +29,8 @@ from typing import Any
 
 import numpy as np
 
+from comat_core import tiny
+
 ALGOS = ("iql", "td3bc")
 
 
@@ -116,7 +118,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     p.add_argument("--out", type=Path, required=True, help="result JSON")
     p.add_argument("--progress", action="store_true", help="d3rlpy's progress bar and logs")
-    args = p.parse_args(argv)
+    args = tiny.shrink(p.parse_args(argv), "python -m comat_lab.offline_rl")
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     import torch
 

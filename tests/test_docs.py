@@ -1,9 +1,12 @@
 """The docs that run: every command and Python block of README.md and docs/*.md is checked by the suite.
 
-Shell commands are checked against the argument parser of the program they call, without doing the work, so a
-renamed flag, a bad choice or a missing module or script fails here rather than for a reader. Repository paths
-the docs name (scripts, images, source files) must exist. Python blocks that need no live server run in a
-temporary registry holding the bundled model under the names the docs use.
+Shell commands are checked twice. Each is parsed by the argument parser of the program it calls, so a renamed
+flag, a bad choice or a missing module or script fails here rather than for a reader; and each is run for real,
+only smaller (``COMAT_TINY=1``, ``comat_core/tiny.py``), in document order, checking its exit code, its output and
+the files it writes. The few that cannot run here are listed with the reason (``SKIPPED``); ``pytest -s`` prints
+every command with how it ran, or why not. Repository paths the docs name (scripts, images, source files) must
+exist. Python blocks that need no live server run in a temporary registry holding the bundled model under the
+names the docs use; those that talk to a server run against a real ``comat-serve``.
 """
 
 from __future__ import annotations
@@ -12,15 +15,25 @@ import argparse
 import ast
 import contextlib
 import importlib
+import importlib.metadata
 import importlib.util
 import inspect
 import io
+import json
+import os
 import re
+import resource
+import runpy
 import shlex
 import shutil
+import signal
+import socket
+import subprocess
 import sys
+import time
+import warnings
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
@@ -46,21 +59,134 @@ class Block:
         return f"{self.path.relative_to(ROOT)}:{self.line}"
 
 
-def _blocks(lang: str) -> list[Block]:
-    """The ``lang`` code blocks of every doc, each with the line it starts on."""
+def _blocks_in(path: Path, lang: str) -> list[Block]:
+    """The ``lang`` code blocks of one doc, each with the line it starts on."""
     out = []
-    for path in DOCS:
-        text = path.read_text()
-        lines = text.splitlines()
-        start = 0
-        for source in mktestdocs.grab_code_blocks(text, lang=lang):
-            fence = next(i for i in range(start, len(lines)) if lines[i].strip() == f"```{lang}")
-            out.append(Block(path, fence + 2, lang, source))
-            start = fence + 1
+    text = path.read_text()
+    lines = text.splitlines()
+    start = 0
+    for source in mktestdocs.grab_code_blocks(text, lang=lang):
+        fence = next(i for i in range(start, len(lines)) if lines[i].strip() == f"```{lang}")
+        out.append(Block(path, fence + 2, lang, source))
+        start = fence + 1
     return out
 
 
+def _blocks(lang: str) -> list[Block]:
+    """The ``lang`` code blocks of every doc."""
+    return [b for path in DOCS for b in _blocks_in(path, lang)]
+
+
+def _blocks_of(path: Path) -> list[Block]:
+    """The shell blocks of one doc, in document order."""
+    return sorted((b for lang in SHELL_LANGS for b in _blocks_in(path, lang)), key=lambda b: b.line)
+
+
 # -- shell commands --
+
+
+@dataclass(frozen=True)
+class Step:
+    """One command of a shell block, as it runs: loops unrolled, ``$(seq A B)`` and ``[--flag]`` written out."""
+
+    where: str  # doc:line of the command's first line
+    doc: str
+    section: str  # the heading the block sits under
+    argv: tuple[str, ...]
+    env: tuple[tuple[str, str], ...] = ()  # VAR=value before the command
+    background: bool = False  # a trailing "&"
+
+    @property
+    def text(self) -> str:
+        words = [*(f"{k}={v}" for k, v in self.env), shlex.join(self.argv)]
+        return " ".join([*words, "&"] if self.background else words)
+
+
+_OPTIONAL = re.compile(r"\[(--[\w-]+)\]")  # "[--flag]": an optional flag, written as the flag itself
+_SEQ = re.compile(r"\$\(seq (\d+) (\d+)\)")
+_FOR = re.compile(r"^for (\w+) in (.+?); do$")
+_ASSIGN = re.compile(r"^([A-Z_][A-Z0-9_]*)=(.*)$")
+
+
+def _logical_lines(block: Block) -> Iterator[tuple[int, str]]:
+    """The block's lines with backslash continuations and quoted strings over several lines joined, each with
+    the line number it starts on."""
+    pending, first = "", 0
+    for i, raw in enumerate(block.source.splitlines()):
+        if not pending:
+            first = block.line + i
+        line = raw.rstrip()
+        if line.endswith("\\"):
+            pending += line[:-1] + " "
+            continue
+        pending += line
+        try:
+            shlex.split(pending, comments=True)
+        except ValueError:  # a quoted string spanning lines (a JSON body)
+            pending += "\n"
+            continue
+        yield first, pending
+        pending = ""
+    if pending:
+        yield first, pending
+
+
+def _headings(path: Path) -> list[tuple[int, str]]:
+    """(line, title) of every Markdown heading of ``path`` outside code blocks."""
+    out, fenced = [], False
+    for i, line in enumerate(path.read_text().splitlines(), 1):
+        if line.startswith("```"):
+            fenced = not fenced
+        elif not fenced and (m := re.match(r"^#+ (.*)", line)):
+            out.append((i, m.group(1).strip()))
+    return out
+
+
+def _steps_of(block: Block) -> list[Step]:
+    doc = str(block.path.relative_to(ROOT))
+    section = next((title for line, title in reversed(_headings(block.path)) if line < block.line), "")
+    out: list[Step] = []
+    loop: tuple[str, list[str], list[tuple[int, str]]] | None = None
+    for line_no, line in _logical_lines(block):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        if m := _FOR.match(line):
+            assert loop is None, f"{doc}:{line_no}: nested loops are not unrolled here"
+            loop = (m.group(1), m.group(2).split(), [])
+        elif line == "done":
+            assert loop is not None, f"{doc}:{line_no}: done without for"
+            var, values, body = loop
+            loop = None
+            out += [s for value in values for n, text in body
+                    for s in _parse_line(doc, section, n, text.replace(f"${var}", value))]
+        elif loop is not None:
+            loop[2].append((line_no, line))
+        else:
+            out += _parse_line(doc, section, line_no, line)
+    assert loop is None, f"{doc}: a loop without done"
+    return out
+
+
+def _parse_line(doc: str, section: str, line_no: int, line: str) -> list[Step]:
+    line = _SEQ.sub(lambda m: " ".join(map(str, range(int(m[1]), int(m[2]) + 1))), _OPTIONAL.sub(r"\1", line))
+    out, part = [], []
+    for tok in [*shlex.split(line, comments=True), ";"]:
+        if tok not in ("&&", "||", ";", "&"):
+            part.append(tok.rstrip(";"))
+            continue
+        env = []
+        while part and (m := _ASSIGN.match(part[0])):
+            env.append((m[1], m[2]))
+            part = part[1:]
+        if part:
+            out.append(Step(f"{doc}:{line_no}", doc, section, tuple(part), tuple(env), tok == "&"))
+        part = []
+    return out
+
+
+STEPS = [s for path in DOCS for b in _blocks_of(path) for s in _steps_of(b)]
+"""Every command of every shell block, in document order."""
 
 
 @dataclass(frozen=True)
@@ -70,61 +196,8 @@ class Command:
     argv: tuple[str, ...]
 
 
-_OPTIONAL = re.compile(r"\[(--[\w-]+)\]")  # "[--flag]": an optional flag, written as the flag itself
-_SEQ = re.compile(r"\$\(seq (\d+) (\d+)\)")  # "$(seq A B)": two of its numbers are enough for the parser
-_FOR = re.compile(r"^for (\w+) in (\S+)")
-
-
-def _logical_lines(block: Block) -> Iterator[tuple[int, str]]:
-    """The block's lines with backslash continuations joined, each with the line number it starts on."""
-    pending, first = "", 0
-    for i, raw in enumerate(block.source.splitlines()):
-        if not pending:
-            first = block.line + i
-        if raw.rstrip().endswith("\\"):
-            pending += raw.rstrip()[:-1] + " "
-            continue
-        yield first, pending + raw
-        pending = ""
-    if pending:
-        yield first, pending
-
-
 def _commands() -> list[Command]:
-    out = []
-    for block in [b for lang in SHELL_LANGS for b in _blocks(lang)]:
-        loop_vars: dict[str, str] = {}
-        for line_no, line in _logical_lines(block):
-            line = line.strip()
-            if not line or line.startswith("#") or line.startswith("make ") or line == "done":
-                continue
-            if m := _FOR.match(line):
-                loop_vars[m.group(1)] = m.group(2)
-                continue
-            line = _SEQ.sub(r"\1 \2", _OPTIONAL.sub(r"\1", line))
-            for var, value in loop_vars.items():
-                line = line.replace(f"${var}", value)
-            try:
-                tokens = shlex.split(line, comments=True)
-            except ValueError:  # a quoted string spanning lines (a JSON body): not a command we check
-                continue
-            for part in _split_chain(tokens):
-                while part and re.match(r"^[A-Z_][A-Z0-9_]*=", part[0]):
-                    part = part[1:]  # VAR=value before the command
-                if part and _is_checked(part):
-                    out.append(Command(f"{block.path.relative_to(ROOT)}:{line_no}", shlex.join(part), tuple(part)))
-    return out
-
-
-def _split_chain(tokens: list[str]) -> Iterator[list[str]]:
-    part: list[str] = []
-    for tok in tokens:
-        if tok in ("&&", "||", ";", "&"):
-            yield part
-            part = []
-        else:
-            part.append(tok.rstrip(";"))
-    yield part
+    return [Command(s.where, shlex.join(s.argv), s.argv) for s in STEPS if _is_checked(list(s.argv))]
 
 
 def _is_checked(argv: list[str]) -> bool:
@@ -235,6 +308,433 @@ def test_every_documented_program_is_checked() -> None:
     heads = {c.argv[0] if c.argv[0] != "python" else c.argv[1] for c in COMMANDS}
     assert {"comat", "comat-eval", "comat-serve", "torchrun", "-m", "bench/learning_curve.py"} <= heads
     assert len(COMMANDS) > 50
+
+
+# -- shell commands, executed --
+#
+# Every command of the shell blocks runs for real, only smaller: with COMAT_TINY=1 each program shrinks its sizes
+# (comat_core/tiny.py: a few episodes of a few steps, 3 training steps of a 16-wide model, the first seed or
+# two), so the documented command line itself runs in seconds. The commands of a doc run in document order in one
+# working directory with its own COMAT_HOME, so a later command finds what an earlier one made (data/hc-medium.h5,
+# runs/hc, a published model). `comat`, `comat-eval`, `python -m ...` and `python bench/...` run in this process
+# through their installed entry points, modules and scripts, as the shell would start them; `torchrun` and
+# `comat-serve` run as processes of their own. A server keeps running from its line to the next server's line or
+# the end of its block (the reader runs it in a terminal of its own). The SMAX commands of a doc form a group of
+# their own (marked `smax` and `slow`: each SMAX program compiles its jitted step first).
+
+SKIPPED: dict[str, str] = {
+    "make demo": "the set-up: it plays `python -m comat_eval.demo`, which tests/test_demo.py runs",
+    "make test": "the set-up: ruff, mypy and this suite",
+    "pip install": "installs packages from the network into the environment this suite runs in",
+    "docker ": "builds and runs the Docker image: a Docker daemon, the network and minutes",
+    "grpcurl ": "grpcurl (a Go program) is not installed here; tests/test_grpc.py checks health and reflection",
+    "python scripts/train_bundled_model.py": "writes the shipped model under comat_core/assets/models (its --dest "
+    "default), which the other tests plan with",
+    "python bench/train_throughput.py --tt-dir ../trajectory-transformer": "needs a checkout of "
+    "jannerm/trajectory-transformer beside the repository",
+}
+"""Commands the suite does not run (matched by how the command starts), each with why; they are still parsed."""
+
+PENDING: dict[str, str] = {
+    "docs/registry.md": "the registry CLI's page is being rewritten with the registry; executed once that lands",
+    "docs/deploy.md": "a new page, being written with the registry's deployment; executed once it lands",
+    "docs/datasets.md#Constant columns": "being written with the tokenizer's constant columns; executed once it "
+    "lands",
+}
+"""Whole docs or sections (doc#heading) whose commands are parsed but not yet executed."""
+
+CUDA_ONLY = "--device cuda"
+PLACEHOLDERS: dict[str, dict[str, str]] = {
+    # "D: a dataset the experiment built under runs/exp-smax-bc10k/datasets"
+    "docs/results.md": {"D": "runs/exp-smax-bc10k/datasets/5m_vs_6m-good-*ep.h5"},
+}
+"""Words a doc uses for a path the reader fills in: the path (a glob, resolved when the command runs)."""
+
+SETUP: dict[str, tuple[str, ...]] = {
+    # what `make demo` leaves in COMAT_HOME (README's set-up): the bundled model as halfcheetah-medium, which
+    # comat-eval --local publishes as make demo does where the registry lacks it (docs/evaluation.md's first line)
+    "README.md": ("comat-eval --local --model halfcheetah-medium --episodes 1",),
+    # the BC-MLP directory the page evaluates, made by README's commands
+    "docs/evaluation.md": ("comat data build 2-halfcheetah medium --episodes 100 --out data/hc-medium.h5",
+                           "comat train --method bc-mlp --preset cpu --dataset data/hc-medium.h5 --out runs/hc-bc"),
+    # the page's recipe trains on the dataset its last section builds
+    "docs/training.md": ("comat data build 2-halfcheetah medium --episodes 1000 --out data/hc-medium-1000.h5",),
+}
+"""What a doc's commands expect to exist already, made first by these (documented) commands."""
+
+EXPECT: dict[str, str] = {
+    "comat data build": r"wrote \S+ \(\d+ transitions",
+    "comat data info": r"sha256\s+[0-9a-f]{64}",
+    "comat train": r'"artifact": ',
+    "torchrun comat train": r'"artifact": ',
+    "comat registry list": r"halfcheetah",
+    "comat registry show": r"aliases",
+    "comat registry publish": r"published \S+:\d+",
+    "comat experiment": r"done\W+\d+/\d+ cells",
+    "comat-eval": r'"return_mean": ',
+    "comat-serve": r'"event": "ready"',
+    "python -m comat_eval.demo": r'"behaviour_return"',
+    "python -m comat_lab.behaviour.train_mujoco": r"COMAT_TINY: ",
+    "python -m comat_lab.behaviour.train_smax": r"MAPPO|win rate",
+    "python bench/learning.py": r"wrote \S+",
+    "python bench/learning_curve.py": r"wrote \S+",
+    "python bench/serve_load.py": r"wrote \S+",
+}
+"""Per program, what its output (stdout and stderr) shows when it did its work; files are checked as well."""
+
+SMAX = re.compile(r"5m_vs_6m|3s5z_vs_3s6z|smax")
+BIN = Path(sys.executable).parent
+IN_A_PROCESS = ("--frames",)
+"""Flags whose commands run as a process of their own: MuJoCo picks its GL platform when first imported."""
+
+
+def _program(argv: tuple[str, ...]) -> str:
+    head = argv[0]
+    if head == "comat":
+        return " ".join(argv[:3] if argv[1:2] in (("data",), ("registry",)) else argv[:2])
+    if head == "torchrun":
+        return "torchrun " + _program(("comat", *argv[argv.index("-m") + 2 :]))
+    if head == "python":
+        return " ".join(argv[:3]) if argv[1] == "-m" else f"python {argv[1]}"
+    return head
+
+
+def _with_placeholders(step: Step) -> Step:
+    words = PLACEHOLDERS.get(step.doc, {})
+    return replace(step, argv=tuple(words.get(a, a) for a in step.argv))
+
+
+def _plan(step: Step) -> tuple[str, str]:
+    """How the suite treats a step: ("run" | "process" | "serve", how), ("skip" | "pending", why) or
+    ("unknown", what to do about it)."""
+    if step.doc in PENDING:
+        return "pending", PENDING[step.doc]
+    if (why := PENDING.get(f"{step.doc}#{step.section}")) is not None:
+        return "pending", why
+    text = shlex.join(step.argv)
+    if (why := next((w for start, w in SKIPPED.items() if text.startswith(start)), None)) is not None:
+        return "skip", why
+    if CUDA_ONLY in text:
+        import torch
+
+        if not torch.cuda.is_available():
+            return "skip", "needs a CUDA GPU (--device cuda)"
+    if step.argv[0] == "comat-serve":
+        return "serve", "a server process, stopped with SIGTERM"
+    if step.argv[0] == "torchrun" or any(f in step.argv for f in IN_A_PROCESS):
+        return "process", "a process of its own"
+    if step.argv[0] in ("comat", "comat-eval", "python"):
+        return "run", "in the group's process"
+    return "unknown", f"{step.argv[0]} is no program of this repository: run it here, or say in SKIPPED why not"
+
+
+def _setup_steps(doc: str) -> list[Step]:
+    return [replace(s, where=f"{doc} set-up {i + 1}") for i, line in enumerate(SETUP.get(doc, ()))
+            for s in _parse_line(doc, "set-up", 0, line)]
+
+
+RUN_KINDS = ("run", "process", "serve")
+EXECUTED = [s for s in map(_with_placeholders, STEPS) if _plan(s)[0] in RUN_KINDS]
+
+
+def _group_of(step: Step) -> str:
+    return f"{step.doc}[SMAX]" if SMAX.search(shlex.join(step.argv)) else step.doc
+
+
+GROUPS = list(dict.fromkeys(_group_of(s) for s in EXECUTED))
+SLOW_GROUPS = ("README.md", "docs/evaluation.md", "docs/service.md")
+"""Groups of tens of seconds besides the SMAX ones (real servers, torchrun): marked slow, as the SMAX groups are
+(`make test` and CI run them; `pytest -m 'not slow'` leaves them out of a quick run)."""
+NO_MUJOCO_GROUPS = ("docs/service.md",)
+
+
+def _marks(group: str) -> list[Any]:
+    if group.endswith("[SMAX]"):
+        return [pytest.mark.smax, pytest.mark.slow]
+    return [*([pytest.mark.slow] if group in SLOW_GROUPS else []),
+            *([pytest.mark.mujoco] if group not in NO_MUJOCO_GROUPS else [])]
+
+
+def test_every_shell_command_is_executed_or_skipped_for_a_reason() -> None:
+    """The plan: each documented command with how it runs or why it does not (``pytest -s`` prints it)."""
+    print("\ndocumented shell commands:")
+    for step in map(_with_placeholders, STEPS):
+        kind, how = _plan(step)
+        print(f"  {kind:<7} {step.where:<22} {step.text}" + (f"\n          ({how})" if kind not in RUN_KINDS else ""))
+        assert kind != "unknown", f"{step.where}: `{step.text}`: {how}"
+        if kind in RUN_KINDS:
+            assert _program(step.argv) in EXPECT, f"{step.where}: nothing says what `{step.text}` should output"
+    assert len(EXECUTED) >= 80
+    assert {"run", "process", "serve"} <= {_plan(s)[0] for s in EXECUTED}
+    heads = {_program(s.argv) for s in EXECUTED}
+    assert {"comat data build", "comat train", "torchrun comat train", "comat-eval", "comat-serve",
+            "comat experiment", "python -m comat_lab.behaviour.train_smax", "python bench/learning.py"} <= heads
+
+
+class _Parser(Exception):
+    """Raised by the patched ``parse_args`` with the parser a program built."""
+
+    def __init__(self, parser: argparse.ArgumentParser) -> None:
+        self.parser = parser
+
+
+def _parser_of(program: str, monkeypatch: pytest.MonkeyPatch) -> argparse.ArgumentParser:
+    """The argument parser of ``program`` as comat_core.tiny names it (``comat train``, ``bench/learning.py``)."""
+    words = program.split()
+    if words[0] == "comat":
+        from comat_core.cli import build_parser
+
+        parser = build_parser()
+        for word in words[1:]:
+            sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+            parser = sub.choices[word]
+        return parser
+    if words[0] == "comat-eval":
+        from comat_eval.evaluate import build_parser as eval_parser
+
+        return eval_parser()
+
+    def capture(self: argparse.ArgumentParser, *a: Any, **kw: Any) -> Any:
+        raise _Parser(self)
+
+    monkeypatch.setattr(argparse.ArgumentParser, "parse_args", capture)
+    if words[0] == "python":
+        main = importlib.import_module(words[2]).main
+    else:
+        monkeypatch.syspath_prepend(str((ROOT / words[0]).parent))
+        main = _load_script(words[0]).main
+    with pytest.raises(_Parser) as caught:
+        main([]) if inspect.signature(main).parameters else main()
+    return caught.value.parser
+
+
+def test_tiny_rules_name_real_flags(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Every setting a COMAT_TINY rule shrinks is a flag of its program (a renamed flag fails here)."""
+    from comat_core import tiny
+
+    for program, rules in tiny.RULES.items():
+        dests = {a.dest for a in _parser_of(program, monkeypatch)._actions}
+        assert set(rules) <= dests, f"{program}: no flag for {sorted(set(rules) - dests)}"
+
+
+def test_tiny_shrinks_only_when_asked(monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
+    from comat_core import tiny
+    from comat_eval.evaluate import build_parser as eval_parser
+
+    given = ["--episodes", "100", "--beam-width", "64", "--out", "bench/results/eval.json"]
+    for value in ("", "0"):
+        monkeypatch.setenv(tiny.ENV_VAR, value)
+        assert vars(tiny.shrink(eval_parser().parse_args(given), "comat-eval")) == vars(eval_parser().parse_args(given))
+    monkeypatch.setenv(tiny.ENV_VAR, "1")
+    small = tiny.shrink(eval_parser().parse_args([*given, "--seeds", "5", "6", "7"]), "comat-eval")
+    assert (small.episodes, small.seeds, small.max_steps, small.beam_width) == (2, [5, 6], 3, 4)
+    assert "COMAT_TINY: --episodes 100 -> 2" in capsys.readouterr().err
+    results = tiny.off_results()
+    assert results(Path("bench/results/learning.json"), None) == Path("runs/tiny-results/learning.json")
+    assert results(Path("runs/mine.json"), None) == Path("runs/mine.json")
+    assert tiny.shrink_settings({"n_embd": 128, "n_layer": 4, "context_len": 5}, tiny.MODEL) == {
+        "n_embd": 16, "n_layer": 1, "n_head": 2, "context_len": 5}
+
+
+def _flag(argv: tuple[str, ...], name: str, default: str | None = None) -> str | None:
+    return argv[argv.index(name) + 1] if name in argv else default
+
+
+def _expected_files(step: Step) -> list[str]:
+    """Files and folders the command must leave behind."""
+    argv, program = step.argv, _program(step.argv)
+    out = [v for f in ("--out", "--plot", "--frames", "--run-dir", "--export-dir", "--workdir")
+           if (v := _flag(argv, f)) is not None and program not in ("comat train", "torchrun comat train")]
+    if program in ("comat train", "torchrun comat train"):
+        out.append(f"{_flag(argv, '--out')}/{'bc_mlp.json' if 'bc-mlp' in argv else 'manifest.json'}")
+    elif program == "comat experiment":
+        out.append(f"{_flag(argv, '--out', 'runs/experiment-' + (_flag(argv, '--scale', 'cpu') or ''))}/results.md")
+    elif program == "python -m comat_lab.behaviour.train_mujoco":
+        run = _flag(argv, "--run-dir", "runs/behaviour/HalfCheetah-v5")
+        out += [f"{run}/log.jsonl", f"{run}/tiny-export/{_flag(argv, '--name', '2-halfcheetah')}-medium.json"]
+    elif program == "python -m comat_lab.behaviour.train_smax":
+        run, game = _flag(argv, "--run-dir"), _flag(argv, "--map")
+        export = _flag(argv, "--export-dir", f"{run}/tiny-export")
+        out.append(f"{export}/{game}-team.json" if "--export" in argv else f"{run}/curve.jsonl")
+    elif program == "python bench/learning_curve.py":
+        out.append(f"{_flag(argv, '--run')}/learning_curve.json")
+    return out
+
+
+def _port_free(port: int) -> bool:
+    with socket.socket() as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind(("", port))
+        except OSError:
+            return False
+    return True
+
+
+class _Server:
+    """A documented ``comat-serve`` line as a process of its own, ready once it logs its ready event."""
+
+    def __init__(self, step: Step, env: dict[str, str], cwd: Path) -> None:
+        import httpx
+
+        ports = [_flag(step.argv, "--http-port", "8000"), _flag(step.argv, "--grpc-port", "50051")]
+        taken = [p for p in ports if p and int(p) > 0 and not _port_free(int(p))]
+        assert not taken, f"{step.where}: `{step.text}` listens on port(s) {taken}, which something here holds"
+        self.step, self.log = step, cwd / f"comat-serve-{step.where.rsplit(':', 1)[-1]}.log"
+        with open(self.log, "w") as log:
+            self.proc = subprocess.Popen([str(BIN / "comat-serve"), *step.argv[1:]], cwd=cwd, env=env, stdout=log,
+                                         stderr=subprocess.STDOUT)
+        until = time.monotonic() + 120
+        while (ready := self._ready()) is None:
+            assert self.proc.poll() is None and time.monotonic() < until, \
+                f"{step.where}: `{step.text}` did not get ready:\n{self.log.read_text()[-3000:]}"
+            time.sleep(0.1)
+        health = httpx.get(f"http://127.0.0.1:{ready['http_port']}/healthz", timeout=10)
+        assert health.status_code == 200, f"{step.where}: /healthz answered {health.status_code}"
+
+    def _ready(self) -> dict[str, Any] | None:
+        for line in self.log.read_text().splitlines():
+            if '"event": "ready"' in line:
+                return dict(json.loads(line))
+        return None
+
+    def stop(self) -> str:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+        rc = self.proc.wait(60)
+        output = self.log.read_text()
+        assert rc == 0, f"{self.step.where}: `{self.step.text}` exited {rc} on SIGTERM:\n{output[-3000:]}"
+        return output
+
+
+def _call(argv: tuple[str, ...]) -> Any:
+    """Start ``argv`` in this process as the shell would: an installed entry point, ``python -m`` a module,
+    ``python path`` a script of the repository."""
+    head = argv[0]
+    if head != "python":
+        (entry,) = importlib.metadata.entry_points(group="console_scripts", name=head)
+        sys.argv = list(argv)
+        return entry.load()()
+    if argv[1] == "-m":
+        sys.argv = [argv[2], *argv[3:]]
+        runpy.run_module(argv[2], run_name="__main__", alter_sys=True)
+        return 0
+    script = ROOT / argv[1]
+    assert script.is_file(), f"{argv[1]}: no such script"
+    sys.argv = [str(script), *argv[2:]]
+    sys.path.insert(0, str(script.parent))
+    runpy.run_path(str(script), run_name="__main__")
+    return 0
+
+
+def _run_here(step: Step, env: dict[str, str], cwd: Path) -> tuple[int, str]:
+    """Run ``step`` in this process; everything it changes (environment, directory, argv, torch threads) is
+    put back."""
+    import torch
+
+    output = io.StringIO()
+    saved = dict(os.environ), os.getcwd(), sys.argv[:], sys.path[:], torch.get_num_threads()
+    os.environ.update(env)
+    os.chdir(cwd)
+    try:
+        with contextlib.redirect_stdout(output), contextlib.redirect_stderr(output), warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message=".*found in sys.modules", category=RuntimeWarning)
+            code = _call(step.argv)
+    except SystemExit as exc:
+        code = exc.code
+    finally:
+        os.environ.clear()
+        os.environ.update(saved[0])
+        os.chdir(saved[1])
+        sys.argv[:], sys.path[:] = saved[2], saved[3]
+        torch.set_num_threads(saved[4])
+    if isinstance(code, str):
+        output.write(code)
+    return (code if isinstance(code, int) else 0 if code is None else 1), output.getvalue()
+
+
+def _run_child(step: Step, env: dict[str, str], cwd: Path) -> tuple[int, str]:
+    exe = sys.executable if step.argv[0] == "python" else str(BIN / step.argv[0])
+    proc = subprocess.run([exe, *step.argv[1:]], cwd=cwd, env=env, capture_output=True, text=True, timeout=300)
+    return proc.returncode, proc.stdout + proc.stderr
+
+
+def _resolve(step: Step, cwd: Path) -> Step:
+    """Placeholders' globs, matched in the working directory."""
+    def one(arg: str) -> str:
+        if "*" not in arg:
+            return arg
+        found = sorted(cwd.glob(arg))
+        assert len(found) == 1, f"{step.where}: {arg} matches {[str(f) for f in found]}"
+        return str(found[0].relative_to(cwd))
+
+    return replace(step, argv=tuple(map(one, step.argv)))
+
+
+def _cpu_s() -> float:
+    children = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return time.process_time() + children.ru_utime + children.ru_stime
+
+
+def _run_group(group: str, root: Path) -> None:
+    """Run the group's commands in ``root/work`` over ``root/home``, printing a line per command as it ends;
+    raises AssertionError at the first command that fails or does not show its work."""
+    cwd, home = root / "work", root / "home"
+    cwd.mkdir()
+    env = {"COMAT_HOME": str(home), "COMAT_TINY": "1", "OMP_WAIT_POLICY": "PASSIVE", "OMP_NUM_THREADS": "1",
+           "PATH": f"{BIN}{os.pathsep}{os.environ.get('PATH', '')}"}
+    doc = group.removesuffix("[SMAX]")
+    steps = [*(_setup_steps(doc) if group == doc else []), *(s for s in EXECUTED if _group_of(s) == group)]
+    server: _Server | None = None
+    start_wall, start_cpu = time.perf_counter(), _cpu_s()
+    print(f"{group}: {len(steps)} commands (COMAT_TINY=1)", flush=True)
+    try:
+        for step in steps:
+            step = _resolve(step, cwd)
+            kind, _ = _plan(step)
+            step_env = {**os.environ, **env, **dict(step.env)} if kind != "run" else {**env, **dict(step.env)}
+            t0, c0 = time.perf_counter(), _cpu_s()
+            if kind == "serve":
+                if server is not None:
+                    server.stop()
+                server = _Server(step, step_env, cwd)
+                code, output = 0, server.log.read_text()
+            else:
+                code, output = (_run_here if kind == "run" else _run_child)(step, step_env, cwd)
+            print(f"  {time.perf_counter() - t0:6.1f} s {_cpu_s() - c0:6.1f} cpu  {kind:<7} {step.where:<22} "
+                  f"{step.text}", flush=True)
+            assert code == 0, f"{step.where}: `{step.text}` exited {code}:\n{output[-4000:]}"
+            assert re.search(EXPECT[_program(step.argv)], output), \
+                f"{step.where}: `{step.text}` did not print /{EXPECT[_program(step.argv)]}/:\n{output[-4000:]}"
+            missing = [f for f in _expected_files(step) if not (cwd / f).exists()]
+            assert not missing, f"{step.where}: `{step.text}` left no {missing}:\n{output[-4000:]}"
+    finally:
+        if server is not None:
+            server.stop()
+    print(f"{group}: {len(steps)} commands in {time.perf_counter() - start_wall:.1f} s, "
+          f"{_cpu_s() - start_cpu:.1f} s of CPU", flush=True)
+
+
+@pytest.fixture(scope="module")
+def jax_cache(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One JAX compilation cache for every group's process: a SMAX program the docs run twice compiles once."""
+    return tmp_path_factory.mktemp("jax-cache")
+
+
+@pytest.mark.timeout(900)
+@pytest.mark.parametrize("group", [pytest.param(g, marks=_marks(g), id=g) for g in GROUPS])
+def test_documented_commands_run(group: str, tmp_path: Path, jax_cache: Path) -> None:
+    """Each command of the group runs (COMAT_TINY=1), exits 0, prints what it should and writes its files.
+
+    The group runs in a Python process of its own (this file as a script), so what the programs change in their
+    process (modules, JAX's compiled code, torch's threads) stays out of the test session."""
+    env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(jax_cache)}
+    wall, cpu = time.perf_counter(), _cpu_s()
+    proc = subprocess.run([sys.executable, __file__, group, str(tmp_path)], env=env, capture_output=True, text=True,
+                          timeout=880)
+    print(f"\n{proc.stdout}{group}: {time.perf_counter() - wall:.1f} s, {_cpu_s() - cpu:.1f} s of CPU with the "
+          "process's start")
+    assert proc.returncode == 0, f"{group}:\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}"
 
 
 # -- repository paths --
@@ -380,3 +880,10 @@ def test_python_fragment_imports(block: Block) -> None:
 def test_python_blocks_are_all_accounted_for() -> None:
     assert len(RUNNABLE) >= 2 and len(SERVED) >= 2
     assert len(RUNNABLE) + len(SERVED) + len(FRAGMENTS) == len(PY_BLOCKS)
+
+
+if __name__ == "__main__":  # one group of documented commands: python tests/test_docs.py GROUP DIR
+    import torch
+
+    torch.set_num_threads(1)
+    _run_group(sys.argv[1], Path(sys.argv[2]))

@@ -57,8 +57,10 @@ def run_build(args: argparse.Namespace) -> int:
     """``comat data build``: play the episodes with a progress bar, save, print the card."""
     from tqdm import tqdm
 
+    from comat_core import tiny
     from comat_core.data.build import build_dataset, plan_episodes
 
+    tiny.shrink(args, "comat data build")
     plan_episodes(args.env, args.quality, 1)  # a bad name fails before the progress bar starts
     start = time.monotonic()
     with tqdm(total=args.episodes, unit="ep", desc=f"{args.env} {args.quality}") as bar:

@@ -28,6 +28,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from comat_core import tiny
     from comat_core.config import ModelConfig, TrainConfig
     from comat_core.data.build import build_dataset
     from comat_core.envs import make_env
@@ -36,6 +37,7 @@ def run(args: argparse.Namespace) -> int:
     from comat_core.registry import open_registry
     from comat_core.training.train import train
 
+    tiny.shrink(args, "comat demo")
     work = getattr(args, "workdir", None) or Path(tempfile.mkdtemp(prefix="comat-demo-"))
     t0 = time.perf_counter()
     dataset = build_dataset("2-halfcheetah", "medium", episodes=args.episodes, seed=0)

@@ -78,6 +78,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, type=Path, help="run directory: checkpoints, metrics.jsonl, artifact")
     p.add_argument("--publish", metavar="NAME", help="publish the artifact to the registry under NAME when done")
     p.add_argument("--alias", action="append", default=[], help="with --publish: alias(es) to point at the version")
+    p.add_argument("--index", metavar="URL", default=None, help="with --publish: the registry index, "
+                   "postgresql://USER:PASSWORD@HOST:PORT/DB or sqlite:///PATH (default: $COMAT_INDEX, else local)")
+    p.add_argument("--blobs", metavar="URL", default=None, help="with --publish: the registry blob store, "
+                   "s3://BUCKET/PREFIX or file:///PATH (default: $COMAT_BLOBS, else local)")
     p.add_argument("--no-resume", action="store_true", help="ignore an existing checkpoint in --out")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
@@ -101,9 +105,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     import torch
 
+    from comat_core import tiny
     from comat_core.data.dataset import MultiAgentDataset
     from comat_core.training.train import train
 
+    tiny.shrink(args, "comat train")
     if args.threads:
         torch.set_num_threads(args.threads)
     dataset = MultiAgentDataset.load(args.dataset)
@@ -124,7 +130,8 @@ def run(args: argparse.Namespace) -> int:
     if args.publish:
         from comat_core.registry import open_registry
 
-        version = open_registry().publish(result.artifact_dir, args.publish, aliases=tuple(args.alias))
+        registry = open_registry(index=args.index, blobs=args.blobs)
+        version = registry.publish(result.artifact_dir, args.publish, aliases=tuple(args.alias))
         print(f"published {version.ref}")
     return 0
 

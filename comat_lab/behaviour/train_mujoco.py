@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from comat_core import tiny
 from comat_core.envs.policies import MLPPolicy, policies_dir
 from comat_lab.behaviour.flags import add_fields, settings_of
 
@@ -69,7 +70,7 @@ def parse_args(argv: list[str] | None = None) -> Args:
     """Parse the command line into :class:`Args` (one flag per field)."""
     parser = argparse.ArgumentParser(prog="python -m comat_lab.behaviour.train_mujoco", description=__doc__)
     add_fields(parser, Args)
-    args: Args = settings_of(Args, parser.parse_args(argv))
+    args: Args = settings_of(Args, tiny.shrink(parser.parse_args(argv), "python -m comat_lab.behaviour.train_mujoco"))
     return args
 
 

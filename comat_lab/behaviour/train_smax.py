@@ -32,6 +32,7 @@ from typing import Any
 
 import numpy as np
 
+from comat_core import tiny
 from comat_core.envs.smax import team_arrays
 from comat_core.envs.team_policy import TeamPolicy, gru_cell, team_path
 from comat_lab.behaviour.flags import add_fields, settings_of
@@ -570,7 +571,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--eval-episodes", type=int, default=100, help="battles per shipped team (default: 100)")
     parser.add_argument("--export-dir", type=Path, default=None,
                         help="where --export writes the teams (default: the package's assets/policies)")
-    ns = parser.parse_args(argv)
+    ns = tiny.shrink(parser.parse_args(argv), "python -m comat_lab.behaviour.train_smax")
     args: Args = settings_of(Args, ns)
     for name, choices in CHOICES.items():
         if getattr(args, name) not in choices:
