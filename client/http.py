@@ -5,8 +5,9 @@
         actions = [a["action"] for a in plan["agents"]]
 
 Refusals raise the error the body's code names, from the one table of :mod:`comat_wire.errors` (404
-ModelNotFound, 422 InvalidRequest with its ``field``, 429 QueueFull, 503 ServiceClosed, 504 DeadlineExceeded,
-...); 400 and 413 are InvalidRequest too, anything else unexpected a ComatError. It loads neither torch nor
+ModelNotFound, 422 InvalidRequest with its ``field``, 429 QueueFull, 503 ``unavailable`` ServiceClosed, 503
+``registry_unavailable`` RegistryUnavailable, 504 DeadlineExceeded, ...); 400 and 413 are InvalidRequest too,
+anything else unexpected a ComatError. It loads neither torch nor
 MuJoCo (the client-only install of ``docs/service.md``).
 """
 

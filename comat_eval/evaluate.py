@@ -315,6 +315,10 @@ def build_parser() -> argparse.ArgumentParser:
     out.add_argument("--batch", type=int, default=None, help="--local: episodes played in lockstep, one planner "
                      "call per step for all of them (default: every episode at once); the returns do not change")
     out.add_argument("--device", default="cpu", help="where --local plans: cpu, cuda or cuda:N")
+    out.add_argument("--index", metavar="URL", default=None, help="--local: the registry index, "
+                     "postgresql://USER:PASSWORD@HOST:PORT/DB or sqlite:///PATH (default: $COMAT_INDEX, else local)")
+    out.add_argument("--blobs", metavar="URL", default=None, help="--local: the registry blob store, "
+                     "s3://BUCKET/PREFIX or file:///PATH (default: $COMAT_BLOBS, else local)")
     return p
 
 
@@ -340,6 +344,17 @@ def resolve_endpoints(args: argparse.Namespace) -> None:
     args.target = f"{args.host}:{int(ports['grpc_port'])}"
 
 
+def _transport(args: argparse.Namespace) -> Transport:
+    """The transport the command line asks for; ``--local`` with ``--index`` or ``--blobs`` plans from that registry."""
+    registry = None
+    if args.transport == "local" and (args.index or args.blobs):
+        from comat_core.registry import open_registry
+
+        registry = open_registry(index=args.index, blobs=args.blobs)
+    return open_transport(args.transport, args.model, planner_overrides(args), url=args.url or "", target=args.target,
+                          timeout=args.timeout, device=args.device, workers=args.workers, registry=registry)
+
+
 def run(args: argparse.Namespace) -> dict[str, Any]:
     """Evaluate as the parsed command line asks; returns the result JSON (also written to --out)."""
     if args.frames is not None:
@@ -354,8 +369,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     if args.url is None and args.transport == "rest":
         args.url = "http://127.0.0.1:8000"
     seeds = list(args.seeds) if args.seeds else list(range(args.episodes))
-    with open_transport(args.transport, args.model, planner_overrides(args), url=args.url or "", target=args.target,
-                        timeout=args.timeout, device=args.device, workers=args.workers) as transport:
+    with _transport(args) as transport:
         result = evaluate(transport, args.env, seeds, planner_seed=args.seed, max_steps=args.max_steps,
                           progress=not args.no_progress, frames_dir=args.frames, frame_every=args.frame_every,
                           batch=args.batch)
@@ -371,7 +385,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     """The ``comat-eval`` entry point: prints a one-line summary and the result JSON."""
     import httpx
 
-    args = build_parser().parse_args(argv)
+    from comat_core import tiny
+
+    args = tiny.shrink(build_parser().parse_args(argv), "comat-eval")
     try:
         result = run(args)
     except ComatError as exc:

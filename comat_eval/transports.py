@@ -421,15 +421,16 @@ class DecentralTransport(Transport):
 
 def open_transport(kind: str, model: str, planner: Mapping[str, Any] | None = None, *, url: str = "",
                    target: str = "", timeout: float = 60.0, device: str = "cpu", workers: int | None = None,
-                   ) -> Transport:
+                   registry: Any = None) -> Transport:
     """Build the transport ``kind`` (one of :data:`TRANSPORTS`) for ``model``.
 
     ``url`` is the REST base URL (needed by ``rest`` and ``grpc-unary``; optional for ``grpc``, where it only
-    adds the model's shape to the results), ``target`` the gRPC ``host:port``, ``device`` where ``local`` plans
-    and ``workers`` its search threads.
+    adds the model's shape to the results), ``target`` the gRPC ``host:port``, ``device`` where ``local`` plans,
+    ``workers`` its search threads and ``registry`` the registry it plans from (default: ``open_registry()``, the
+    one ``COMAT_INDEX`` / ``COMAT_BLOBS`` or ``COMAT_HOME`` name); the remote transports ask their server's.
     """
     if kind == "local":
-        return LocalTransport(model, planner, device=device, workers=workers)
+        return LocalTransport(model, planner, registry=registry, device=device, workers=workers)
     if kind == "rest":
         if not url:
             raise InvalidRequest("--url: the REST transport needs the server's base URL", "url")

@@ -76,6 +76,7 @@ def build_parser() -> argparse.ArgumentParser:
         "host": "network", "http_port": "network", "grpc_port": "network", "max_body_bytes": "network",
         "session_idle_s": "network", "port_file": "process", "log_level": "process", "access_log": "process",
         "home": "process", "index": "process", "blobs": "process", "threads": "process",
+        "registry_timeout_s": "process", "otel": "process",
     }  # fmt: skip
     for name, info in Settings.model_fields.items():
         group = groups[where.get(name, "planning")]
@@ -185,6 +186,7 @@ async def _start_grpc(service: PlanningService, settings: Settings) -> tuple[Any
         session_idle_s=settings.session_idle_s,
         max_message_bytes=settings.max_body_bytes,
         api_token=settings.api_token,
+        default_model=settings.default_model,
     )
     return started, started.port  # its stop() reports NOT_SERVING and closes the sessions before stopping
 
@@ -240,7 +242,8 @@ async def serve(settings: Settings) -> int:
     from comat_core.planning.service import PlanningService
     from comat_core.registry import open_registry
 
-    registry = open_registry(settings.home, index=settings.index, blobs=settings.blobs)
+    registry = open_registry(settings.home, index=settings.index, blobs=settings.blobs,
+                             index_timeout_s=settings.registry_timeout_s)
     ensure_bundled_model(registry)
     service = PlanningService(registry, settings.service_config())
     stop = asyncio.Event()
@@ -296,8 +299,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         torch.set_num_threads(settings.threads)
     log.info("starting", extra={"settings": settings.model_dump(mode="json"), "torch_threads": torch.get_num_threads(),
                                 "kernels": kernels.status()})  # builds the native kernels now, not on a first plan
+    from service.otel import setup_tracing
+
+    provider = setup_tracing(settings.otel)  # before any request: nothing imports opentelemetry without --otel
     gc.freeze()  # what startup created is permanent: full collections no longer walk it in the middle of a plan
-    return asyncio.run(serve(settings))
+    try:
+        return asyncio.run(serve(settings))
+    finally:
+        if provider is not None:
+            provider.shutdown()  # exports the spans still buffered
 
 
 if __name__ == "__main__":

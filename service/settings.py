@@ -38,6 +38,10 @@ class Settings(BaseSettings):
         None, repr=False, description="registry blob store shared by replicas: s3://BUCKET/PREFIX, endpoint and "
         "credentials from AWS_ENDPOINT_URL, AWS_ACCESS_KEY_ID, AWS_SECRET_ACCESS_KEY (or file:///PATH); unset: the "
         "directory under the home; blobs are cached in HOME/blob-cache")
+    registry_timeout_s: float = Field(
+        5.0, gt=0, le=300, description="longest a request waits to connect to a PostgreSQL registry index (or for a "
+        "free connection) before it is answered 503 registry_unavailable / UNAVAILABLE; an alias moved on any "
+        "replica is followed from the next request on, with no cache to expire")
     device: str = Field("cpu", description="torch device the planners run on (cpu, cuda, cuda:N)")
     threads: int = Field(
         1, ge=0,
@@ -98,6 +102,10 @@ class Settings(BaseSettings):
     port_file: Path | None = Field(None, description="once ready, write {event, http_port, grpc_port} JSON here")
     log_level: LogLevel = Field("info", description="log level of the JSON-line logs")
     access_log: bool = Field(False, description="log every HTTP request")
+    otel: bool = Field(
+        False, description="trace every plan as OpenTelemetry spans (REST or gRPC, the registry, the batch queue, "
+        "the search) with its request id, exported as the standard OTEL_TRACES_EXPORTER (otlp, console, none) "
+        "and OTEL_EXPORTER_OTLP_* variables say; needs the otel extra (pip install 'comat[otel]')")
 
     @field_serializer("index", "blobs")
     def _redacted(self, url: str | None) -> str | None:

@@ -25,10 +25,12 @@ import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import KW_ONLY, dataclass
+from functools import partial
 from typing import Any
 
 import numpy as np
 
+from comat_core import tracing
 from comat_core.artifact import LoadedModel
 from comat_core.episode import AgentState
 from comat_core.errors import DeadlineExceeded, InvalidRequest, ServiceClosed
@@ -276,6 +278,19 @@ def _shape_empty_histories(agents: Sequence[AgentState], loaded: LoadedModel) ->
     return out
 
 
+def _trace_batch(parent: Any, rid: str | None, ref: str, submitted: float,
+                 future: concurrent.futures.Future[PlanResult]) -> None:
+    """Record a planned request's wait for its batch (``comat.queue``) and the planner call that served it
+    (``comat.search``) as spans under the request's own, from the worker's timings."""
+    if future.cancelled() or future.exception() is not None:
+        return
+    timings = future.result().timings
+    searched = submitted + timings["queue_s"]
+    tracing.record("comat.queue", submitted, searched, parent=parent, rid=rid, version=ref)
+    tracing.record("comat.search", searched, searched + timings["plan_s"], parent=parent, rid=rid, version=ref,
+                   batch_size=int(timings["batch_size"]))
+
+
 class PlanningService:
     """Plans requests for any model of ``registry``, batching concurrent requests per model version.
 
@@ -294,7 +309,10 @@ class PlanningService:
 
     def resolve(self, ref: str) -> ModelVersion:
         """The version ``ref`` names now (``name``, ``name:3`` or ``name@alias``); ModelNotFound if none."""
-        return self.registry.resolve(ref)
+        with tracing.span("comat.registry.resolve", model=ref) as opened:
+            version = self.registry.resolve(ref)
+            tracing.annotate(opened, version=version.ref)
+        return version
 
     def loaded(self, ref: str) -> tuple[ModelVersion, LoadedModel]:
         """The version ``ref`` names and its loaded model (cached by content)."""
@@ -314,13 +332,14 @@ class PlanningService:
     @called_with(PlanCall)
     def plan(self, call: PlanCall) -> PlanResult:
         """:meth:`submit` and wait for the result (at most until ``deadline``)."""
-        future = self._queue(call)
-        timeout = None if call.deadline is None else max(0.0, call.deadline - time.monotonic())
-        try:
-            return future.result(timeout)
-        except concurrent.futures.TimeoutError:
-            future.cancel()
-            raise DeadlineExceeded("deadline passed before the plan was ready") from None
+        with tracing.span("comat.plan", model=call.model):
+            future = self._queue(call)
+            timeout = None if call.deadline is None else max(0.0, call.deadline - time.monotonic())
+            try:
+                return future.result(timeout)
+            except concurrent.futures.TimeoutError:
+                future.cancel()
+                raise DeadlineExceeded("deadline passed before the plan was ready") from None
 
     @called_with(PlanCall)
     async def plan_async(self, call: PlanCall) -> PlanResult:
@@ -329,8 +348,9 @@ class PlanningService:
         The submission itself (the registry lookup, a first load of the model, validation) runs in the loop's
         default executor, a bounded thread pool, so a slow disk never stalls the other requests.
         """
-        future = await asyncio.to_thread(self._queue, call)
-        return await self._result(future, call.deadline)
+        with tracing.span("comat.plan", model=call.model):
+            future = await asyncio.to_thread(self._queue, call)
+            return await self._result(future, call.deadline)
 
     def _queue(self, call: PlanCall) -> concurrent.futures.Future[PlanResult]:
         submitted = time.monotonic()
@@ -363,6 +383,9 @@ class PlanningService:
             bytes=need,
             flops=plan_flops(loaded.config, cfg, len(checked), n_planned),
         )
+        if tracing.enabled():  # the queue wait and the planner call, timed by the worker, as spans of this request
+            request.future.add_done_callback(partial(_trace_batch, tracing.current(), tracing.request_id.get(),
+                                                     version.ref, submitted))
         while not worker.enqueue(request):  # it retired between lookup and enqueue
             worker = self._worker(version, retired=worker)
         return request.future
@@ -390,9 +413,10 @@ class PlanningService:
                                planner: Mapping[str, Any] | None = None, *, deadline: float | None = None,
                                ) -> PlanResult:
         """:meth:`submit_agent` and await the result, as :meth:`plan_async` does."""
-        future = await asyncio.to_thread(self.submit_agent, model, agent, state, received, planner,
-                                         deadline=deadline)
-        return await self._result(future, deadline)
+        with tracing.span("comat.plan_agent", model=model, agent=agent):
+            future = await asyncio.to_thread(self.submit_agent, model, agent, state, received, planner,
+                                             deadline=deadline)
+            return await self._result(future, deadline)
 
     @staticmethod
     async def _result(future: concurrent.futures.Future[PlanResult], deadline: float | None) -> PlanResult:
@@ -411,7 +435,8 @@ class PlanningService:
                 raise ServiceClosed("the planning service is shutting down")
             worker = self._workers.get(key)
             if worker is None or worker is retired or worker.closed:
-                loaded = self.registry.load(version.ref, device=self.config.device)
+                with tracing.span("comat.registry.load", version=version.ref, device=self.config.device):
+                    loaded = self.registry.load(version.ref, device=self.config.device)
                 worker = VersionWorker(version, loaded, self.config, self._observe, self._forget)
                 self._workers[key] = worker
             return worker

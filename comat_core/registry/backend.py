@@ -160,6 +160,16 @@ class IndexStore(abc.ABC):
         index since (by this process or any other); None when the store cannot tell (nothing is cached)."""
         return None
 
+    def ping(self) -> None:
+        """Reach the index once (a read of a name no model can have); raise
+        :class:`~comat_core.errors.RegistryUnavailable` when it cannot be reached. Readiness probes call it."""
+        self.latest_version("")
+
+    def close(self) -> None:  # noqa: B027 (a store without connections has nothing to close)
+        """Drop this process's connections to the index; the store stays usable and connects afresh on its next
+        call. The registry calls it after the index was unreachable, so the first call after the index is back
+        connects at once instead of waiting out a pool's reconnection backoff."""
+
 
 class BlobStore(abc.ABC):
     """Immutable content-addressed bytes, keyed by their sha256."""
@@ -179,9 +189,19 @@ class BlobStore(abc.ABC):
     def read(self, key: str) -> bytes:
         """The blob's bytes as stored (the caller verifies them); raise ``ArtifactError`` when missing."""
 
+    def read_stored(self, key: str) -> bytes:
+        """The blob's bytes from the store itself, past any local cache (what ``Registry.verify`` checks, so it
+        sees what every replica would fetch); the same as :meth:`read` for a store without a cache."""
+        return self.read(key)
+
     @abc.abstractmethod
     def exists(self, key: str) -> bool:
         """Whether a blob is stored under ``key``."""
+
+    def ping(self) -> None:
+        """Reach the store once (asks whether a blob no content hashes to is there); raise
+        :class:`~comat_core.errors.RegistryUnavailable` when it cannot be reached. Readiness probes call it."""
+        self.exists(PROBE_KEY)
 
     @abc.abstractmethod
     def delete(self, keys: Iterable[str]) -> None:
@@ -194,6 +214,10 @@ class BlobStore(abc.ABC):
     @abc.abstractmethod
     def sweep_partial(self, older_than_s: float) -> list[str]:
         """Remove leftovers of interrupted writes older than ``older_than_s``; return what was removed."""
+
+
+PROBE_KEY = "0" * 64
+"""The blob key :meth:`BlobStore.ping` asks for: well formed, and no stored content hashes to it."""
 
 
 class BlobsMissing(Exception):

@@ -19,7 +19,14 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import parse_qsl, unquote, urlencode, urlsplit
 
-from comat_core.errors import ArtifactError, InvalidRequest, ModelNotFound, RegistryError
+from comat_core.errors import (
+    ArtifactError,
+    ComatError,
+    InvalidRequest,
+    ModelNotFound,
+    RegistryError,
+    RegistryUnavailable,
+)
 from comat_core.manifest import MANIFEST_FILE, WEIGHTS_FILE, check_values, parse_manifest
 from comat_core.registry.backend import (
     BlobsMissing,
@@ -137,16 +144,20 @@ def _path_of(url: str, field: str) -> Path:
     return Path(unquote(parsed.path))
 
 
-def open_index(url: str | None, home: Path, field: str = INDEX_ENV) -> IndexStore:
+def open_index(url: str | None, home: Path, field: str = INDEX_ENV, timeout_s: float | None = None) -> IndexStore:
     """The index a URL names: ``postgresql://user:password@host:port/db`` (``postgres://`` too) or
-    ``sqlite:///path/index.sqlite``; None: ``<home>/registry/index.sqlite``."""
+    ``sqlite:///path/index.sqlite``; None: ``<home>/registry/index.sqlite``. ``timeout_s`` bounds how long a
+    call waits to connect to a database index (and for a free connection) before ``RegistryUnavailable``
+    (default: :class:`~comat_core.registry.postgres_index.PostgresIndex`'s)."""
     if url is None:
         return SQLiteIndex(home / "registry" / "index.sqlite")
     scheme = urlsplit(url).scheme.lower() if "://" in url else ""
     if scheme in ("postgresql", "postgres"):
         from comat_core.registry.postgres_index import PostgresIndex  # psycopg: only for this index
 
-        return PostgresIndex(url)
+        if timeout_s is None:
+            return PostgresIndex(url)
+        return PostgresIndex(url, connect_timeout_s=timeout_s, pool_timeout_s=timeout_s)
     if scheme == "sqlite":
         return SQLiteIndex(_path_of(url, field))
     raise InvalidRequest(
@@ -182,7 +193,8 @@ def open_blobs(url: str | None, home: Path, field: str = BLOBS_ENV) -> BlobStore
 
 
 def open_registry(
-    home: str | Path | None = None, cache_size: int = 8, *, index: str | None = None, blobs: str | None = None
+    home: str | Path | None = None, cache_size: int = 8, *, index: str | None = None, blobs: str | None = None,
+    index_timeout_s: float | None = None,
 ) -> Registry:
     """The registry whose index and blob store the URLs ``index`` and ``blobs`` name (each defaulting to the
     environment's ``COMAT_INDEX`` and ``COMAT_BLOBS``), created on first use.
@@ -191,7 +203,8 @@ def open_registry(
     ``<home>/registry/index.sqlite`` and the blobs live in ``<home>/registry/blobs/<sha256>``. A shared index
     is ``postgresql://user:password@host:port/db`` and shared blobs ``s3://bucket/prefix``
     (:func:`open_index`, :func:`open_blobs`); a store that cannot be reached raises
-    :class:`~comat_core.errors.RegistryUnavailable`.
+    :class:`~comat_core.errors.RegistryUnavailable`, at the latest after ``index_timeout_s`` for a database
+    index (:func:`open_index`).
     """
     root = Path(home).expanduser() if home is not None else default_home()
     index_url, index_field = _chosen(index, INDEX_ENV)
@@ -199,7 +212,7 @@ def open_registry(
     if index_url is None and blobs_url is None:
         root = root / "registry"
         return Registry(SQLiteIndex(root / "index.sqlite"), LocalBlobStore(root / "blobs"), cache_size=cache_size)
-    return Registry(open_index(index_url, root, index_field), open_blobs(blobs_url, root, blobs_field),
+    return Registry(open_index(index_url, root, index_field, index_timeout_s), open_blobs(blobs_url, root, blobs_field),
                     cache_size=cache_size)
 
 
@@ -322,8 +335,33 @@ class Registry:
 
         A bare name resolves through the alias ``default`` when it exists, else to the newest version. Answers
         are cached per reference until anything is committed to the index (an alias moved, a version published
-        or deleted, here or by another process), so serving a plan costs one ``generation`` check.
+        or deleted, here or by another process), so serving a plan costs one ``generation`` check, and a call
+        that starts after a commit (an alias moved by any replica) answers what was committed.
+
+        An unreachable index raises ``RegistryUnavailable`` and drops this process's connections to it
+        (``IndexStore.close``), so the first call after it is back connects afresh.
         """
+        try:
+            return self._resolve_cached(ref)
+        except RegistryUnavailable:
+            self.index.close()
+            raise
+
+    def reachable(self) -> dict[str, str | None]:
+        """Whether the index and the blob store answer now, for readiness probes: ``{"index": None, "blobs":
+        None}`` when both do, else the message of the error each raised (its URL redacted)."""
+        out: dict[str, str | None] = {}
+        for name, store in (("index", self.index), ("blobs", self.blobs)):
+            try:
+                store.ping()
+                out[name] = None
+            except ComatError as exc:
+                if name == "index" and isinstance(exc, RegistryUnavailable):
+                    self.index.close()
+                out[name] = str(exc) or type(exc).__name__
+        return out
+
+    def _resolve_cached(self, ref: str | ModelRef) -> ModelVersion:
         generation = self.index.generation()
         if generation is None:
             return self._resolve(parse_ref(ref))
@@ -503,10 +541,9 @@ class Registry:
         return problems
 
     def _stored(self, key: str) -> bytes:
-        """A blob's bytes as the store itself holds them: a store with a local cache (``read_stored``) is asked
-        past it, so ``verify`` checks what every replica would fetch."""
-        read: Callable[[str], bytes] = getattr(self.blobs, "read_stored", self.blobs.read)
-        return read(key)
+        """A blob's bytes as the store itself holds them: a store with a local cache is asked past it
+        (``BlobStore.read_stored``), so ``verify`` checks what every replica would fetch."""
+        return self.blobs.read_stored(key)
 
     def _blob_problem(self, key: str, what: str) -> str | None:
         if not self.blobs.exists(key):

@@ -19,6 +19,7 @@ from google.protobuf.message import DecodeError
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
+from comat_core import tracing
 from comat_core.errors import InvalidRequest, Unauthorized
 from comat_core.planning.service import PlanningService
 from comat_wire.grpc._gen import planner_pb2 as pb
@@ -26,6 +27,8 @@ from service.auth import bearer, is_token
 from service.grpc.errors import abort
 from service.grpc.servicer import PlannerServicer
 from service.grpc.sessions import SessionManager
+from service.readiness import readiness
+from service.request_ids import REQUEST_ID_HEADER, request_id_of
 
 log = logging.getLogger(__name__)
 
@@ -170,6 +173,81 @@ class TokenInterceptor(grpc.aio.ServerInterceptor):
                     response_serializer=handler.response_serializer)
 
 
+class TraceInterceptor(grpc.aio.ServerInterceptor):
+    """Gives every ``comat.v1.Planner`` call an id: the caller's ``x-request-id`` metadata when it is a sane token,
+    else a new one, sent back as initial metadata ``x-request-id`` and carried by every span of the call
+    (``comat.request_id``). With tracing on (``comat-serve --otel``) a unary call is a SERVER span named
+    ``comat.v1.Planner/Plan`` whose parent is the caller's W3C ``traceparent`` metadata, if it sent one; the steps
+    of a stream are traced each as a span of its own, with the stream's request id."""
+
+    async def intercept_service(
+        self, continuation: Callable[[grpc.HandlerCallDetails], Awaitable[grpc.RpcMethodHandler]],
+        details: grpc.HandlerCallDetails,
+    ) -> grpc.RpcMethodHandler:
+        handler = await continuation(details)
+        if handler is None or not details.method.startswith(f"/{SERVICE_NAME}/"):
+            return handler
+        metadata = {str(k): v for k, v in (details.invocation_metadata or ()) if isinstance(v, str)}
+        rid = request_id_of(metadata.get(REQUEST_ID_HEADER))
+        name = details.method.removeprefix("/")
+        echoed = ((REQUEST_ID_HEADER, rid),)
+        if not handler.request_streaming and not handler.response_streaming:
+            inner = handler.unary_unary
+
+            async def unary(request: Any, context: grpc.aio.ServicerContext) -> Any:
+                token = tracing.request_id.set(rid)
+                try:
+                    await context.send_initial_metadata(echoed)
+                    with tracing.span(name, kind="server", parent=tracing.extract(metadata),
+                                      **{"rpc.system": "grpc", "rpc.service": SERVICE_NAME,
+                                         "rpc.method": name.rsplit("/", 1)[-1]}):
+                        return await inner(request, context)
+                finally:
+                    tracing.request_id.reset(token)
+
+            return grpc.unary_unary_rpc_method_handler(unary, request_deserializer=handler.request_deserializer,
+                                                       response_serializer=handler.response_serializer)
+        if handler.request_streaming and handler.response_streaming:
+            streamed = handler.stream_stream
+
+            async def stream(requests: AsyncIterator[Any], context: grpc.aio.ServicerContext) -> AsyncIterator[Any]:
+                tracing.request_id.set(rid)  # in the call's own task, for as long as the call lasts
+                await context.send_initial_metadata(echoed)
+                async for reply in streamed(requests, context):
+                    yield reply
+
+            return grpc.stream_stream_rpc_method_handler(stream, request_deserializer=handler.request_deserializer,
+                                                         response_serializer=handler.response_serializer)
+        return handler
+
+
+class ReadinessHealth(health.aio.HealthServicer):
+    """The standard health service, answering from :func:`service.readiness.readiness` on every ``Check`` of the
+    server (``""``) or of ``comat.v1.Planner``: SERVING while the replica is ready (or degraded), NOT_SERVING while
+    the registry's index is unreachable or the default model cannot load. Once the server shuts down it stays
+    NOT_SERVING. ``Watch`` sees every change a ``Check`` finds."""
+
+    def __init__(self, service: PlanningService, default_model: str | None) -> None:
+        super().__init__()
+        self._service = service
+        self._default_model = default_model
+        self._probe: asyncio.Task[bool] | None = None
+
+    async def _ready(self) -> bool:
+        found = await asyncio.to_thread(readiness, self._service, self._default_model)
+        status = health_pb2.HealthCheckResponse.SERVING if found.ready else health_pb2.HealthCheckResponse.NOT_SERVING
+        for name in ("", SERVICE_NAME):
+            await self.set(name, status)
+        return found.ready
+
+    async def Check(self, request: health_pb2.HealthCheckRequest, context: Any) -> Any:
+        if request.service in ("", SERVICE_NAME):
+            if self._probe is None or self._probe.done():  # concurrent checks share one probe
+                self._probe = asyncio.create_task(self._ready())
+            await asyncio.shield(self._probe)
+        return await super().Check(request, context)
+
+
 async def serve_grpc(
     service: PlanningService,
     host: str,
@@ -179,11 +257,16 @@ async def serve_grpc(
     max_message_bytes: int = 4 * 1024 * 1024,
     max_sessions: int = 1024,
     api_token: str | None = None,
+    default_model: str | None = None,
 ) -> GrpcServer:
     """Build the server (Planner + health + reflection), bind ``host:port`` (0 = any free port) and start it.
-    With ``api_token`` every Planner call needs it (:class:`TokenInterceptor`)."""
+    With ``api_token`` every Planner call needs it (:class:`TokenInterceptor`). Health answers from the
+    replica's readiness (:class:`ReadinessHealth`): the registry, and ``default_model`` when given."""
+    interceptors: list[grpc.aio.ServerInterceptor] = [TraceInterceptor()]
+    if api_token:
+        interceptors.append(TokenInterceptor(api_token))
     server = grpc.aio.server(
-        interceptors=[TokenInterceptor(api_token)] if api_token else None,
+        interceptors=interceptors,
         options=[
             ("grpc.max_receive_message_length", max_message_bytes),
             ("grpc.max_send_message_length", max_message_bytes),
@@ -191,7 +274,7 @@ async def serve_grpc(
     )
     sessions = SessionManager(service, idle_s=session_idle_s, max_sessions=max_sessions)
     add_planner(PlannerServicer(service, sessions), server)
-    health_servicer = health.aio.HealthServicer()
+    health_servicer = ReadinessHealth(service, default_model)
     health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
     reflection.enable_server_reflection(
         (SERVICE_NAME, health_pb2.DESCRIPTOR.services_by_name["Health"].full_name, reflection.SERVICE_NAME), server

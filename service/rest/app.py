@@ -8,7 +8,7 @@ from comat_core.planning.service import PlanningService
 from service.metrics import Metrics, metrics_for
 from service.rest import errors, routes_health, routes_models, routes_plan
 from service.rest.deps import AppOptions
-from service.rest.middleware import RequestGuard
+from service.rest.middleware import RequestGuard, RequestTrace
 
 DESCRIPTION = """Plans the next action of every agent of a multi-agent team with a COMAT model from the registry.
 
@@ -32,4 +32,5 @@ def create_app(service: PlanningService, options: AppOptions | None = None, metr
     app.include_router(routes_models.router)
     app.include_router(routes_health.router)
     app.add_middleware(RequestGuard, metrics=metrics, max_body_bytes=options.max_body_bytes)
+    app.add_middleware(RequestTrace)  # outermost: the request id and span cover the whole request
     return app

@@ -1,4 +1,5 @@
-"""ASGI middleware: refuse oversized bodies before the app parses them, stamp arrival, time every request."""
+"""ASGI middleware: give every request an id (and, with tracing on, a span), refuse oversized bodies before the
+app parses them, stamp arrival, time every request."""
 
 from __future__ import annotations
 
@@ -8,7 +9,52 @@ from typing import Any
 
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from comat_core import tracing
 from service.metrics import Metrics
+from service.request_ids import REQUEST_ID_HEADER, request_id_of
+
+
+class RequestTrace:
+    """Gives every HTTP request an id: the client's ``X-Request-ID`` when it is a sane token, else a new one. The
+    id is echoed in the response's ``X-Request-ID`` and carried by every span of the request
+    (``comat.request_id``). With tracing on (``comat-serve --otel``) the request is a SERVER span named
+    ``METHOD /route`` (``POST /v1/plan``) whose parent is the caller's W3C ``traceparent``, if it sent one."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        headers = {k.decode("latin-1"): v.decode("latin-1") for k, v in scope.get("headers", [])}
+        rid = request_id_of(headers.get(REQUEST_ID_HEADER))
+        token = tracing.request_id.set(rid)
+        status = {"code": 500}
+        echoed = (REQUEST_ID_HEADER.encode(), rid.encode())
+
+        async def send_with_id(message: Message) -> None:
+            if message["type"] == "http.response.start":
+                status["code"] = message["status"]
+                message = {**message, "headers": [*message.get("headers", []), echoed]}
+            await send(message)
+
+        method, path = scope.get("method", ""), scope.get("path", "")
+        try:
+            with tracing.span(f"{method} {path}", kind="server", parent=tracing.extract(headers),
+                              **{"http.request.method": method, "url.path": path}) as opened:
+                try:
+                    await self.app(scope, receive, send_with_id)
+                finally:
+                    route = getattr(scope.get("route"), "path", None)
+                    if opened is not None:
+                        if route:
+                            opened.update_name(f"{method} {route}")
+                        tracing.annotate(opened, **{"http.route": route, "http.response.status_code": status["code"]})
+                        if status["code"] >= 500:
+                            tracing.failed(opened, f"HTTP {status['code']}")
+        finally:
+            tracing.request_id.reset(token)
 
 DRAIN_FACTOR = 16
 

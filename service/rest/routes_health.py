@@ -8,9 +8,9 @@ from typing import Annotated
 from fastapi import APIRouter, Depends
 from fastapi.responses import JSONResponse, PlainTextResponse, Response
 
-from comat_core.errors import ComatError
 from comat_core.planning.service import PlanningService
 from service.metrics import Metrics
+from service.readiness import readiness
 from service.rest.deps import AppOptions, get_metrics, get_options, get_service
 from service.rest.schemas import HealthOut
 
@@ -27,12 +27,12 @@ async def readyz(
     service: Annotated[PlanningService, Depends(get_service)],
     options: Annotated[AppOptions, Depends(get_options)],
 ) -> JSONResponse:
-    """Ready once the default model resolves and loads (loaded once, then cached)."""
-    try:
-        version, _ = await asyncio.to_thread(service.loaded, options.default_model)
-    except ComatError as exc:
-        return JSONResponse({"status": "unavailable", "detail": str(exc)}, status_code=503)
-    return JSONResponse({"status": "ready", "detail": version.ref})
+    """Ready once the default model resolves and loads (loaded once, then cached) and the registry answers:
+    ``ready``; ``degraded`` (still 200) while the blob store is unreachable but the default model is in memory;
+    503 ``unavailable`` while the index is unreachable or the default model cannot load (``service/readiness.py``).
+    ``registry`` names each store, reachable or not."""
+    found = await asyncio.to_thread(readiness, service, options.default_model)
+    return JSONResponse(found.to_json(), status_code=200 if found.ready else 503)
 
 
 @router.get("/metrics", summary="Prometheus metrics (comat_ prefix, seconds)", response_class=PlainTextResponse,

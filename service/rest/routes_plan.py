@@ -26,7 +26,8 @@ ERRORS: dict[int | str, dict[str, Any]] = {
     429: {"model": ErrorOut, "description": "planning queue full: retry later"},
     500: {"model": ErrorOut, "description": "the model answered a non-finite action, predicted return or message "
           "(code non_finite_plan, naming the model version): the plan was withheld"},
-    503: {"model": ErrorOut, "description": "the server is shutting down"},
+    503: {"model": ErrorOut, "description": "the server is shutting down (unavailable), or the registry cannot be "
+          "reached (registry_unavailable): retry"},
     504: {"model": ErrorOut, "description": "deadline passed before the plan was ready"},
 }
 

@@ -220,3 +220,5 @@ class ErrorOut(BaseModel):
 class HealthOut(BaseModel):
     status: str
     detail: str | None = None
+    registry: dict[str, str] | None = Field(
+        None, description="/readyz: each registry store (index, blobs), 'reachable' or 'unreachable: <why>'")
