@@ -8,9 +8,11 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import os
+import threading
 from collections.abc import Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -45,24 +47,56 @@ __all__ = [
     "validate_manifest",
 ]
 
+log = logging.getLogger(__name__)
+
 
 @dataclass
 class LoadedModel:
-    """A model ready to plan with: eval mode, on its device, with the tokenizer and env spec it was trained on."""
+    """A model ready to plan with: eval mode, on its device, with the tokenizer and env spec it was trained on.
+
+    ``config`` is the network's: its ``obs_dim`` counts the observation *tokens*, fewer than an observation's
+    values when the tokenizer drops constant columns; :attr:`obs_dim` is the length of the observations that
+    requests carry.
+    """
 
     model: COMAT
     tokenizer: Tokenizer
     env_spec: EnvSpec
     manifest: dict[str, Any]
+    off_constant: int = field(default=0, compare=False)
+    """Agent observations planned so far whose dropped (constant) columns held other values than the constants:
+    planned as if they held them, the model having never seen those columns vary (:meth:`note_off_constant`)."""
+    _lock: threading.Lock = field(default_factory=threading.Lock, init=False, repr=False, compare=False)
 
     @property
     def config(self) -> ModelConfig:
         return self.model.config
 
     @property
+    def obs_dim(self) -> int:
+        """Length of an observation vector in a request (the model may tokenize fewer of its columns)."""
+        return self.tokenizer.obs_dim
+
+    @property
     def shape(self) -> ModelShape:
         """The shapes a client builds its requests with."""
-        return ModelShape.from_config(self.config.to_dict(), self.env_spec.to_dict())
+        return ModelShape.from_config({**self.config.to_dict(), "obs_dim": self.obs_dim}, self.env_spec.to_dict())
+
+    def note_off_constant(self, n: int) -> None:
+        """Count ``n`` agent observations whose dropped columns differed from their constants; the first time, log
+        a warning naming the columns (they are ignored, not rejected)."""
+        if n <= 0:
+            return
+        with self._lock:
+            first = self.off_constant == 0
+            self.off_constant += n
+        if first:
+            cols = self.tokenizer.dropped_columns
+            log.warning(
+                "%s: an observation differs from the training data's constant in dropped column(s) %s%s; the model "
+                "never saw those columns vary and plans as if they held the constants (counted in off_constant)",
+                self.env_spec.name, cols[:8].tolist(), "..." if len(cols) > 8 else "",
+            )
 
 
 def write_atomic(path: Path, data: bytes) -> None:
@@ -136,6 +170,25 @@ def check_finite(tensors: Iterable[tuple[str, torch.Tensor]]) -> None:
             )
 
 
+def _tokenizer(manifest: dict[str, Any]) -> Tokenizer:
+    try:
+        return Tokenizer.from_dict(manifest["tokenizer"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ArtifactError(f"invalid tokenizer ({exc})") from exc
+
+
+def _check_tokenizer(tok: Tokenizer, config: ModelConfig) -> None:
+    """The tokenizer makes the tokens the model reads: every agent, and the model's tokens per step (the kept
+    observation columns, the action, reward and value)."""
+    if tok.edges.shape[:2] != (config.n_agents, config.transition_dim):
+        kept = f" ({tok.n_obs_tokens} of {tok.obs_dim} observation columns kept)" if tok.drops else ""
+        raise ArtifactError(f"the tokenizer has {list(tok.edges.shape[:2])} (agents, columns){kept}, the model "
+                            f"{[config.n_agents, config.transition_dim]}")
+    if tok.act_dim != config.act_dim or tok.n_actions != (config.n_actions or 0):
+        raise ArtifactError(f"the tokenizer's actions (act_dim {tok.act_dim}, n_actions {tok.n_actions}) are not the "
+                            f"model's (act_dim {config.act_dim}, n_actions {config.n_actions or 0})")
+
+
 def check_artifact(manifest: dict[str, Any], weights_path: str | os.PathLike[str]) -> None:
     """Check that an artifact can load: raise :class:`ArtifactError` naming why.
 
@@ -148,11 +201,13 @@ def check_artifact(manifest: dict[str, Any], weights_path: str | os.PathLike[str
     validate_manifest(manifest)
     config = ModelConfig.from_dict(manifest["model_config"])
     spec = EnvSpec.from_dict(manifest["env_spec"])
+    tok = _tokenizer(manifest)
     wrong = [f"{key} {mine} (env_spec) vs {theirs} (model_config)" for key, mine, theirs in (
-        ("n_agents", spec.n_agents, config.n_agents), ("obs_dim", spec.obs_dim, config.obs_dim),
-        ("act_dim", spec.act_dim, config.act_dim), ("n_actions", spec.n_actions if spec.discrete else 0,
-                                                    config.n_actions or 0),
+        ("n_agents", spec.n_agents, config.n_agents), ("act_dim", spec.act_dim, config.act_dim),
+        ("n_actions", spec.n_actions if spec.discrete else 0, config.n_actions or 0),
     ) if mine != theirs]
+    if spec.obs_dim != tok.obs_dim:
+        wrong.append(f"obs_dim {spec.obs_dim} (env_spec) vs {tok.obs_dim} (tokenizer)")
     if wrong:
         raise ArtifactError(f"the env spec disagrees with the model: {'; '.join(wrong)}")
     with torch.device("meta"):  # validate_manifest bounded the parameter count: this shape-only build is cheap
@@ -170,13 +225,7 @@ def check_artifact(manifest: dict[str, Any], weights_path: str | os.PathLike[str
         + shapes[:3] + ([f"dtypes {dtypes} (expected floats)"] if dtypes else [])
     if problems:
         raise ArtifactError(f"the weights do not fit the model_config: {'; '.join(problems)}")
-    try:
-        tok = Tokenizer.from_dict(manifest["tokenizer"])
-    except (KeyError, TypeError, ValueError) as exc:
-        raise ArtifactError(f"invalid tokenizer ({exc})") from exc
-    if tok.edges.shape[:2] != (config.n_agents, config.transition_dim):
-        raise ArtifactError(f"the tokenizer has {list(tok.edges.shape[:2])} (agents, columns), the model "
-                            f"{[config.n_agents, config.transition_dim]}")
+    _check_tokenizer(tok, config)
     try:
         with safetensors.safe_open(str(weights_path), framework="pt") as f:
             check_finite((k, f.get_tensor(k)) for k in f.keys())  # noqa: SIM118
@@ -205,13 +254,13 @@ def load_model_from_bytes(manifest: dict[str, Any], weights: bytes, device: str 
         model.load_state_dict(state, strict=True)
     except RuntimeError as exc:
         raise ArtifactError(f"weights do not fit the manifest's model_config ({exc})") from exc
+    tokenizer = _tokenizer(manifest)
+    _check_tokenizer(tokenizer, config)
+    env_spec = EnvSpec.from_dict(manifest["env_spec"])
+    if env_spec.obs_dim != tokenizer.obs_dim:
+        raise ArtifactError(f"the env spec's obs_dim {env_spec.obs_dim} is not the tokenizer's {tokenizer.obs_dim}")
     model.to(device).eval()
-    return LoadedModel(
-        model=model,
-        tokenizer=Tokenizer.from_dict(manifest["tokenizer"]),
-        env_spec=EnvSpec.from_dict(manifest["env_spec"]),
-        manifest=manifest,
-    )
+    return LoadedModel(model=model, tokenizer=tokenizer, env_spec=env_spec, manifest=manifest)
 
 
 def load_artifact(path: str | os.PathLike[str], device: str = "cpu") -> LoadedModel:

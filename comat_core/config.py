@@ -243,6 +243,10 @@ class TrainConfig(_DictMixin):
     short_history: float = 0.0
     """Fraction of training windows whose oldest 1..T_p history steps are masked out as well, as at an episode
     start (where every plan begins, yet only T_p of an episode's windows are)."""
+    keep_constant_columns: bool = False
+    """Tokenize every observation column. By default a column that holds one value over the whole dataset for
+    every agent (each agent its own value) is left out of the tokens: the model reads and predicts only the
+    others, and the artifact's tokenizer records the constants that decoding restores (``docs/datasets.md``)."""
 
     def _check_sampling(self) -> None:
         _check_fraction("ema_decay", self.ema_decay, closed=False)

@@ -9,7 +9,10 @@ import torch
 
 from comat_core.artifact import LoadedModel
 from comat_core.config import EnvSpec, ModelConfig
+from comat_core.data.dataset import MultiAgentDataset
+from comat_core.envs.base import MultiAgentEnv, Step
 from comat_core.episode import AgentState
+from comat_core.errors import ComatError
 from comat_core.model import COMAT
 from comat_core.tokenizer import Tokenizer
 
@@ -94,3 +97,80 @@ def plan_results(plans: list[Any]) -> tuple[np.ndarray, np.ndarray]:
     """Every planned agent's action (as float rows) and predicted return, requests and agents in order."""
     acts = np.array([np.atleast_1d(a.action) for p in plans for a in p.agents], dtype=np.float64)
     return acts, np.array([a.predicted_return for p in plans for a in p.agents])
+
+
+class Rendezvous(MultiAgentEnv):
+    """The smallest winnable SMAX-like battle: ``n_agents`` units on a line of ``cells`` cells must all stand on
+    the target cell at once within ``episode_limit`` steps (reward 1, a won battle; nothing else pays).
+
+    Actions: 0 left, 1 stay, 2 right (a move off the line is illegal: legal-action masks as on SMAX). Each agent
+    observes its position, the target's and the next agent's (scaled to [0, 1]), then columns that never vary,
+    as SMAX's unit-type one-hots and padding do: a unit-type one-hot (every agent a "marine"), a one-hot of the
+    agent's index (constant per agent, different between agents) and two padding zeros.
+    """
+
+    OBS_VARYING = 3
+    """The observation columns that vary: own, target and next agent's positions; the other 6 are constant."""
+
+    def __init__(self, n_agents: int = 2, cells: int = 5, episode_limit: int = 8) -> None:
+        self.cells, self.episode_limit = cells, episode_limit
+        self.spec = EnvSpec(name="rendezvous", n_agents=n_agents, obs_dim=self.OBS_VARYING + 2 + n_agents + 2,
+                            act_dim=1, action_kind="discrete", n_actions=3)
+        self.pos = np.zeros(n_agents, np.int64)
+        self.target = 0
+        self.t = 0
+
+    def _obs(self) -> np.ndarray:
+        n, scale = self.spec.n_agents, self.cells - 1
+        out = np.zeros((n, self.spec.obs_dim), np.float32)
+        out[:, 0] = self.pos / scale
+        out[:, 1] = self.target / scale
+        out[:, 2] = np.roll(self.pos, -1) / scale
+        out[:, 3] = 1.0  # unit type: marine (the second type column stays 0)
+        out[np.arange(n), 5 + np.arange(n)] = 1.0  # the agent's index
+        return out
+
+    def reset(self, seed: int | None = None) -> np.ndarray:
+        rng = np.random.default_rng(seed)
+        self.target = int(rng.integers(self.cells))
+        self.pos = rng.integers(self.cells, size=self.spec.n_agents)
+        while np.all(self.pos == self.target):
+            self.pos = rng.integers(self.cells, size=self.spec.n_agents)
+        self.t = 0
+        return self._obs()
+
+    def legal_actions(self) -> np.ndarray:
+        legal = np.ones((self.spec.n_agents, 3), dtype=bool)
+        legal[self.pos == 0, 0] = False
+        legal[self.pos == self.cells - 1, 2] = False
+        return legal
+
+    def step(self, actions: Any) -> Step:
+        arr = self.check_actions(actions)
+        if not self.legal_actions()[np.arange(self.spec.n_agents), arr].all():
+            raise ComatError(f"rendezvous: illegal action(s) {arr.tolist()} at positions {self.pos.tolist()}")
+        self.pos = self.pos + arr - 1
+        self.t += 1
+        won = bool(np.all(self.pos == self.target))
+        return Step(self._obs(), 1.0 if won else 0.0, won, not won and self.t >= self.episode_limit, {"won": won})
+
+    def scripted(self, rng: np.random.Generator, noise: float) -> np.ndarray:
+        """Every agent steps towards the target (stays on it), or with probability ``noise`` takes a uniformly
+        random legal action."""
+        actions = np.sign(self.target - self.pos) + 1
+        legal = self.legal_actions()
+        for i in range(self.spec.n_agents):
+            if rng.random() < noise:
+                actions[i] = rng.choice(np.flatnonzero(legal[i]))
+        return actions.astype(np.int64)
+
+
+def rendezvous_dataset(episodes: int, noise: float = 0.3, seed: int = 0) -> MultiAgentDataset:
+    """Battles of :class:`Rendezvous` played by its scripted policy with ``noise``, through the dataset builder's
+    own episode loop and assembly."""
+    from comat_core.data.build import assemble, run_episode
+
+    env = Rendezvous()
+    played = [run_episode(env, lambda e, rng: env.scripted(rng, noise), seed * 1_000_003 + i,
+                          np.random.default_rng([seed, i])) for i in range(episodes)]
+    return assemble(env.spec, "good", played, seed, {f"scripted(noise={noise})": episodes}, 0.0)

@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 from comat_core.data.synthetic import make_coupled_dataset
-from comat_core.tokenizer import Tokenizer, dataset_columns
+from comat_core.tokenizer import Tokenizer, constant_obs_columns, dataset_columns
 
 
 @st.composite
@@ -131,3 +131,35 @@ def test_shape_errors_quote_the_shape() -> None:
     data["format"] = "pickle"
     with pytest.raises(ValueError, match="unknown format"):
         Tokenizer.from_dict(data)
+
+
+@st.composite
+def data_with_constant_columns(draw: st.DrawFn) -> tuple[np.ndarray, int, int, int]:
+    """Columns (N, A, obs_dim + act_dim + 2), some of whose observation columns hold one value per agent."""
+    values, obs_dim, act_dim, n_bins = draw(column_data())
+    mask = np.array(draw(st.lists(st.booleans(), min_size=obs_dim, max_size=obs_dim)))
+    per_agent = draw(hnp.arrays(np.float64, (values.shape[1], obs_dim),
+                                elements=st.floats(-1e3, 1e3, allow_nan=False, width=32)))
+    cols = np.flatnonzero(mask)
+    values[:, :, cols] = per_agent[:, cols]
+    return values, obs_dim, act_dim, n_bins
+
+
+@given(data_with_constant_columns())
+def test_dropped_constant_columns_round_trip_exactly(data: tuple[np.ndarray, int, int, int]) -> None:
+    values, obs_dim, act_dim, n_bins = data
+    constant = constant_obs_columns(values[..., :obs_dim])
+    tok = Tokenizer.fit(values, obs_dim, act_dim, n_bins, drop=True)
+    again = Tokenizer.from_dict(json.loads(json.dumps(tok.to_dict())))
+    kept = np.flatnonzero(~constant) if (~constant).any() else np.zeros(1, np.int64)
+    np.testing.assert_array_equal(again.kept_columns, kept)
+    tokens = again.encode(values)
+    assert tokens.shape == (*values.shape[:2], len(kept) + act_dim + 2) and tokens.max() < n_bins
+    decoded = again.decode(tokens)
+    assert decoded.shape == values.shape
+    dropped = np.setdiff1d(np.arange(obs_dim), kept)
+    np.testing.assert_array_equal(decoded[..., dropped], values[..., dropped])  # exactly
+    plain = Tokenizer.fit(values, obs_dim, act_dim, n_bins)  # the kept columns as without dropping
+    rest = np.concatenate([kept, np.arange(obs_dim, values.shape[2])])
+    np.testing.assert_array_equal(tokens, plain.encode(values)[..., rest])
+    np.testing.assert_array_equal(decoded[..., rest], plain.decode(plain.encode(values))[..., rest])

@@ -47,6 +47,10 @@ TASKS: dict[str, TaskInfo] = {
     "4-ant": TaskInfo("4-ant", "mamujoco", MUJOCO_QUALITIES, _mamujoco("4-ant", "Ant", "4x2")),
     "5m_vs_6m": TaskInfo("5m_vs_6m", "smax", SMAX_QUALITIES, _smax("5m_vs_6m")),
     "3s5z_vs_3s6z": TaskInfo("3s5z_vs_3s6z", "smax", SMAX_QUALITIES, _smax("3s5z_vs_3s6z")),
+    # SMAX maps without a shipped team: their levels are SMAX's scripted heuristic with random legal actions
+    "3m": TaskInfo("3m", "smax", SMAX_QUALITIES, _smax("3m")),
+    "8m": TaskInfo("8m", "smax", SMAX_QUALITIES, _smax("8m")),
+    "2s3z": TaskInfo("2s3z", "smax", SMAX_QUALITIES, _smax("2s3z")),
 }
 
 

@@ -470,8 +470,8 @@ class Planner:
         steps = tokens.cpu().numpy().reshape(-1, cfg.transition_dim)
         values = tok.decode(np.broadcast_to(steps[:, None], (steps.shape[0], cfg.n_agents, cfg.transition_dim)))[
             :, agent
-        ]
-        o, a = cfg.obs_dim, cfg.obs_dim + cfg.act_dim
+        ]  # full observations: the columns the tokenizer dropped come back as their constants
+        o, a = tok.obs_dim, tok.obs_dim + cfg.act_dim
         return {
             "observations": values[:, :o].tolist(),
             "actions": values[:, o:a].tolist(),

@@ -83,7 +83,7 @@ def validate_agents(loaded: LoadedModel, agents: Sequence[AgentState]) -> Checke
     Returns the agents with their arrays converted to the right dtypes, as :class:`CheckedAgents` (agents already
     checked against this model come back as they are).
     """
-    cfg, spec = loaded.config, loaded.env_spec
+    cfg, spec, obs_dim = loaded.config, loaded.env_spec, loaded.obs_dim  # obs_dim: a full observation's length
     if isinstance(agents, CheckedAgents) and agents.config is cfg:
         return agents
     if len(agents) != cfg.n_agents:
@@ -91,13 +91,16 @@ def validate_agents(loaded: LoadedModel, agents: Sequence[AgentState]) -> Checke
     out = []
     for i, st in enumerate(agents):
         f = f"agents[{i}]"
-        obs = _array(st.observation, f"{f}.observation", (cfg.obs_dim,))
+        obs = _array(st.observation, f"{f}.observation", (obs_dim,))
         h = _steps(st.history_observations)
         if not 0 <= h <= cfg.context_len:
             raise InvalidRequest(
                 f"{f}.history: at most {cfg.context_len} steps (the model's context_len), got {h}", f"{f}.history"
             )
-        hobs = _array(st.history_observations, f"{f}.history.observations", (h, cfg.obs_dim))
+        if h == 0 and np.size(st.history_observations) == 0:  # no rows: their width says nothing
+            hobs = np.zeros((0, obs_dim), np.float32)
+        else:
+            hobs = _array(st.history_observations, f"{f}.history.observations", (h, obs_dim))
         hrew = _array(st.history_rewards, f"{f}.history.rewards", (h,))
         if spec.discrete:
             hact = _array(st.history_actions, f"{f}.history.actions", (h,), np.float64)
@@ -130,8 +133,10 @@ def encode_rows(loaded: LoadedModel, requests: Sequence[Sequence[AgentState]], h
         )
     if not requests:
         raise InvalidRequest("requests: nothing to plan", "requests")
-    tp, c, a = cfg.context_len, cfg.transition_dim, cfg.n_agents
-    cols = np.zeros((len(requests), tp + 1, a, c))  # (R, T_p+1, A, C): history steps, then the current step
+    tok = loaded.tokenizer
+    tp, c, a = cfg.context_len, cfg.transition_dim, cfg.n_agents  # c: tokens per step
+    # (R, T_p+1, A, full columns): history steps, then the current step; the tokenizer drops constant columns
+    cols = np.zeros((len(requests), tp + 1, a, tok.transition_dim))
     valid = np.zeros((len(requests), a, cfg.window_steps), bool)
     legal = np.ones((len(requests), a, cfg.vocab_size), bool) if loaded.env_spec.discrete else None
     for r, agents in enumerate(requests):
@@ -141,13 +146,15 @@ def encode_rows(loaded: LoadedModel, requests: Sequence[Sequence[AgentState]], h
             cols[r, tp - h : tp, i] = np.concatenate(
                 [st.history_observations, acts, st.history_rewards[:, None], np.zeros((h, 1))], axis=1
             )
-            cols[r, tp, i, : cfg.obs_dim] = st.observation
+            cols[r, tp, i, : tok.obs_dim] = st.observation
             valid[r, i, tp - h :] = True
             if legal is not None:
                 legal[r, i, cfg.n_actions :] = False
                 if st.legal is not None:
                     legal[r, i, : cfg.n_actions] = st.legal
-    tokens = loaded.tokenizer.encode(cols)  # (R, T_p+1, A, C)
+    if tok.drops:
+        loaded.note_off_constant(int(tok.off_constant(cols[:, tp, :, : tok.obs_dim]).sum()))
+    tokens = tok.encode(cols)  # (R, T_p+1, A, C)
     hist = tokens[:, :tp].transpose(0, 2, 1, 3).reshape(len(requests) * a, tp * c)
     current = tokens[:, tp, :, : cfg.obs_dim].reshape(len(requests) * a, cfg.obs_dim)
     prefix = np.concatenate([hist, current], axis=1)

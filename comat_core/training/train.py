@@ -29,7 +29,7 @@ from comat_core.config import ModelConfig, TrainConfig
 from comat_core.data.dataset import MultiAgentDataset
 from comat_core.hardware import resolve_precision
 from comat_core.model import COMAT
-from comat_core.tokenizer import Tokenizer, dataset_columns
+from comat_core.tokenizer import Tokenizer, constant_obs_columns, dataset_columns
 from comat_core.training.checkpoint import load_checkpoint, save_checkpoint
 from comat_core.training.windows import WindowSampler, column_weights, history_drops, window_starts
 
@@ -39,6 +39,8 @@ LogFn = Callable[[dict[str, Any]], None]
 @dataclass
 class Prepared:
     tokenizer: Tokenizer
+    config: ModelConfig
+    """The model's config: its ``obs_dim`` is the tokenizer's observation tokens (constant columns dropped)."""
     train: WindowSampler
     val: WindowSampler | None
     val_episodes: list[int] = field(default_factory=list)
@@ -60,8 +62,11 @@ def prepare(dataset: MultiAgentDataset, config: ModelConfig, train: TrainConfig)
     starts, ends = dataset.episode_bounds()
     train_ep, val_ep = split_episodes(len(starts), train.val_fraction, train.seed)
     rows = np.concatenate([np.arange(starts[e], ends[e]) for e in train_ep])
-    tokenizer = Tokenizer.fit(columns[rows], config.obs_dim, config.act_dim, config.n_bins, config.n_actions)
+    # columns constant over the whole dataset (validation episodes included) drop out losslessly
+    drop = False if train.keep_constant_columns else constant_obs_columns(dataset.observations)
+    tokenizer = Tokenizer.fit(columns[rows], config.obs_dim, config.act_dim, config.n_bins, config.n_actions, drop)
     tokens = tokenizer.encode(columns)
+    config = config.replace(obs_dim=tokenizer.n_obs_tokens)
 
     def sampler(episodes: np.ndarray) -> WindowSampler | None:
         t_s, ep = window_starts(starts[episodes], ends[episodes], config.horizon)
@@ -70,7 +75,7 @@ def prepare(dataset: MultiAgentDataset, config: ModelConfig, train: TrainConfig)
     train_sampler = sampler(train_ep)
     if train_sampler is None:
         raise ValueError(f"no training windows: every episode is shorter than horizon + 1 = {config.horizon + 1} steps")
-    return Prepared(tokenizer, train_sampler, sampler(val_ep), [int(e) for e in val_ep])
+    return Prepared(tokenizer, config, train_sampler, sampler(val_ep), [int(e) for e in val_ep])
 
 
 @functools.lru_cache(maxsize=2)
@@ -210,6 +215,7 @@ def train(
     env = Distributed(train_config.device)
     torch.manual_seed(train_config.seed + env.rank)
     data = prepare(dataset, model_config, train_config)
+    model_config = data.config  # the tokens' shape: fewer observation tokens where columns are constant
     model = COMAT(model_config).to(env.device)
     optimizer = make_optimizer(model, train_config)
     ema = copy.deepcopy(model).requires_grad_(False) if train_config.ema_decay > 0 else None
