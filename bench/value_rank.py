@@ -180,7 +180,8 @@ def history_tokens(loaded: LoadedModel, states: list[AgentState], actions: np.nd
     (reward and value columns 0: only their predictions are read), (K, A, L) and (K, S)."""
     cfg = loaded.config
     k = actions.shape[0]
-    a, c, tp = cfg.n_agents, cfg.transition_dim, cfg.context_len
+    obs_dim = loaded.obs_dim  # full observations: the tokenizer drops the constant columns itself
+    a, c, tp = cfg.n_agents, obs_dim + cfg.act_dim + 2, cfg.context_len
     cols = np.zeros((k, cfg.window_steps, a, c))
     valid = np.ones((k, cfg.window_steps), bool)
     for i, st in enumerate(states):
@@ -190,8 +191,8 @@ def history_tokens(loaded: LoadedModel, states: list[AgentState], actions: np.nd
                                np.asarray(st.history_rewards).reshape(h, 1), np.zeros((h, 1))], axis=1)
         cols[:, tp - h: tp, i] = hist
         valid[:, : tp - h] = False
-        cols[:, tp:, i, : cfg.obs_dim] = st.observation
-        cols[:, tp:, i, cfg.obs_dim: cfg.obs_dim + cfg.act_dim] = actions[:, None, i]
+        cols[:, tp:, i, :obs_dim] = st.observation
+        cols[:, tp:, i, obs_dim: obs_dim + cfg.act_dim] = actions[:, None, i]
     tok = loaded.tokenizer.encode(cols)
     tok = np.where(valid[:, :, None, None], tok, 0)
     tokens = torch.as_tensor(tok.transpose(0, 2, 1, 3).reshape(k, a, -1), dtype=torch.long)
@@ -337,17 +338,20 @@ def plot(result: dict[str, Any], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.5))
+    panels = [k for k in ("held_out", "candidates") if k in result]
+    fig, axes = plt.subplots(1, len(panels), figsize=(5.5 * len(panels), 4.5), squeeze=False)
+    ax = dict(zip(panels, axes[0], strict=True))
     if "held_out" in result:
         h = result["held_out"]
-        axes[0].scatter(h["true"], h["predicted"], s=3, alpha=0.4)
-        axes[0].set(xlabel="true value (trained target)", ylabel="predicted value",
+        ax["held_out"].scatter(h["true"], h["predicted"], s=3, alpha=0.4)
+        ax["held_out"].set(xlabel="true value (trained target)", ylabel="predicted value",
                     title=f"held-out windows: Spearman {h['spearman_trained_target']:.2f}")
     if "candidates" in result:
         for s in result["candidates"]["per_state"]:
             r, sc = np.asarray(s["returns"]), np.asarray(s["scores"])
-            axes[1].plot((r - r.mean()) / (r.std() + 1e-9), (sc - sc.mean()) / (sc.std() + 1e-9), ".", alpha=0.6)
-        axes[1].set(xlabel="return the candidate leads to (standardized per state)",
+            z_r, z_s = (r - r.mean()) / (r.std() + 1e-9), (sc - sc.mean()) / (sc.std() + 1e-9)
+            ax["candidates"].plot(z_r, z_s, ".", alpha=0.6)
+        ax["candidates"].set(xlabel="return the candidate leads to (standardized per state)",
                     ylabel="search score (standardized per state)",
                     title=f"candidates: mean Spearman {result['candidates']['spearman_mean']:.2f}")
     fig.suptitle(result["model"])

@@ -152,7 +152,9 @@ class ModelShape:
     def from_config(cls, model_config: Mapping[str, Any], env_spec: Mapping[str, Any]) -> ModelShape:
         """The shape of a model from its manifest's ``model_config`` and ``env_spec``."""
         return cls(
-            n_agents=int(model_config["n_agents"]), obs_dim=int(model_config["obs_dim"]),
+            n_agents=int(model_config["n_agents"]),
+            # an observation's length: the network's obs_dim counts tokens, fewer where constant columns are dropped
+            obs_dim=int(env_spec.get("obs_dim", model_config["obs_dim"])),
             act_dim=int(model_config["act_dim"]), n_actions=int(model_config.get("n_actions") or 0),
             discrete=env_spec.get("action_kind") == "discrete", context_len=int(model_config["context_len"]),
             horizon=int(model_config["horizon"]), message_shape=message_shape(dict(model_config)),

@@ -16,7 +16,7 @@ def add_parser(subparsers: Any) -> None:
     sub = data.add_subparsers(dest="data_command", metavar="ACTION", required=True)
 
     build = sub.add_parser("build", help="rebuild a dataset deterministically from a shipped behaviour policy")
-    build.add_argument("env", metavar="ENV", help="2-halfcheetah, 4-ant, 5m_vs_6m or 3s5z_vs_3s6z")
+    build.add_argument("env", metavar="ENV", help="2-halfcheetah, 4-ant, 5m_vs_6m, 3s5z_vs_3s6z, 3m, 8m or 2s3z")
     build.add_argument(
         "quality",
         metavar="QUALITY",

@@ -55,6 +55,14 @@ def _add_dataclass_flags(
         kind = type(default)
         choices = get_args(hints[f.name]) if get_origin(hints[f.name]) is Literal else None
         names = [f"--{f.name.replace('_', '-')}"] + ([FLAG_ALIASES[f.name]] if f.name in FLAG_ALIASES else [])
+        if kind is bool:  # a switch: --flag sets True, --no-flag sets False (type=bool would read "False" as True)
+            group.add_argument(
+                *names,
+                action=argparse.BooleanOptionalAction,
+                default=argparse.SUPPRESS,
+                help=f"{helps.get(f.name, f.name.replace('_', ' '))} (default: {default})",
+            )
+            continue
         group.add_argument(
             *names,
             type=kind,

@@ -269,7 +269,7 @@ def _shape_empty_histories(agents: Sequence[AgentState], loaded: LoadedModel) ->
             acts = np.zeros((0,), np.int64) if loaded.env_spec.discrete else np.zeros((0, cfg.act_dim), np.float32)
             st = AgentState(
                 st.observation,
-                np.zeros((0, cfg.obs_dim), np.float32),
+                np.zeros((0, loaded.obs_dim), np.float32),
                 acts,
                 np.zeros((0,), np.float32) if _is_empty(st.history_rewards) else st.history_rewards,
                 st.legal,

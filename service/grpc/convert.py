@@ -45,7 +45,7 @@ def agent_state(msg: pb.AgentInput, index: int | str, loaded: LoadedModel) -> Ag
     f = index if isinstance(index, str) else f"agents[{index}]"
     cfg, hist = loaded.config, msg.history
     h = len(hist.rewards)
-    hobs = _rows(hist.observations, h, cfg.obs_dim, f"{f}.history.observations")
+    hobs = _rows(hist.observations, h, loaded.obs_dim, f"{f}.history.observations")
     if len(hist.actions) and len(hist.discrete_actions):
         raise InvalidRequest(f"{f}.history: set actions or discrete_actions, not both", f"{f}.history")
     acts: np.ndarray
