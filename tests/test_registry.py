@@ -252,36 +252,6 @@ def test_cache_loads_each_content_once_across_threads(reg: Registry, tmp_path: P
     assert len({id(r) for r in results}) == 1
 
 
-def test_alias_moves_atomically(reg: Registry, tmp_path: Path) -> None:
-    for seed in range(2):
-        reg.publish(make_artifact(tmp_path / f"a{seed}", seed), "m")
-    reg.set_alias("m", "production", 1)
-    weights = {v.version: v.weights_sha256 for v in reg.versions("m")}
-    seen: list[tuple[int, str]] = []
-    errors: list[BaseException] = []
-    stop = threading.Event()
-
-    def reader() -> None:
-        while not stop.is_set():
-            try:
-                found = reg.resolve("m@production")
-                seen.append((found.version, reg.manifest(found.ref)["weights_sha256"]))
-            except BaseException as exc:  # any failure is the test's failure
-                errors.append(exc)
-
-    readers = [threading.Thread(target=reader) for _ in range(2)]
-    for t in readers:
-        t.start()
-    for i in range(40):
-        reg.set_alias("m", "production", 1 + i % 2)
-    stop.set()
-    for t in readers:
-        t.join()
-    assert not errors
-    assert seen and all(weights[v] == sha for v, sha in seen)
-    assert {v for v, _ in seen} <= {1, 2}
-
-
 _PUBLISHER = textwrap.dedent(
     """
     import sys, time

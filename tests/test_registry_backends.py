@@ -5,11 +5,9 @@ URLs and their redaction, unreachable stores, and the schema migrations."""
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import json
 import os
-import socket
 import subprocess
 import sys
 import textwrap
@@ -19,7 +17,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from backends import Backend, PostgresServer, S3Server, free_port
+from backends import Backend, Gate, PostgresServer, S3Server, free_port
 from test_registry import fake_loader, make_artifact
 
 from comat_core.errors import ArtifactError, InvalidRequest, ModelNotFound, RegistryError, RegistryUnavailable
@@ -427,67 +425,16 @@ def test_a_missing_bucket_is_named(s3_env: S3Server, tmp_path: Path) -> None:
         open_registry(tmp_path, blobs="s3://no-such-bucket/prefix")
 
 
-class Proxy:
-    """A TCP forwarder from a free port to ``target``; ``stop()`` closes it and every connection through it, as
-    a database that goes away does."""
-
-    def __init__(self, target: tuple[str, int]) -> None:
-        self.target = target
-        self.server = socket.create_server(("127.0.0.1", 0))
-        self.port = int(self.server.getsockname()[1])
-        self.sockets: list[socket.socket] = []
-        self.stopped = threading.Event()
-        self.thread = threading.Thread(target=self._accept, daemon=True)
-        self.thread.start()
-
-    def _accept(self) -> None:
-        while True:
-            try:
-                client, _ = self.server.accept()
-            except OSError:
-                return
-            if self.stopped.is_set():
-                client.close()
-                return
-            upstream = socket.create_connection(self.target)
-            self.sockets += [client, upstream]
-            for src, dst in ((client, upstream), (upstream, client)):
-                threading.Thread(target=self._pipe, args=(src, dst), daemon=True).start()
-
-    @staticmethod
-    def _pipe(src: socket.socket, dst: socket.socket) -> None:
-        try:
-            while data := src.recv(65536):
-                dst.sendall(data)
-        except OSError:
-            pass
-        finally:
-            for s in (src, dst):
-                with contextlib.suppress(OSError):
-                    s.shutdown(socket.SHUT_RDWR)
-
-    def stop(self) -> None:
-        self.stopped.set()
-        with contextlib.suppress(OSError):
-            self.server.shutdown(socket.SHUT_RDWR)  # wakes the accepting thread
-        self.server.close()
-        self.thread.join(timeout=5)
-        for s in self.sockets:
-            with contextlib.suppress(OSError):
-                s.shutdown(socket.SHUT_RDWR)
-            s.close()
-
-
 @pytest.fixture
-def proxy(postgres_server: PostgresServer) -> Iterator[Proxy]:
-    p = Proxy(("127.0.0.1", postgres_server.port))
+def proxy(postgres_server: PostgresServer) -> Iterator[Gate]:
+    p = Gate(("127.0.0.1", postgres_server.port))
     try:
         yield p
     finally:
         p.stop()
 
 
-def test_an_index_that_goes_away_is_registry_unavailable(postgres_server: PostgresServer, proxy: Proxy) -> None:
+def test_an_index_that_goes_away_is_registry_unavailable(postgres_server: PostgresServer, proxy: Gate) -> None:
     from comat_core.registry.postgres_index import PostgresIndex
 
     url = postgres_server.create_database().replace(f":{postgres_server.port}/", f":{proxy.port}/")

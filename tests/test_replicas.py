@@ -13,8 +13,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import socket
-import threading
 import time
 import uuid
 from collections.abc import Callable, Iterator
@@ -25,7 +23,7 @@ from typing import Any
 import grpc
 import httpx
 import pytest
-from backends import PostgresServer, S3Server
+from backends import Gate, PostgresServer, S3Server
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from servers import agents_json, comat_serve, make_agents, publish_tiny, tiny_artifact
 
@@ -37,74 +35,6 @@ ADMIN = "admin-" + uuid.uuid4().hex[:8]
 FAST = {"beam_width": 2, "horizon": 1}
 HEAL_S = 60.0
 """How long a poll loop waits for a replica to heal (it takes one request once the store answers)."""
-
-
-class Gate:
-    """A TCP forwarder on a fixed free port of 127.0.0.1 to ``target``. ``shut()`` cuts every connection through it
-    and refuses new ones (accepted and closed at once, as a server that went away); ``open()`` lets them through
-    again on the same port."""
-
-    def __init__(self, target: tuple[str, int]) -> None:
-        self.target = target
-        self.server = socket.create_server(("127.0.0.1", 0))
-        self.port = int(self.server.getsockname()[1])
-        self.lock = threading.Lock()
-        self.up = True
-        self.sockets: list[socket.socket] = []
-        self.thread = threading.Thread(target=self._accept, daemon=True)
-        self.thread.start()
-
-    def _accept(self) -> None:
-        while True:
-            try:
-                client, _ = self.server.accept()
-            except OSError:
-                return
-            with self.lock:
-                if not self.up:
-                    client.close()
-                    continue
-                try:
-                    upstream = socket.create_connection(self.target, timeout=5)
-                except OSError:
-                    client.close()
-                    continue
-                upstream.settimeout(None)
-                self.sockets += [client, upstream]
-            for src, dst in ((client, upstream), (upstream, client)):
-                threading.Thread(target=self._pipe, args=(src, dst), daemon=True).start()
-
-    @staticmethod
-    def _pipe(src: socket.socket, dst: socket.socket) -> None:
-        try:
-            while data := src.recv(65536):
-                dst.sendall(data)
-        except OSError:
-            pass
-        finally:
-            for s in (src, dst):
-                with contextlib.suppress(OSError):
-                    s.shutdown(socket.SHUT_RDWR)
-
-    def shut(self) -> None:
-        with self.lock:
-            self.up = False
-            cut, self.sockets = self.sockets, []
-        for s in cut:
-            with contextlib.suppress(OSError):
-                s.shutdown(socket.SHUT_RDWR)
-            s.close()
-
-    def open(self) -> None:
-        with self.lock:
-            self.up = True
-
-    def stop(self) -> None:
-        self.shut()
-        with contextlib.suppress(OSError):
-            self.server.shutdown(socket.SHUT_RDWR)
-        self.server.close()
-        self.thread.join(timeout=5)
 
 
 class Shared:

@@ -46,7 +46,6 @@ import json
 import os
 import re
 import threading
-import time
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -58,7 +57,8 @@ import psycopg_pool
 from psycopg import errors as pg_errors
 
 from comat_core.errors import ModelNotFound, RegistryError, RegistryUnavailable
-from comat_core.registry.backend import BlobsMissing, IndexStore, ModelSummary, ModelVersion, NewVersion
+from comat_core.registry._rows import SQLIndex, model_summary, model_version, no_alias, no_version
+from comat_core.registry.backend import ModelSummary, ModelVersion, NewVersion
 
 GC_LOCK = 0x636F6D6174_4743
 """Advisory lock key: shared by publishes, exclusive for collections and deletions ('comat' 'GC')."""
@@ -157,7 +157,7 @@ def migrate(conn: psycopg.Connection[Any]) -> list[str]:
     return [m.name for m in pending]
 
 
-class PostgresIndex(IndexStore):
+class PostgresIndex(SQLIndex):
     """:class:`IndexStore` on a PostgreSQL database, through a pool of connections per process (a forked child
     opens its own pool: a connection never crosses processes). Reads are single statements in autocommit mode,
     so each sees one snapshot of every commit made before it; writes are one transaction each.
@@ -258,6 +258,8 @@ class PostgresIndex(IndexStore):
         with self._errors(), self._pool().connection() as conn:
             yield conn
 
+    _read = _conn  # a read is one statement in autocommit mode on a pooled connection
+
     @contextmanager
     def _write(self) -> Iterator[psycopg.Connection[Any]]:
         """One write transaction; the generation is bumped last, just before the commit."""
@@ -275,17 +277,9 @@ class PostgresIndex(IndexStore):
 
     @staticmethod
     def _version_from_row(row: tuple[Any, ...]) -> ModelVersion:
-        name, version, w_sha, m_sha, size, created, tags, metrics, aliases = row
-        return ModelVersion(
-            name=name,
-            version=int(version),
-            weights_sha256=w_sha,
-            manifest_sha256=m_sha,
-            weights_size=int(size),
-            created_at=float(created),
-            aliases=tuple(aliases),
-            tags=dict(sorted(tags.items())),
-            metrics={k: float(v) for k, v in sorted(metrics.items())},
+        *_, tags, metrics, aliases = row
+        return model_version(
+            row, aliases, dict(sorted(tags.items())), {k: float(v) for k, v in sorted(metrics.items())}
         )
 
     def _get(self, conn: psycopg.Connection[Any], name: str, version: int) -> ModelVersion | None:
@@ -294,37 +288,27 @@ class PostgresIndex(IndexStore):
         ).fetchone()
         return None if row is None else self._version_from_row(row)
 
+    # -- writes (the transactions are :class:`SQLIndex`'s; the locks are in the module's docstring) --
+
     @staticmethod
-    def _require(found: ModelVersion | None, name: str, version: int) -> ModelVersion:
-        if found is None:
-            raise ModelNotFound(f"model {name!r} has no version {version}")
-        return found
+    def _lock_name(conn: psycopg.Connection[Any], new: NewVersion) -> None:
+        """A publish: the shared advisory lock, then the name's counter row (created when missing), locked."""
+        conn.execute("SELECT pg_advisory_xact_lock_shared(%s)", (GC_LOCK,))
+        conn.execute(
+            "INSERT INTO models (name, last_version, created_at, updated_at) VALUES (%s, 0, %s, %s)"
+            " ON CONFLICT (name) DO NOTHING",
+            (new.name, new.created_at, new.created_at),
+        )
+        conn.execute("SELECT last_version FROM models WHERE name = %s FOR UPDATE", (new.name,))
 
-    # -- writes --
-
-    def record_version(self, new: NewVersion, blobs_present: Callable[[], bool]) -> tuple[ModelVersion, bool]:
-        """See :meth:`IndexStore.record_version` and the module's docstring for the locks."""
-        with self._write() as conn:
-            conn.execute("SELECT pg_advisory_xact_lock_shared(%s)", (GC_LOCK,))
-            conn.execute(
-                "INSERT INTO models (name, last_version, created_at, updated_at) VALUES (%s, 0, %s, %s)"
-                " ON CONFLICT (name) DO NOTHING",
-                (new.name, new.created_at, new.created_at),
-            )
-            conn.execute("SELECT last_version FROM models WHERE name = %s FOR UPDATE", (new.name,))
-            if not blobs_present():
-                raise BlobsMissing(new.name)
-            row = conn.execute(
-                "SELECT version FROM versions WHERE name = %s AND weights_sha256 = %s AND manifest_sha256 = %s"
-                " ORDER BY version LIMIT 1",
-                (new.name, new.weights_sha256, new.manifest_sha256),
-            ).fetchone()
-            created = row is None
-            version = self._insert(conn, new) if row is None else int(row[0])
-            self._annotate(conn, new.name, version, new.tags, new.metrics)
-            for alias in new.aliases:
-                self._point(conn, new.name, alias, version, new.created_at)
-            return self._require(self._get(conn, new.name, version), new.name, version), created
+    @staticmethod
+    def _content_version(conn: psycopg.Connection[Any], new: NewVersion) -> int | None:
+        row = conn.execute(
+            "SELECT version FROM versions WHERE name = %s AND weights_sha256 = %s AND manifest_sha256 = %s"
+            " ORDER BY version LIMIT 1",
+            (new.name, new.weights_sha256, new.manifest_sha256),
+        ).fetchone()
+        return None if row is None else int(row[0])
 
     @staticmethod
     def _insert(conn: psycopg.Connection[Any], new: NewVersion) -> int:
@@ -353,7 +337,7 @@ class PostgresIndex(IndexStore):
             (json.dumps(dict(tags)), json.dumps(dict(metrics)), name, version),
         ).fetchone()
         if row is None:
-            raise ModelNotFound(f"model {name!r} has no version {version}")
+            raise no_version(name, version)
 
     @staticmethod
     def _point(conn: psycopg.Connection[Any], name: str, alias: str, version: int, now: float) -> int | None:
@@ -361,7 +345,7 @@ class PostgresIndex(IndexStore):
             "SELECT 1 FROM versions WHERE name = %s AND version = %s FOR KEY SHARE", (name, version)
         ).fetchone()
         if exists is None:
-            raise ModelNotFound(f"model {name!r} has no version {version}")
+            raise no_version(name, version)
         row = conn.execute(
             "SELECT version FROM aliases WHERE name = %s AND alias = %s FOR UPDATE", (name, alias)
         ).fetchone()
@@ -372,11 +356,6 @@ class PostgresIndex(IndexStore):
         )
         return None if row is None else int(row[0])
 
-    def set_alias(self, name: str, alias: str, version: int) -> int | None:
-        """See :meth:`IndexStore.set_alias`."""
-        with self._write() as conn:
-            return self._point(conn, name, alias, version, time.time())
-
     def remove_alias(self, name: str, alias: str) -> int:
         """See :meth:`IndexStore.remove_alias`."""
         with self._write() as conn:
@@ -384,32 +363,20 @@ class PostgresIndex(IndexStore):
                 "DELETE FROM aliases WHERE name = %s AND alias = %s RETURNING version", (name, alias)
             ).fetchone()
             if row is None:
-                raise ModelNotFound(f"model {name!r} has no alias {alias!r}")
+                raise no_alias(name, alias)
             return int(row[0])
 
-    def update_annotations(
-        self, name: str, version: int, tags: Mapping[str, str], metrics: Mapping[str, float]
-    ) -> ModelVersion:
-        """See :meth:`IndexStore.update_annotations`."""
-        with self._write() as conn:
-            self._annotate(conn, name, version, tags, metrics)
-            return self._require(self._get(conn, name, version), name, version)
+    def _get_for_delete(self, conn: psycopg.Connection[Any], name: str, version: int) -> ModelVersion | None:
+        """A deletion: under the exclusive advisory lock, the version row locked."""
+        conn.execute("SELECT pg_advisory_xact_lock(%s)", (GC_LOCK,))
+        locked = conn.execute(
+            "SELECT 1 FROM versions WHERE name = %s AND version = %s FOR UPDATE", (name, version)
+        ).fetchone()
+        return self._get(conn, name, version) if locked else None
 
-    def delete_version(self, name: str, version: int, drop_blobs: Callable[[set[str]], None]) -> None:
-        """See :meth:`IndexStore.delete_version`: under the exclusive advisory lock, the version row locked."""
-        with self._write() as conn:
-            conn.execute("SELECT pg_advisory_xact_lock(%s)", (GC_LOCK,))
-            locked = conn.execute(
-                "SELECT 1 FROM versions WHERE name = %s AND version = %s FOR UPDATE", (name, version)
-            ).fetchone()
-            found = self._require(self._get(conn, name, version) if locked else None, name, version)
-            if found.aliases:
-                names = ", ".join(f"{name}@{a}" for a in found.aliases)
-                raise RegistryError(
-                    f"refusing to delete {found.ref}: {names} point(s) to it; move or remove the alias first"
-                )
-            conn.execute("DELETE FROM versions WHERE name = %s AND version = %s", (name, version))
-            drop_blobs({found.weights_sha256, found.manifest_sha256} - self._referenced(conn))
+    @staticmethod
+    def _delete_row(conn: psycopg.Connection[Any], name: str, version: int) -> None:
+        conn.execute("DELETE FROM versions WHERE name = %s AND version = %s", (name, version))
 
     def collect(self, collect_blobs: Callable[[set[str]], None]) -> None:
         """See :meth:`IndexStore.collect`: ``collect_blobs`` runs under the exclusive advisory lock."""
@@ -418,21 +385,6 @@ class PostgresIndex(IndexStore):
             collect_blobs(self._referenced(conn))
 
     # -- reads --
-
-    @staticmethod
-    def _referenced(conn: psycopg.Connection[Any]) -> set[str]:
-        rows = conn.execute("SELECT weights_sha256, manifest_sha256 FROM versions").fetchall()
-        return {key for row in rows for key in row}
-
-    def referenced_blobs(self) -> set[str]:
-        """See :meth:`IndexStore.referenced_blobs`."""
-        with self._conn() as conn:
-            return self._referenced(conn)
-
-    def get_version(self, name: str, version: int) -> ModelVersion | None:
-        """See :meth:`IndexStore.get_version`."""
-        with self._conn() as conn:
-            return self._get(conn, name, version)
 
     def alias_target(self, name: str, alias: str) -> int | None:
         """See :meth:`IndexStore.alias_target`."""
@@ -457,10 +409,7 @@ class PostgresIndex(IndexStore):
                 "  WHERE a.name = m.name)"
                 ' FROM models m JOIN versions v ON v.name = m.name GROUP BY m.name ORDER BY m.name COLLATE "C"'
             ).fetchall()
-        return [
-            ModelSummary(n, int(c), int(v), {a: int(t) for a, t in sorted(aliases.items())}, float(u))
-            for n, c, v, u, aliases in rows
-        ]
+        return [model_summary(n, c, v, u, aliases) for n, c, v, u, aliases in rows]
 
     def list_versions(self, name: str | None = None) -> list[ModelVersion]:
         """See :meth:`IndexStore.list_versions`."""

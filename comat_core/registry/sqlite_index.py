@@ -17,8 +17,9 @@ from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from pathlib import Path
 
-from comat_core.errors import ModelNotFound, RegistryError
-from comat_core.registry.backend import BlobsMissing, IndexStore, ModelSummary, ModelVersion, NewVersion
+from comat_core.errors import RegistryError
+from comat_core.registry._rows import SQLIndex, model_summary, model_version, no_alias, no_version
+from comat_core.registry.backend import ModelSummary, ModelVersion, NewVersion
 
 SCHEMA_VERSION = 1
 _SCHEMA = """
@@ -38,7 +39,7 @@ CREATE TABLE IF NOT EXISTS aliases (
 _VERSION_COLS = "name, version, weights_sha256, manifest_sha256, weights_size, created_at, tags, metrics"
 
 
-class SQLiteIndex(IndexStore):
+class SQLiteIndex(SQLIndex):
     """:class:`IndexStore` on one SQLite file, shared freely by threads and processes: reads reuse one
     connection per thread (and process), each read its own transaction, so it sees every commit made before
     it; writes take a fresh connection."""
@@ -142,18 +143,8 @@ class SQLiteIndex(IndexStore):
         return tuple(r[0] for r in rows)
 
     def _version_from_row(self, conn: sqlite3.Connection, row: tuple) -> ModelVersion:
-        name, version, w_sha, m_sha, size, created, tags, metrics = row
-        return ModelVersion(
-            name=name,
-            version=version,
-            weights_sha256=w_sha,
-            manifest_sha256=m_sha,
-            weights_size=size,
-            created_at=created,
-            aliases=self._aliases_of(conn, name, version),
-            tags=json.loads(tags),
-            metrics=json.loads(metrics),
-        )
+        name, version, *_, tags, metrics = row
+        return model_version(row, self._aliases_of(conn, name, version), json.loads(tags), json.loads(metrics))
 
     def _get(self, conn: sqlite3.Connection, name: str, version: int) -> ModelVersion | None:
         row = conn.execute(
@@ -161,30 +152,15 @@ class SQLiteIndex(IndexStore):
         ).fetchone()
         return None if row is None else self._version_from_row(conn, row)
 
-    @staticmethod
-    def _require(found: ModelVersion | None, name: str, version: int) -> ModelVersion:
-        if found is None:
-            raise ModelNotFound(f"model {name!r} has no version {version}")
-        return found
+    # -- writes (the transactions are :class:`SQLIndex`'s) --
 
-    # -- writes --
-
-    def record_version(self, new: NewVersion, blobs_present: Callable[[], bool]) -> tuple[ModelVersion, bool]:
-        """See :meth:`IndexStore.record_version`."""
-        with self._write() as conn:
-            if not blobs_present():
-                raise BlobsMissing(new.name)
-            row = conn.execute(
-                "SELECT version FROM versions WHERE name = ? AND weights_sha256 = ? AND manifest_sha256 = ?"
-                " ORDER BY version LIMIT 1",
-                (new.name, new.weights_sha256, new.manifest_sha256),
-            ).fetchone()
-            created = row is None
-            version = self._insert(conn, new) if created else int(row[0])
-            self._annotate(conn, new.name, version, new.tags, new.metrics)
-            for alias in new.aliases:
-                self._point(conn, new.name, alias, version, new.created_at)
-            return self._require(self._get(conn, new.name, version), new.name, version), created
+    def _content_version(self, conn: sqlite3.Connection, new: NewVersion) -> int | None:
+        row = conn.execute(
+            "SELECT version FROM versions WHERE name = ? AND weights_sha256 = ? AND manifest_sha256 = ?"
+            " ORDER BY version LIMIT 1",
+            (new.name, new.weights_sha256, new.manifest_sha256),
+        ).fetchone()
+        return None if row is None else int(row[0])
 
     @staticmethod
     def _insert(conn: sqlite3.Connection, new: NewVersion) -> int:
@@ -214,7 +190,7 @@ class SQLiteIndex(IndexStore):
             "SELECT tags, metrics FROM versions WHERE name = ? AND version = ?", (name, version)
         ).fetchone()
         if row is None:
-            raise ModelNotFound(f"model {name!r} has no version {version}")
+            raise no_version(name, version)
         merged_tags = {**json.loads(row[0]), **tags}
         merged_metrics = {**json.loads(row[1]), **metrics}
         conn.execute(
@@ -233,7 +209,7 @@ class SQLiteIndex(IndexStore):
             "SELECT 1 FROM versions WHERE name = ? AND version = ?", (name, version)
         ).fetchone()
         if exists is None:
-            raise ModelNotFound(f"model {name!r} has no version {version}")
+            raise no_version(name, version)
         row = conn.execute(
             "SELECT version FROM aliases WHERE name = ? AND alias = ?", (name, alias)
         ).fetchone()
@@ -245,11 +221,6 @@ class SQLiteIndex(IndexStore):
         )
         return None if row is None else int(row[0])
 
-    def set_alias(self, name: str, alias: str, version: int) -> int | None:
-        """See :meth:`IndexStore.set_alias`."""
-        with self._write() as conn:
-            return self._point(conn, name, alias, version, time.time())
-
     def remove_alias(self, name: str, alias: str) -> int:
         """See :meth:`IndexStore.remove_alias`."""
         with self._write() as conn:
@@ -257,30 +228,13 @@ class SQLiteIndex(IndexStore):
                 "SELECT version FROM aliases WHERE name = ? AND alias = ?", (name, alias)
             ).fetchone()
             if row is None:
-                raise ModelNotFound(f"model {name!r} has no alias {alias!r}")
+                raise no_alias(name, alias)
             conn.execute("DELETE FROM aliases WHERE name = ? AND alias = ?", (name, alias))
             return int(row[0])
 
-    def update_annotations(
-        self, name: str, version: int, tags: Mapping[str, str], metrics: Mapping[str, float]
-    ) -> ModelVersion:
-        """See :meth:`IndexStore.update_annotations`."""
-        with self._write() as conn:
-            self._annotate(conn, name, version, tags, metrics)
-            return self._require(self._get(conn, name, version), name, version)
-
-    def delete_version(self, name: str, version: int, drop_blobs: Callable[[set[str]], None]) -> None:
-        """See :meth:`IndexStore.delete_version`."""
-        with self._write() as conn:
-            found = self._require(self._get(conn, name, version), name, version)
-            if found.aliases:
-                names = ", ".join(f"{name}@{a}" for a in found.aliases)
-                raise RegistryError(
-                    f"refusing to delete {found.ref}: {names} point(s) to it; move or remove the alias first"
-                )
-            conn.execute("DELETE FROM versions WHERE name = ? AND version = ?", (name, version))
-            referenced = self._referenced(conn)
-            drop_blobs({found.weights_sha256, found.manifest_sha256} - referenced)
+    @staticmethod
+    def _delete_row(conn: sqlite3.Connection, name: str, version: int) -> None:
+        conn.execute("DELETE FROM versions WHERE name = ? AND version = ?", (name, version))
 
     def collect(self, collect_blobs: Callable[[set[str]], None]) -> None:
         """See :meth:`IndexStore.collect`."""
@@ -288,21 +242,6 @@ class SQLiteIndex(IndexStore):
             collect_blobs(self._referenced(conn))
 
     # -- reads --
-
-    @staticmethod
-    def _referenced(conn: sqlite3.Connection) -> set[str]:
-        rows = conn.execute("SELECT weights_sha256, manifest_sha256 FROM versions").fetchall()
-        return {key for row in rows for key in row}
-
-    def referenced_blobs(self) -> set[str]:
-        """See :meth:`IndexStore.referenced_blobs`."""
-        with self._read() as conn:
-            return self._referenced(conn)
-
-    def get_version(self, name: str, version: int) -> ModelVersion | None:
-        """See :meth:`IndexStore.get_version`."""
-        with self._read() as conn:
-            return self._get(conn, name, version)
 
     def alias_target(self, name: str, alias: str) -> int | None:
         """See :meth:`IndexStore.alias_target`."""
@@ -329,7 +268,7 @@ class SQLiteIndex(IndexStore):
         aliases: dict[str, dict[str, int]] = {}
         for name, alias, version in alias_rows:
             aliases.setdefault(name, {})[alias] = int(version)
-        return [ModelSummary(n, int(c), int(v), aliases.get(n, {}), float(u)) for n, c, v, u in rows]
+        return [model_summary(n, c, v, u, aliases.get(n, {})) for n, c, v, u in rows]
 
     def list_versions(self, name: str | None = None) -> list[ModelVersion]:
         """See :meth:`IndexStore.list_versions`."""

@@ -139,13 +139,9 @@ async def _sweep_until_stopped(server: grpc.aio.Server, sessions: SessionManager
         sessions.close_all("the server stopped")
 
 
-class TokenInterceptor(grpc.aio.ServerInterceptor):
-    """The ``--api-token`` over gRPC: every ``comat.v1.Planner`` call must carry the metadata
-    ``authorization: Bearer <token>``, or it ends with UNAUTHENTICATED before the method runs. Health and
-    reflection stay open, as ``/healthz`` does over REST."""
-
-    def __init__(self, token: str) -> None:
-        self._token = token
+class PlannerInterceptor(grpc.aio.ServerInterceptor):
+    """An interceptor of the ``comat.v1.Planner`` calls only: :meth:`wrap` gets each one's handler; every other
+    service's calls (health, reflection), and calls no handler serves, pass as they are."""
 
     async def intercept_service(
         self, continuation: Callable[[grpc.HandlerCallDetails], Awaitable[grpc.RpcMethodHandler]],
@@ -154,6 +150,22 @@ class TokenInterceptor(grpc.aio.ServerInterceptor):
         handler = await continuation(details)
         if handler is None or not details.method.startswith(f"/{SERVICE_NAME}/"):
             return handler
+        return self.wrap(handler, details)
+
+    def wrap(self, handler: grpc.RpcMethodHandler, details: grpc.HandlerCallDetails) -> grpc.RpcMethodHandler:
+        """The handler that serves a ``comat.v1.Planner`` call instead of ``handler``."""
+        raise NotImplementedError
+
+
+class TokenInterceptor(PlannerInterceptor):
+    """The ``--api-token`` over gRPC: every ``comat.v1.Planner`` call must carry the metadata
+    ``authorization: Bearer <token>``, or it ends with UNAUTHENTICATED before the method runs. Health and
+    reflection stay open, as ``/healthz`` does over REST."""
+
+    def __init__(self, token: str) -> None:
+        self._token = token
+
+    def wrap(self, handler: grpc.RpcMethodHandler, details: grpc.HandlerCallDetails) -> grpc.RpcMethodHandler:
         given = bearer(str(dict(details.invocation_metadata or ()).get("authorization", "")))
         if is_token(given, self._token):
             return handler
@@ -173,20 +185,14 @@ class TokenInterceptor(grpc.aio.ServerInterceptor):
                     response_serializer=handler.response_serializer)
 
 
-class TraceInterceptor(grpc.aio.ServerInterceptor):
+class TraceInterceptor(PlannerInterceptor):
     """Gives every ``comat.v1.Planner`` call an id: the caller's ``x-request-id`` metadata when it is a sane token,
     else a new one, sent back as initial metadata ``x-request-id`` and carried by every span of the call
     (``comat.request_id``). With tracing on (``comat-serve --otel``) a unary call is a SERVER span named
     ``comat.v1.Planner/Plan`` whose parent is the caller's W3C ``traceparent`` metadata, if it sent one; the steps
     of a stream are traced each as a span of its own, with the stream's request id."""
 
-    async def intercept_service(
-        self, continuation: Callable[[grpc.HandlerCallDetails], Awaitable[grpc.RpcMethodHandler]],
-        details: grpc.HandlerCallDetails,
-    ) -> grpc.RpcMethodHandler:
-        handler = await continuation(details)
-        if handler is None or not details.method.startswith(f"/{SERVICE_NAME}/"):
-            return handler
+    def wrap(self, handler: grpc.RpcMethodHandler, details: grpc.HandlerCallDetails) -> grpc.RpcMethodHandler:
         metadata = {str(k): v for k, v in (details.invocation_metadata or ()) if isinstance(v, str)}
         rid = request_id_of(metadata.get(REQUEST_ID_HEADER))
         name = details.method.removeprefix("/")
