@@ -25,6 +25,7 @@ from comat_core.model.context import (
     Routing,
     route_context,
 )
+from comat_core.model.dropout import Dropout
 from comat_core.model.objective import column_weights, loss_mask
 from comat_core.model.transformer import Block, KVCache, attention_mask
 
@@ -36,7 +37,7 @@ class COMAT(nn.Module):
         c, v, d = config.transition_dim, config.vocab_size, config.n_embd
         self.tok_emb = nn.Embedding(config.n_agents * c * v, d)
         self.pos_emb = nn.Parameter(torch.zeros(1, config.block_size, d))
-        self.drop = nn.Dropout(config.dropout)
+        self.drop = Dropout(config.dropout, inplace=True)
         self.blocks = nn.ModuleList(Block(config) for _ in range(config.n_layer))
         self.ln_f = nn.LayerNorm(d)
         self.encoder: ContextEncoder | MLPContextEncoder | None = None

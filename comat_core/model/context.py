@@ -15,6 +15,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from comat_core.config import ModelConfig
+from comat_core.model.dropout import Dropout
 from comat_core.model.transformer import MLP
 
 
@@ -132,7 +133,7 @@ class ContextAggregator(nn.Module):
         self.qkv = nn.Linear(d, 3 * d)
         self.kv_ctx = nn.Linear(d, 2 * d)
         self.proj = nn.Linear(d, d)
-        self.drop = nn.Dropout(config.dropout)
+        self.drop = Dropout(config.dropout, inplace=True)
 
     def prepare(self, ctx: torch.Tensor, ok: torch.Tensor) -> ContextKV:
         """``ctx`` (N, K, D), ``ok`` (N, K) -> the context's keys and values, reusable for every token."""

@@ -16,6 +16,7 @@ from torch import nn
 
 from comat_core.config import ModelConfig
 from comat_core.hardware import bf16_attention
+from comat_core.model.dropout import Dropout, attention
 
 
 def attention_mask(key_ok: torch.Tensor, query_ok: torch.Tensor) -> torch.Tensor:
@@ -65,7 +66,7 @@ class CausalSelfAttention(nn.Module):
         self.qkv = nn.Linear(config.n_embd, 3 * config.n_embd)
         self.proj = nn.Linear(config.n_embd, config.n_embd)
         self.dropout = config.dropout
-        self.resid_drop = nn.Dropout(config.dropout)
+        self.resid_drop = Dropout(config.dropout, inplace=True)  # on proj's output, which nothing else reads
 
     def _heads(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         n, t, d = x.shape
@@ -75,16 +76,17 @@ class CausalSelfAttention(nn.Module):
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """Full-sequence attention; ``mask`` (N or 1, 1, T, T) bool. Under bf16 on a device where bf16 attention
-        is slow (:func:`~comat_core.hardware.bf16_attention`), the attention itself runs in fp32."""
+        is slow (:func:`~comat_core.hardware.bf16_attention`), the attention itself runs in fp32. Without dropout
+        (eval, planning, dropout 0) it is SDPA's fused kernel; with dropout on the CPU the explicit blocked
+        attention of :func:`~comat_core.model.dropout.attention`, whose dropout masks cost far less."""
         n, t, d = x.shape
         q, k, v = self._heads(x)
         dropout = self.dropout if self.training else 0.0
         if q.dtype == torch.bfloat16 and not bf16_attention(q.device):
             with torch.autocast(q.device.type, enabled=False):  # autocast would cast the operands back to bf16
-                y = F.scaled_dot_product_attention(q.float(), k.float(), v.float(), attn_mask=mask,
-                                                   dropout_p=dropout).to(q.dtype)
+                y = attention(q.float(), k.float(), v.float(), mask, dropout).to(q.dtype)
         else:
-            y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=dropout)
+            y = attention(q, k, v, mask, dropout)
         y = y.transpose(1, 2).reshape(n, t, d)  # (N, T, D)
         return self.resid_drop(self.proj(y))
 
@@ -107,7 +109,7 @@ class MLP(nn.Module):
         super().__init__()
         self.fc = nn.Linear(n_embd, 4 * n_embd)
         self.proj = nn.Linear(4 * n_embd, out or n_embd)
-        self.drop = nn.Dropout(dropout)
+        self.drop = Dropout(dropout, inplace=True)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.drop(self.proj(F.gelu(self.fc(x))))
