@@ -46,7 +46,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--scale", choices=("tiny", "cpu", "smax-cpu", "full"), default="cpu", help="preset (default: cpu)")
     p.add_argument("--out", type=Path, help="experiment directory (default: runs/experiment-<scale>)")
     grid = p.add_argument_group("grid (default: the scale's)")
-    grid.add_argument("--envs", nargs="+", help="2-halfcheetah, 4-ant, 5m_vs_6m, 3s5z_vs_3s6z")
+    grid.add_argument("--envs", nargs="+", help="2-halfcheetah, 4-ant, 5m_vs_6m, 3s5z_vs_3s6z, 3m, 8m, 2s3z")
     grid.add_argument("--qualities", nargs="+", help="expert, medium, medium-replay, medium-expert; good, ...")
     grid.add_argument("--variants", nargs="+", choices=tuple(VARIANTS), metavar="VARIANT",
                       help="any of " + ", ".join(VARIANTS))

@@ -111,22 +111,24 @@ PRESETS: dict[str, Scale] = {
         ),
     ),
     "smax-cpu": Scale(
-        "smax-cpu", ("5m_vs_6m",), ("good", "medium"), ("COMAT", "MAT", "COMAT-BC", "BC-MLP"), (0, 1),
+        "smax-cpu", ("3m", "5m_vs_6m"), ("good", "medium"), ("COMAT", "MAT", "COMAT-BC", "BC-MLP"), (0, 1),
         dataset_episodes=10_000, dataset_batch=256,
         model=dict(n_embd=64, n_layer=2, n_head=4, context_len=1, horizon=1, dropout=0.0),
         train=dict(batch_size=32, learning_rate=1e-3, max_steps=1500, val_fraction=0.05, precision="fp32",
                    eval_every=250, checkpoint_every=250, action_weight=20.0),
         eval_episodes=32, eval_max_steps=None, planner=dict(beam_width=8, horizon=1, n_expand=2),
         notes=(
-            "Table III's shape on SMAX 5m_vs_6m (the SMAC stand-in), levels from the shipped MAPPO team "
-            "(docs/datasets.md)",
-            "n_embd 64, 2 layers, T_p 1, T_h 1 (paper: 128 x 4, T_p 5, T_h 3): one SMAX step is 143 tokens per "
-            "agent, so a window of five agents is about 8x a 2-halfcheetah one at the same T_p",
-            "1,500 steps of 32 windows: about 4 s a step on 2 cores, an hour and a half per sequence-model cell",
+            "Table III's shape on SMAX 5m_vs_6m (the SMAC stand-in) and on 3m, the easy map whose shipped team "
+            "wins 93% of its battles; levels from the shipped MAPPO teams (docs/datasets.md)",
+            "n_embd 64, 2 layers, T_p 1, T_h 1 (paper: 128 x 4, T_p 5, T_h 3): a 5m_vs_6m step is 88 tokens per "
+            "agent once the constant observation columns are dropped (143 with them), a 3m step 48",
+            "1,500 steps of 32 windows: on one core about an hour per 5m_vs_6m sequence-model cell, 10 minutes "
+            "per 3m one",
             "evaluation: 2 training seeds x 32 battles with legal-action masks; planner beam 8, horizon 1",
-            "datasets of 10,000 battles (about 185,000 steps; OG-MARL's are larger still), built 256 at a time",
-            "BC-MLP: one MLP shared by the five marines, with a one-hot agent index (parameter sharing)",
-            "the action token weighted 20 in the loss: it is 1 of a step's 143 tokens (paper: every token 1)",
+            "datasets of 10,000 battles (5m_vs_6m about 185,000 steps, 3m 142,000; OG-MARL's are larger still), "
+            "built 256 at a time",
+            "BC-MLP: one MLP shared by a team's marines, with a one-hot agent index (parameter sharing)",
+            "the action token weighted 20 in the loss: it is 1 of a step's 88 tokens (paper: every token 1)",
         ),
         bc_mlp=dict(max_steps=6000, shared=True),
     ),

@@ -379,10 +379,11 @@ EXPECT: dict[str, str] = {
     "python bench/learning.py": r"wrote \S+",
     "python bench/learning_curve.py": r"wrote \S+",
     "python bench/serve_load.py": r"wrote \S+",
+    "python bench/train_throughput.py": r"wrote \S+",
 }
 """Per program, what its output (stdout and stderr) shows when it did its work; files are checked as well."""
 
-SMAX = re.compile(r"5m_vs_6m|3s5z_vs_3s6z|smax")
+SMAX = re.compile(r"5m_vs_6m|3s5z_vs_3s6z|smax|--env (3m|8m|2s3z)\b")
 BIN = Path(sys.executable).parent
 IN_A_PROCESS = ("--frames",)
 """Flags whose commands run as a process of their own: MuJoCo picks its GL platform when first imported."""

@@ -129,7 +129,7 @@ def test_a_smax_grid_builds_its_data_in_batches_and_trains_the_shared_bc_mlp(tmp
 
     smax = PRESETS["smax-cpu"]
     assert smax.dataset_batch > 0 and smax.bc_mlp["shared"] is True
-    scale = replace(smax, qualities=("good",), variants=("BC-MLP",), seeds=(0,), dataset_episodes=3,
+    scale = replace(smax, envs=("5m_vs_6m",), qualities=("good",), variants=("BC-MLP",), seeds=(0,), dataset_episodes=3,
                     dataset_batch=2, eval_episodes=2, bc_mlp=dict(smax.bc_mlp, hidden=16, max_steps=20))
     doc, logs = run(tmp_path / "exp", scale)
     assert doc["complete"] and any(m.startswith("building dataset 5m_vs_6m good") for m in logs)

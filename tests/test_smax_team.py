@@ -93,7 +93,8 @@ def test_mappo_trains_resumes_and_exports_a_team_that_plays_legally(tmp_path: Pa
             obs = step.observations
 
 
-@pytest.mark.parametrize(("map_name", "obs_dim", "n_actions"), [("5m_vs_6m", 140, 11), ("3s5z_vs_3s6z", 218, 14)])
+@pytest.mark.parametrize(("map_name", "obs_dim", "n_actions"), [("5m_vs_6m", 140, 11), ("3s5z_vs_3s6z", 218, 14),
+                                                                 ("3m", 75, 8)])
 def test_the_shipped_teams_fit_their_map(map_name: str, obs_dim: int, n_actions: int) -> None:
     from comat_core.envs.team_policy import load_team
 
@@ -108,7 +109,7 @@ def test_the_shipped_teams_fit_their_map(map_name: str, obs_dim: int, n_actions:
 
 @pytest.mark.smax
 @pytest.mark.slow
-@pytest.mark.parametrize(("map_name", "battles"), [("5m_vs_6m", 200), ("3s5z_vs_3s6z", 48)])
+@pytest.mark.parametrize(("map_name", "battles"), [("5m_vs_6m", 200), ("3s5z_vs_3s6z", 48), ("3m", 48)])
 def test_the_shipped_teams_are_ordered_by_strength_in_play(map_name: str, battles: int) -> None:
     """Each level plays the same seeded battles, sampling its actions as the dataset builds do: mean return
     team > medium > poor, and the team wins more often than the poor one. ``battles`` keeps each gap at least
