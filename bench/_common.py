@@ -1,4 +1,5 @@
-"""What the benchmarks share: the plain matmul rate a step is set against, and FLOP counts that include attention.
+"""What the benchmarks share: the plain matmul rate a step is set against, FLOP counts that include attention, and
+how a benchmark writes its JSON.
 
 ``matmul_gflops`` times a plain (8192 x 128) @ (128 x 512) product on the current torch threads; a benchmark's
 "ceiling" is its step's GFLOP/s as a share of that rate (measured on one thread, in the same run) times the
@@ -12,8 +13,10 @@ two products; backward: the recomputed scores and the four gradient products).
 
 from __future__ import annotations
 
+import json
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -52,3 +55,10 @@ def count_flops(fn: Callable[[], Any]) -> float:
     with flop_counter() as counter:
         fn()
     return float(counter.get_total_flops())
+
+
+def write_json(path: Path, report: Any, indent: int = 1) -> None:
+    """Write a benchmark's ``report`` as JSON to ``path`` (making its folder) and say where."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(report, indent=indent) + "\n")
+    print(f"wrote {path}")

@@ -28,7 +28,6 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # spinning OpenMP workers d
 
 import argparse
 import contextlib
-import json
 import platform
 import statistics
 import time
@@ -37,6 +36,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from _common import write_json  # bench/, beside this script
 
 from comat_core import tiny
 from comat_core.hardware import describe
@@ -174,9 +174,7 @@ def main() -> None:
         "machine": {"cpu": describe(), "cores": os.cpu_count(), "platform": platform.platform(),
                     "torch": torch.__version__},
     }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(report, indent=1) + "\n")
-    print(f"wrote {args.out}")
+    write_json(args.out, report)
 
 
 if __name__ == "__main__":

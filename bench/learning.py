@@ -23,7 +23,6 @@ import os
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch starts OpenMP
 
 import argparse
-import json
 import platform
 import time
 from pathlib import Path
@@ -31,6 +30,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from _common import write_json  # bench/, beside this script
 
 from comat_core import tiny
 from comat_core.artifact import load_artifact
@@ -257,9 +257,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{name}: return {row['return_mean']:.0f} +- {row['return_std']:.0f} ({row['wall_s']:.0f} s)",
               flush=True)
     print_table(report)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(report, indent=1) + "\n")
-    print(f"wrote {args.out}")
+    write_json(args.out, report)
     return 0
 
 

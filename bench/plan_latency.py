@@ -40,7 +40,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # numpy's BLAS threads would
 
 import numpy as np
 import torch
-from _common import matmul_gflops  # bench/, beside this script
+from _common import matmul_gflops, write_json  # bench/, beside this script
 from torch.utils.flop_counter import FlopCounterMode
 
 from comat_core import tiny
@@ -243,9 +243,7 @@ def main() -> None:
                                             "bf16": matmul_gflops(torch.bfloat16)}.items()))
     results["load_average_at_end"] = os.getloadavg()
     print(f"load average (1, 5, 15 min): start {results['load_average_at_start']}, end {os.getloadavg()}")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(results, indent=1))
-    print(f"wrote {args.out}")
+    write_json(args.out, results)
 
 
 if __name__ == "__main__":

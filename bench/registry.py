@@ -45,6 +45,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from _common import write_json  # bench/, beside this script
 from rich.console import Console
 from rich.table import Table
 
@@ -257,9 +258,7 @@ def main() -> None:
         "torch_threads": torch.get_num_threads(),
     }
     console.print(table)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=2))
-    print(f"wrote {args.out}")
+    write_json(args.out, result, indent=2)
 
 
 if __name__ == "__main__":

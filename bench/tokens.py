@@ -25,7 +25,6 @@ import os
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import argparse
-import json
 import platform
 import statistics
 import tempfile
@@ -35,6 +34,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from _common import write_json  # bench/, beside this script
 
 from comat_core.config import ModelConfig, TrainConfig
 from comat_core.data.build import build_dataset
@@ -139,9 +139,7 @@ def main(argv: list[str] | None = None) -> int:
                     "torch": torch.__version__},
         "results": rows,
     }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(report, indent=1) + "\n")
-    print(f"wrote {args.out}")
+    write_json(args.out, report)
     return 0
 
 

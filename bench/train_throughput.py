@@ -39,7 +39,6 @@ import os
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import argparse
-import json
 import platform
 import statistics
 import time
@@ -47,7 +46,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from _common import count_flops, matmul_gflops  # bench/, beside this script
+from _common import count_flops, matmul_gflops, write_json  # bench/, beside this script
 
 from comat_core import tiny
 from comat_core.config import ModelConfig, TrainConfig
@@ -328,9 +327,7 @@ def main() -> None:
     print(describe())
     report = run(args)
     print_table(report)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(report, indent=1) + "\n")
-    print(f"wrote {args.out}")
+    write_json(args.out, report)
 
 
 if __name__ == "__main__":
