@@ -149,10 +149,11 @@ class Tokenizer:
         kept: np.ndarray | None = None
         constants: np.ndarray | None = None
         if drop is not False:
-            mask = constant_obs_columns(columns[..., :obs_dim]) if drop is True else np.asarray(drop)
+            constant = constant_obs_columns(columns[..., :obs_dim])
+            mask = constant if drop is True else np.asarray(drop)
             if mask.shape != (obs_dim,) or mask.dtype != bool:
                 raise ValueError(f"drop: expected a boolean mask of shape ({obs_dim},), got {mask.dtype} {mask.shape}")
-            varies = np.flatnonzero(mask & ~constant_obs_columns(columns[..., :obs_dim]))
+            varies = np.flatnonzero(mask & ~constant)
             if varies.size:
                 raise ValueError(f"drop: observation column(s) {varies[:8].tolist()} vary in the fitted columns; "
                                  "only constant columns can be dropped")
