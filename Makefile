@@ -9,11 +9,12 @@ export OMP_WAIT_POLICY ?= PASSIVE
 
 .PHONY: setup demo test lint typecheck unit bench clean
 
-$(VENV)/.installed: pyproject.toml setup.py requirements/smax-no-deps.txt
+$(VENV)/.installed: pyproject.toml setup.py requirements/smax-no-deps.txt requirements/offline-rl-no-deps.txt
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install -q "$(TORCH)"
-	$(BIN)/pip install -q -e ".[dev,smax]"
+	$(BIN)/pip install -q -e ".[dev,smax,offline-rl]"
 	$(BIN)/pip install -q --no-deps -r requirements/smax-no-deps.txt
+	$(BIN)/pip install -q --no-deps -r requirements/offline-rl-no-deps.txt
 	touch $@
 
 setup: $(VENV)/.installed

@@ -81,8 +81,9 @@ def make_algo(name: str, seed: int) -> Any:
     raise SystemExit(f"offline_rl: --algo is one of {', '.join(ALGOS)}, got {name!r}")
 
 
-def play(algo: Any, env_name: str, seeds: list[int]) -> list[dict[str, Any]]:
-    """The trained policy over full episodes of ``env_name`` in lockstep, one ``predict`` call per step."""
+def play(algo: Any, env_name: str, seeds: list[int], max_steps: int | None = None) -> list[dict[str, Any]]:
+    """The trained policy over full episodes of ``env_name`` in lockstep, one ``predict`` call per step (at most
+    ``max_steps`` steps each, if given)."""
     from comat_core.envs import make_env
     from comat_core.episode import Decision, play_episodes
 
@@ -98,7 +99,7 @@ def play(algo: Any, env_name: str, seeds: list[int]) -> list[dict[str, Any]]:
         return [Decision(list(j.reshape(spec.n_agents, spec.act_dim)), [0.0] * spec.n_agents, [ms] * spec.n_agents)
                 for j in joint]
 
-    results = play_episodes(envs, seeds, act, history_len=0)
+    results = play_episodes(envs, seeds, act, history_len=0, max_steps=max_steps)
     for env in envs:
         env.close()
     return [{"seed": r.seed, "return": r.episode_return, "length": r.length} for r in results]
@@ -115,6 +116,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--val-fraction", type=float, default=0.05, help="held-out episodes, as the cpu preset's")
     p.add_argument("--seeds", type=int, nargs="+", default=[10_000 + i for i in range(16)],
                    help="environment seeds of the evaluation episodes")
+    p.add_argument("--eval-every", type=int, default=0,
+                   help="also play the evaluation episodes after every this many steps (0: only at the end); "
+                        "each result joins the JSON's curve")
+    p.add_argument("--max-steps", type=int, default=None, help="cap on each evaluation episode's length")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     p.add_argument("--out", type=Path, required=True, help="result JSON")
     p.add_argument("--progress", action="store_true", help="d3rlpy's progress bar and logs")
@@ -127,20 +132,30 @@ def main(argv: list[str] | None = None) -> int:
         warnings.simplefilter("ignore")  # d3rlpy imports the old gym, which warns on import
         dataset, info = transitions(args.dataset, args.val_fraction, args.seed)
         algo = make_algo(args.algo, args.seed)
+    every = args.eval_every or args.steps
+    result: dict[str, Any] = {"algo": args.algo, "dataset": {"path": str(args.dataset), **info}, "steps": args.steps,
+                              "seed": args.seed, "env": args.env, "seeds": args.seeds, "curve": []}
+    train_s = 0.0
     t0 = time.perf_counter()
-    algo.fit(dataset, n_steps=args.steps, n_steps_per_epoch=min(10_000, args.steps), save_interval=10**9,
-             show_progress=args.progress, with_timestamp=False, experiment_name=f"{args.algo}-{args.seed}",
-             logger_adapter=_no_files())
-    train_s = time.perf_counter() - t0
-    episodes = play(algo, args.env, args.seeds)
-    returns = np.array([e["return"] for e in episodes])
-    result = {"algo": args.algo, "dataset": {"path": str(args.dataset), **info}, "steps": args.steps,
-              "seed": args.seed, "train_s": train_s, "env": args.env, "episodes": episodes,
-              "n_episodes": len(episodes), "return_mean": float(returns.mean()), "return_std": float(returns.std())}
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=1))
-    print(f"{args.algo} seed {args.seed}, {args.steps} steps in {train_s / 60:.1f} min: "
-          f"{result['return_mean']:,.0f} ± {result['return_std']:,.0f} over {len(episodes)} episodes")
+    # one d3rlpy "epoch" per evaluation: the policy plays the evaluation seeds after every ``every`` steps, and the
+    # JSON is rewritten each time, so a long run's curve survives an interruption
+    for epoch, _ in algo.fitter(dataset, n_steps=args.steps, n_steps_per_epoch=every, save_interval=10**9,
+                                show_progress=args.progress, with_timestamp=False,
+                                experiment_name=f"{args.algo}-{args.seed}", logger_adapter=_no_files()):
+        train_s += time.perf_counter() - t0
+        step = min(epoch * every, args.steps)
+        episodes = play(algo, args.env, args.seeds, args.max_steps)
+        returns = np.array([e["return"] for e in episodes])
+        point = {"step": step, "train_s": train_s, "return_mean": float(returns.mean()),
+                 "return_std": float(returns.std())}
+        result["curve"].append(point)
+        result.update(train_s=train_s, trained_steps=step, episodes=episodes, n_episodes=len(episodes),
+                      return_mean=point["return_mean"], return_std=point["return_std"])
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(result, indent=1) + "\n")
+        print(f"{args.algo} seed {args.seed}, {step:,} steps ({train_s / 60:.1f} min of training): "
+              f"{point['return_mean']:,.0f} ± {point['return_std']:,.0f} over {len(episodes)} episodes", flush=True)
+        t0 = time.perf_counter()
     return 0
 
 
