@@ -61,6 +61,12 @@ class RegistryUnavailable(RegistryError):
     refused credentials); the message names the store by its URL with any password masked."""
 
 
+class RegistryBusy(RegistryUnavailable):
+    """Every connection to the registry's index stayed in use for the whole wait: the index answers, this
+    process asks more of it at once than its pool holds. Reported as :class:`RegistryUnavailable` (503,
+    UNAVAILABLE: retry); unlike an unreachable index, the connections in use are kept."""
+
+
 class QueueFull(ComatError):
     """The planning queue is full; the request was refused instead of waiting without bound."""
 

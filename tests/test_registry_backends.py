@@ -20,7 +20,14 @@ import pytest
 from backends import Backend, Gate, PostgresServer, S3Server, free_port
 from test_registry import fake_loader, make_artifact
 
-from comat_core.errors import ArtifactError, InvalidRequest, ModelNotFound, RegistryError, RegistryUnavailable
+from comat_core.errors import (
+    ArtifactError,
+    InvalidRequest,
+    ModelNotFound,
+    RegistryBusy,
+    RegistryError,
+    RegistryUnavailable,
+)
 from comat_core.registry import LocalBlobStore, Registry, SQLiteIndex, open_registry, redact_url
 from comat_core.registry.registry import scrub_secrets
 
@@ -447,6 +454,27 @@ def test_an_index_that_goes_away_is_registry_unavailable(postgres_server: Postgr
             index.list_models()
         assert postgres_server.password not in str(exc.value) and "comat:***@" in str(exc.value)
     assert time.monotonic() - started < 8
+    index.close()
+
+
+def test_a_busy_pool_is_busy_not_unreachable_and_keeps_the_connections_in_use(
+    postgres_server: PostgresServer, tmp_path: Path
+) -> None:
+    """More calls at once than the pool's connections: the one left waiting is told the index is busy (503,
+    retry), and the connections the others hold are not closed under them, as they are for an index that is gone."""
+    from comat_core.registry.postgres_index import PostgresIndex
+
+    index = PostgresIndex(postgres_server.create_database(), max_connections=1, pool_timeout_s=0.5)
+    reg = Registry(index, LocalBlobStore(tmp_path / "blobs"), loader=fake_loader)
+    reg.publish(make_artifact(tmp_path / "a", seed=1), "m")
+    with index._conn() as held:  # the pool's one connection, in use by another call
+        for ask in (lambda: reg.resolve("m"), lambda: index.list_models()):
+            with pytest.raises(RegistryBusy, match="all 1 connections of this process stayed busy") as exc:
+                ask()
+            assert isinstance(exc.value, RegistryUnavailable)  # reported as 503 / UNAVAILABLE
+        assert reg.reachable()["index"] is not None
+        assert held.execute("SELECT count(*) FROM versions").fetchone() == (1,)  # still open
+    assert reg.resolve("m").version == 1 and reg.reachable() == {"index": None, "blobs": None}
     index.close()
 
 

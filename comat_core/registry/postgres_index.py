@@ -56,7 +56,7 @@ import psycopg
 import psycopg_pool
 from psycopg import errors as pg_errors
 
-from comat_core.errors import ModelNotFound, RegistryError, RegistryUnavailable
+from comat_core.errors import ModelNotFound, RegistryBusy, RegistryError, RegistryUnavailable
 from comat_core.registry._rows import SQLIndex, model_summary, model_version, no_alias, no_version
 from comat_core.registry.backend import ModelSummary, ModelVersion, NewVersion
 
@@ -226,6 +226,15 @@ class PostgresIndex(SQLIndex):
         if held is not None and held[0] == os.getpid():
             held[1].close()
 
+    def _saturated(self) -> bool:
+        """Whether this process's pool holds all the connections it may and none is free: a wait for one that
+        timed out then says the index is busy, not that it is gone."""
+        held = self._held
+        if held is None or held[0] != os.getpid():
+            return False
+        stats = held[1].get_stats()
+        return stats.get("pool_size", 0) >= self.max_connections and stats.get("pool_available", 0) == 0
+
     def _scrub(self, text: str) -> str:
         from comat_core.registry.registry import scrub_secrets
 
@@ -237,6 +246,11 @@ class PostgresIndex(SQLIndex):
         try:
             yield
         except psycopg_pool.PoolTimeout as exc:
+            if self._saturated():
+                raise RegistryBusy(
+                    f"the registry index {self.shown}: all {self.max_connections} connections of this process "
+                    f"stayed busy for {self.pool_timeout_s:g} s; retry"
+                ) from None
             raise RegistryUnavailable(
                 f"the registry index {self.shown} cannot be reached: no connection within "
                 f"{self.pool_timeout_s:g} s ({self._scrub(str(exc))})"

@@ -24,6 +24,7 @@ from comat_core.errors import (
     ComatError,
     InvalidRequest,
     ModelNotFound,
+    RegistryBusy,
     RegistryError,
     RegistryUnavailable,
 )
@@ -339,10 +340,13 @@ class Registry:
         that starts after a commit (an alias moved by any replica) answers what was committed.
 
         An unreachable index raises ``RegistryUnavailable`` and drops this process's connections to it
-        (``IndexStore.close``), so the first call after it is back connects afresh.
+        (``IndexStore.close``), so the first call after it is back connects afresh; a busy one
+        (``RegistryBusy``: every connection in use by this process's other calls) keeps them.
         """
         try:
             return self._resolve_cached(ref)
+        except RegistryBusy:
+            raise
         except RegistryUnavailable:
             self.index.close()
             raise
@@ -356,7 +360,7 @@ class Registry:
                 store.ping()
                 out[name] = None
             except ComatError as exc:
-                if name == "index" and isinstance(exc, RegistryUnavailable):
+                if name == "index" and isinstance(exc, RegistryUnavailable) and not isinstance(exc, RegistryBusy):
                     self.index.close()
                 out[name] = str(exc) or type(exc).__name__
         return out
