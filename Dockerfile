@@ -2,7 +2,9 @@
 #   docker build -t comat .
 #   docker run --rm -p 8000:8000 -p 50051:50051 -v comat-home:/home/comat/.comat comat
 # Other commands: docker run --rm comat comat --help
+# Extras: docker build --build-arg EXTRAS=otel -t comat .   (comat-serve --otel's OpenTelemetry exporter)
 FROM python:3.11-slim
+ARG EXTRAS=""
 
 ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_DISABLE_PIP_VERSION_CHECK=1 \
     OMP_WAIT_POLICY=PASSIVE COMAT_HOME=/home/comat/.comat MUJOCO_GL=disable
@@ -23,7 +25,7 @@ COPY comat_lab ./comat_lab
 # The install compiles the planner's native CPU kernel (one library, a code path per CPU level); the compiler
 # goes again in the same layer: the installed kernel needs none at run time
 RUN apt-get update && apt-get install -y --no-install-recommends gcc libc6-dev \
-    && pip install --no-cache-dir . \
+    && pip install --no-cache-dir ".${EXTRAS:+[$EXTRAS]}" \
     && apt-get purge -y --auto-remove gcc libc6-dev && rm -rf /var/lib/apt/lists/*
 
 USER comat
