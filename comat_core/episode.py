@@ -52,6 +52,8 @@ class EpisodeResult:
     """The task ended the episode (terminated or truncated), rather than the step cap."""
     won: bool | None = None
     """Discrete (SMAC-style) tasks: whether the battle was won; None for the others."""
+    smac_return: float | None = None
+    """SMAX maps where it is exact: the battle's return on SMAC's 0-20 scale (``comat_core.envs.smax``)."""
     latency_ms: list[float] = field(default_factory=list)
     """Every agent decision's latency, step by step."""
     step_ms: list[float] = field(default_factory=list)
@@ -113,6 +115,8 @@ def play_episodes(envs: Sequence[MultiAgentEnv], seeds: Sequence[int], act: ActF
                 result.ended = True
                 if spec.discrete:
                     result.won = bool(out.info.get("won", False))
+                    smac = out.info.get("smac_return")
+                    result.smac_return = None if smac is None else float(smac)
             elif t + 1 < limits[k]:
                 still.append(k)
         running = still

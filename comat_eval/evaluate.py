@@ -11,14 +11,17 @@ The JSON it writes (``--out``)::
 
     env, model {name, version}, transport, planner (the overrides sent), planner_resolved (local only),
     planner_seed, max_steps, episode_limit,
-    episodes [{seed, session_seed, return, length, capped, normalized_score, win}],
+    episodes [{seed, session_seed, return, length, capped, normalized_score, win, smac_return}],
     n_episodes, return_mean, return_std, normalized_mean, normalized_std, normalization, win_rate,
+    smac_return_mean, smac_return_std,
     latency_ms {p50, p90, p99, mean, n} (per agent decision), wall_s, lockstep (episodes per planner call), frames
 
 ``normalized_score`` is D4RL's 100 * (return - random) / (expert - random) (null for tasks without
 references). A *capped* episode (cut by ``--max-steps`` before the task ended it) is scored on its return
 scaled to the task's episode length (return * episode_limit / length), and ``normalization`` says so. ``win``
-and ``win_rate`` are set for the SMAC-style (discrete) tasks only.
+and ``win_rate`` are set for the SMAC-style (discrete) tasks only; ``smac_return`` (a battle's return on SMAC's
+0-20 scale) for the SMAX maps where it is exact (``comat_core.envs.smax``), its mean and std when every battle
+has one.
 """
 
 from __future__ import annotations
@@ -99,7 +102,7 @@ def episode_json(env: MultiAgentEnv, result: EpisodeResult) -> dict[str, Any]:
             "length": result.length, "capped": capped,
             "normalized_score": _normalized(env.spec.name, result.episode_return, result.length, env.episode_limit,
                                             capped),
-            "win": result.won}
+            "win": result.won, "smac_return": result.smac_return}
 
 
 def play(envs: Sequence[MultiAgentEnv], transport: Transport, seeds: Sequence[int], planner_seed: int = 0,
@@ -151,6 +154,9 @@ def summarize(env: MultiAgentEnv, transport: Transport, results: list[EpisodeRes
     ret_mean, ret_std = _stats([r.episode_return for r in results])
     scores = [r["normalized_score"] for r in records if r["normalized_score"] is not None]
     norm = _stats(scores) if scores else (None, None)
+    smacs = [r.smac_return for r in results]
+    # SMAC's scale only where every battle has it: a capped battle (--max-steps) has none
+    smac = _stats([float(v) for v in smacs if v is not None]) if smacs and None not in smacs else (None, None)
     resolved = getattr(transport, "config", None)
     return {
         "env": env.spec.name,
@@ -170,6 +176,8 @@ def summarize(env: MultiAgentEnv, transport: Transport, results: list[EpisodeRes
         "normalization": "d4rl; capped episodes scaled to episode_limit"
         if any(r["capped"] for r in records) else "d4rl",
         "win_rate": float(np.mean([bool(r.won) for r in results])) if env.spec.discrete else None,
+        "smac_return_mean": smac[0],
+        "smac_return_std": smac[1],
         "latency_ms": latency_summary(latencies),
         "wall_s": wall_s,
     }
@@ -180,6 +188,8 @@ def summary_line(result: dict[str, Any]) -> str:
     model = result["model"]
     norm = "" if result["normalized_mean"] is None else f", normalized {result['normalized_mean']:.1f}"
     win = "" if result["win_rate"] is None else f", win rate {result['win_rate']:.2f}"
+    if result.get("smac_return_mean") is not None:
+        win += f", SMAC scale {result['smac_return_mean']:.2f} ± {result['smac_return_std']:.2f}"
     lockstep = result["lockstep"]
     shared = f" (a planner call for {lockstep} episodes in lockstep)" if lockstep > 1 else ""
     return (f"{result['env']} {model['name']}:{model['version']} via {result['transport']}: return "

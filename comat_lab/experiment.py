@@ -332,6 +332,8 @@ class Experiment:
             metrics.update(eval_normalized_mean=result["normalized_mean"], eval_normalized_std=result["normalized_std"])
         if result["win_rate"] is not None:
             metrics["eval_win_rate"] = result["win_rate"]
+        if result.get("smac_return_mean") is not None:
+            metrics["eval_smac_return_mean"] = result["smac_return_mean"]
         self.registry.add_metrics(version.ref, metrics)
         return {"model": version.ref, "val_loss": trained.get("val_loss"), "train_loss": trained.get("train_loss"),
                 "train_s": trained.get("train_s"), "eval_s": eval_s, "eval": result}
@@ -406,6 +408,8 @@ def results_document(scale: Scale, cells: list[Cell], state: State) -> dict[str,
                 "return": _mean_std([e["return_mean"] for e in evals]),
                 "normalized": _mean_std([e["normalized_mean"] for e in evals if e["normalized_mean"] is not None]),
                 "win_rate": _mean_std([e["win_rate"] for e in evals if e["win_rate"] is not None]),
+                "smac_return": _mean_std([e["smac_return_mean"] for e in evals
+                                          if e.get("smac_return_mean") is not None]),
                 "latency_p50_ms": _mean_std([e["latency_ms"]["p50"] for e in evals]),
             }
         table[f"{env}/{quality}"] = row
@@ -460,6 +464,8 @@ def _variant_cell(stat: dict[str, Any]) -> str:
     out = f"**{_fmt(stat['normalized'])}**<br>{_fmt_return(stat['return'])}"
     if stat["win_rate"] is not None:
         out += f"<br>win {_fmt(stat['win_rate'], 2)}"
+    if stat.get("smac_return") is not None:
+        out += f"<br>SMAC scale {_fmt(stat['smac_return'], 2)}"
     return out + ("" if stat["seeds"] > 1 else " (1 seed)")
 
 

@@ -127,6 +127,8 @@ def test_a_smax_battle_over_rest_and_grpc_streams_keeps_to_the_legal_actions(
         assert result["env"] == "5m_vs_6m" and result["n_episodes"] == 2
         for e in result["episodes"]:
             assert 1 <= e["length"] <= 40 and (e["win"] is None) == e["capped"], e
+            # on SMAC's scale where the battle ended (5m_vs_6m's enemies are marines)
+            assert (e["smac_return"] is None) == e["capped"] and 0 <= (e["smac_return"] or 0) <= 20, e
     assert returns(results["rest"]) == returns(results["grpc"]) == returns(results["local"])
     assert max(returns(results["rest"])) > 0  # the battles were fought: enemy health was taken
 

@@ -153,6 +153,50 @@ def test_smax_steps_with_legal_masks(name: str, n_agents: int, obs_dim: int, n_a
         assert step.truncated == (step.info["step"] >= 100 and not step.info["battle_over"])
 
 
+def test_smac_return_maps_damage_kills_and_the_win_onto_smacs_twenty() -> None:
+    from comat_core.envs.smax import smac_return
+
+    assert smac_return(2.0, 3, True, 3, 45.0) == pytest.approx(20.0)  # every enemy killed, the battle won
+    assert smac_return(0.0, 0, False, 3, 45.0) == 0.0
+    # 5m_vs_6m: SMAC's max_reward is 6 x 45 health + 6 x 10 + 200 = 530; one marine killed is 45 + 10 of it
+    assert smac_return(1 / 6, 1, False, 6, 45.0) == pytest.approx(20 * 55 / 530)
+    # damage without a kill: half of one marine's health
+    assert smac_return(0.5 / 6, 0, False, 6, 45.0) == pytest.approx(20 * 22.5 / 530)
+
+
+@pytest.mark.smax
+@pytest.mark.parametrize(("name", "exact"), [("3m", True), ("2s3z", False)])
+def test_a_battles_last_step_reports_its_kills_and_where_exact_its_smac_return(name: str, exact: bool) -> None:
+    """Marines only (3m): the last step's SMAC-scale return is the formula's on the battle's own SMAX return and
+    kills, 20 for a won battle; stalkers and zealots carry shields, so 2s3z reports none."""
+    from comat_core.envs.smax import smac_return
+
+    rng = np.random.default_rng(0)
+    seen_won = seen_lost = False
+    with make_env(name) as env:
+        for seed in range(8):
+            env.reset(seed=seed)
+            total = 0.0
+            while True:
+                step = env.step(env.heuristic_actions(rng))  # SMAX's scripted play: 3m wins about half
+                total += step.reward
+                assert "kills" not in step.info or step.terminated or step.truncated
+                if step.terminated or step.truncated:
+                    break
+            info = step.info
+            assert 0 <= info["kills"] <= env.n_enemies and (info["kills"] == env.n_enemies) == info["won"]
+            if not exact:
+                assert "smac_return" not in info and env.smac_unit_health is None
+                continue
+            assert info["smac_return"] == pytest.approx(smac_return(total, info["kills"], info["won"], 3, 45.0))
+            assert 0 <= info["smac_return"] <= 20 + 1e-5
+            if info["won"]:
+                assert info["smac_return"] == pytest.approx(20.0, abs=1e-4)
+            seen_won |= info["won"]
+            seen_lost |= not info["won"]
+    assert not exact or (seen_won and seen_lost)
+
+
 @pytest.mark.smax
 def test_smax_rejects_illegal_actions() -> None:
     with make_env("5m_vs_6m", seed=0) as env:

@@ -27,9 +27,9 @@ pytestmark = pytest.mark.mujoco
 RESULT_FIELDS = {
     "env", "model", "transport", "planner", "planner_resolved", "planner_seed", "max_steps", "episode_limit",
     "episodes", "n_episodes", "return_mean", "return_std", "normalized_mean", "normalized_std", "normalization",
-    "win_rate", "latency_ms", "wall_s", "lockstep",
+    "win_rate", "smac_return_mean", "smac_return_std", "latency_ms", "wall_s", "lockstep",
 }
-EPISODE_FIELDS = {"seed", "session_seed", "return", "length", "capped", "normalized_score", "win"}
+EPISODE_FIELDS = {"seed", "session_seed", "return", "length", "capped", "normalized_score", "win", "smac_return"}
 
 
 def train_tiny_halfcheetah(out: Path) -> Path:
@@ -77,8 +77,9 @@ def test_a_short_episode_writes_the_documented_json_and_plot(model: str, tmp_pat
     assert result["planner"] == {"beam_width": 4, "horizon": 1}
     assert result["planner_resolved"]["beam_width"] == 4 and result["planner_resolved"]["mode"] == "beam"
     assert [set(e) for e in result["episodes"]] == [EPISODE_FIELDS] * 2
-    assert [(e["seed"], e["length"], e["capped"], e["win"]) for e in result["episodes"]] == [
-        (0, 6, True, None), (1, 6, True, None)]
+    assert [(e["seed"], e["length"], e["capped"], e["win"], e["smac_return"]) for e in result["episodes"]] == [
+        (0, 6, True, None, None), (1, 6, True, None, None)]
+    assert result["smac_return_mean"] is None
     returns = [e["return"] for e in result["episodes"]]
     assert result["return_mean"] == pytest.approx(np.mean(returns))
     assert result["return_std"] == pytest.approx(np.std(returns))

@@ -7,6 +7,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
 from comat_core.cli import main as comat_main
@@ -138,3 +139,8 @@ def test_a_smax_grid_builds_its_data_in_batches_and_trains_the_shared_bc_mlp(tmp
     cell = doc["cells"]["5m_vs_6m/good/BC-MLP/s0"]
     assert BCPolicy.load(tmp_path / "exp" / cell["model"]).meta["config"]["shared"] is True
     assert cell["eval"]["n_episodes"] == 2 and 0.0 <= cell["eval"]["win_rate"] <= 1.0
+    # 5m_vs_6m's enemies are marines: its battles are also on SMAC's 0-20 scale, in the cell and in the table
+    smac = [e["smac_return"] for e in cell["eval"]["episodes"]]
+    assert cell["eval"]["smac_return_mean"] == pytest.approx(np.mean(smac)) and all(0 <= v <= 20 for v in smac)
+    assert doc["table"]["5m_vs_6m/good"]["BC-MLP"]["smac_return"]["mean"] == pytest.approx(np.mean(smac))
+    assert "SMAC scale" in (tmp_path / "exp" / "results.md").read_text()

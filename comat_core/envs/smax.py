@@ -7,6 +7,11 @@ SMAX's scripted heuristic (``HeuristicEnemySMAX``). JAX runs on the CPU and ever
 
 Actions are SMAX's discrete ones: 0-3 move, 4 stop, 5+ attack enemy ``k - 5``; a legal-action mask comes with
 every step. The team reward is SMAX's shared one (enemy health removed, plus 1 for a won battle).
+
+Where the enemy is one unit type that neither carries shields nor regenerates (marines or marauders: 3m, 8m,
+5m_vs_6m), a battle's last step also reports its return on SMAC's scale (``info["smac_return"]``, at most 20):
+SMAX's return is the fraction of the enemy team's health removed plus 1 for a win, and with the kills at the
+end that gives SMAC's dense reward exactly (:func:`smac_return`).
 """
 
 from __future__ import annotations
@@ -23,6 +28,23 @@ import numpy as np
 from comat_core.config import EnvSpec
 from comat_core.envs.base import MultiAgentEnv, Step
 from comat_core.errors import ComatError
+
+SMAC_DEATH_REWARD, SMAC_WIN_REWARD, SMAC_MAX_RETURN = 10.0, 200.0, 20.0
+"""SMAC's dense reward with its defaults (``reward_only_positive``): the enemy health (and shields) removed, 10 for
+each enemy killed and 200 for a won battle, scaled so that the largest return of a map is 20."""
+SMAC_EXACT_TYPES = frozenset({"marine", "marauder"})
+"""Enemy unit types whose SMAX health is SMAC's and that have no shields and no regeneration, so that SMAX's
+damage fraction is SMAC's damage."""
+
+
+def smac_return(smax_return: float, kills: int, won: bool, n_enemies: int, unit_health: float) -> float:
+    """A battle's return on SMAC's scale, from SMAX's return (damage fraction + 1 for a won battle), the enemies
+    killed and the win, for an enemy team of ``n_enemies`` units of ``unit_health`` each (SMAC's ``max_reward``:
+    the team's health, 10 per unit and the win's 200, mapped to 20)."""
+    damage = (smax_return - float(won)) * n_enemies * unit_health
+    total = damage + SMAC_DEATH_REWARD * kills + SMAC_WIN_REWARD * float(won)
+    return SMAC_MAX_RETURN * total / (n_enemies * (unit_health + SMAC_DEATH_REWARD) + SMAC_WIN_REWARD)
+
 
 INSTALL_HINT = ("the SMAX tasks need JaxMARL: pip install 'comat[smax]' && pip install --no-deps -r "
                 "requirements/smax-no-deps.txt (make setup does both)")
@@ -94,12 +116,21 @@ class SMAXEnv(MultiAgentEnv):
     def __init__(self, map_name: str) -> None:
         jax, smax = import_jaxmarl()
         self._jax = jax
-        self._env = smax.HeuristicEnemySMAX(scenario=smax.map_name_to_scenario(map_name))
+        scenario = smax.map_name_to_scenario(map_name)
+        self._env = smax.HeuristicEnemySMAX(scenario=scenario)
         self.agents: list[str] = list(self._env.agents)
         self.episode_limit = int(self._env.max_steps)
         n_actions = int(self._env.action_spaces[self.agents[0]].n)
         obs_dim = int(self._env.observation_spaces[self.agents[0]].shape[0])
         self.spec = EnvSpec(map_name, len(self.agents), obs_dim, 1, "discrete", n_actions)
+        self.n_enemies = int(self._env.num_enemies)
+        enemy_types = {int(t) for t in np.asarray(scenario.unit_types)[int(scenario.num_allies):]}
+        names = [self._env.unit_type_names[t] for t in enemy_types]
+        self.smac_unit_health: float | None = None
+        """The enemy units' health where :func:`smac_return` is exact on this map (one type in
+        :data:`SMAC_EXACT_TYPES`), else None."""
+        if len(enemy_types) == 1 and names[0] in SMAC_EXACT_TYPES:
+            self.smac_unit_health = float(np.asarray(self._env.unit_type_health)[enemy_types.pop()])
         policy, self._initial_policy_state = heuristic_policy(self._env)
         if map_name not in _COMPILED:  # jitted once per map and process: compiling takes seconds
             _COMPILED[map_name] = (
@@ -136,6 +167,7 @@ class SMAXEnv(MultiAgentEnv):
         self._out = {k: np.asarray(v) for k, v in out.items()}
         self._policy_state = self._initial_policy_state
         self._steps = 0
+        self._return = 0.0
         return self._out["obs"].astype(np.float32)
 
     def step(self, actions: Any) -> Step:
@@ -154,9 +186,17 @@ class SMAXEnv(MultiAgentEnv):
         lost = bool(not alive[: self.spec.n_agents].any())
         done = bool(self._out["done"])
         terminated = done and (won or lost)
-        info = {"won": won, "battle_over": won or lost, "step": self._steps}
+        reward = float(self._out["reward"])
+        self._return += reward
+        info: dict[str, Any] = {"won": won, "battle_over": won or lost, "step": self._steps}
+        if done:
+            kills = int(self.n_enemies - alive[self.spec.n_agents :].sum())
+            info["kills"] = kills
+            if self.smac_unit_health is not None:  # SMAX pays the win only with a unit of ours alive (no draw)
+                info["smac_return"] = smac_return(self._return, kills, won and not lost, self.n_enemies,
+                                                  self.smac_unit_health)
         obs = self._out["obs"].astype(np.float32)
-        step = Step(obs, float(self._out["reward"]), terminated, done and not terminated, info)
+        step = Step(obs, reward, terminated, done and not terminated, info)
         if done:
             self._state = None
         return step
