@@ -99,7 +99,8 @@ RULES: dict[str, dict[str, Rule]] = {
                          "eval_episodes": at_most(1), "eval_max_steps": at_most(3), "beam_width": at_most(4)},
     "comat-eval": {**EPISODES, **PLANNER},
     "python -m comat_eval.demo": {"steps": at_most(3), "beam_width": at_most(4)},
-    "python -m comat_lab.offline_rl": {"steps": at_most(3), "seeds": first(1)},
+    "python -m comat_lab.offline_rl": {"steps": at_most(3), "eval_every": below(2), "seeds": first(1),
+                                       "max_steps": at_most(20)},
     "python -m comat_lab.behaviour.train_mujoco": {
         "max_minutes": at_most(0.01), "eval_every": at_most(64), "snapshot_every": at_most(64), "n_envs": at_most(1),
         "n_steps": at_most(64), "batch_size": at_most(32), "n_epochs": at_most(1), "hidden": at_most(16),

@@ -5,16 +5,17 @@ beam search, its greedy decoding and BC-MLP. Each is d3rlpy's algorithm with the
 reproductions (batch 256, learning rates 3e-4; IQL: expectile 0.7, temperature 3, rewards scaled by 1000 over the
 return range; TD3+BC: alpha 2.5, standardized observations), trained on the training episodes of the same split
 COMAT and BC-MLP take (``split_episodes``, validation fraction 0.05, the training seed), as one centralized
-policy: every agent's local observation in, the joint action out. The trained policy then plays the evaluation
-episodes right away (no checkpoint is unpickled) through :func:`comat_core.episode.play_episodes`, and the
-result is written as JSON in ``comat-eval``'s shape (``return_mean``, ``episodes[]``).
+policy: every agent's local observation in, the joint action out. The policy plays the evaluation episodes
+in training, after every ``--eval-every`` steps and at the end (no checkpoint is unpickled), through
+:func:`comat_core.episode.play_episodes`, and the JSON (``comat-eval``'s ``return_mean``, ``episodes[]`` of the
+last point, and ``curve``: every point's step, training seconds and return) is rewritten after each point.
 
 d3rlpy is a lab dependency, never a server one: it pins gymnasium 1.0.0 and imports the old gym, so it is
 installed without its own pins, as JaxMARL is (``pip install --no-deps -r requirements/offline-rl-no-deps.txt``
 after ``pip install -e ".[offline-rl]"``)::
 
-    python -m comat_lab.offline_rl --algo iql --dataset data/hc-medium-1000.h5 --env 2-halfcheetah \\
-        --steps 100000 --seeds 10000 10001 --out runs/iql-s0.json
+    python -m comat_lab.offline_rl --algo td3bc --dataset data/hc-medium-1000.h5 --env 2-halfcheetah \\
+        --steps 150000 --eval-every 25000 --out runs/td3bc-s0.json
 """
 
 from __future__ import annotations
@@ -132,7 +133,7 @@ def main(argv: list[str] | None = None) -> int:
         warnings.simplefilter("ignore")  # d3rlpy imports the old gym, which warns on import
         dataset, info = transitions(args.dataset, args.val_fraction, args.seed)
         algo = make_algo(args.algo, args.seed)
-    every = args.eval_every or args.steps
+    every = min(args.eval_every or args.steps, args.steps)
     result: dict[str, Any] = {"algo": args.algo, "dataset": {"path": str(args.dataset), **info}, "steps": args.steps,
                               "seed": args.seed, "env": args.env, "seeds": args.seeds, "curve": []}
     train_s = 0.0

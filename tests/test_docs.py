@@ -376,6 +376,7 @@ EXPECT: dict[str, str] = {
     "python -m comat_eval.demo": r'"behaviour_return"',
     "python -m comat_lab.behaviour.train_mujoco": r"COMAT_TINY: ",
     "python -m comat_lab.behaviour.train_smax": r"MAPPO|win rate",
+    "python -m comat_lab.offline_rl": r"td3bc seed \d+, [\d,]+ steps \([\d.]+ min of training\): -?[\d,]+ ± ",
     "python bench/learning.py": r"wrote \S+",
     "python bench/learning_curve.py": r"wrote \S+",
     "python bench/serve_load.py": r"wrote \S+",
