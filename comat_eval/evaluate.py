@@ -154,9 +154,9 @@ def summarize(env: MultiAgentEnv, transport: Transport, results: list[EpisodeRes
     ret_mean, ret_std = _stats([r.episode_return for r in results])
     scores = [r["normalized_score"] for r in records if r["normalized_score"] is not None]
     norm = _stats(scores) if scores else (None, None)
-    smacs = [r.smac_return for r in results]
+    smacs = [r.smac_return for r in results if r.smac_return is not None]
     # SMAC's scale only where every battle has it: a capped battle (--max-steps) has none
-    smac = _stats([float(v) for v in smacs if v is not None]) if smacs and None not in smacs else (None, None)
+    smac = _stats(smacs) if results and len(smacs) == len(results) else (None, None)
     resolved = getattr(transport, "config", None)
     return {
         "env": env.spec.name,
